@@ -1,0 +1,1 @@
+"""Body model: SMPL (real files or the embedded procedural model in SMPL's layout) via smplx."""

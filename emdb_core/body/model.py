@@ -1,0 +1,175 @@
+"""The body model every stage uses: SMPL through ``smplx``, dense and sparse forward.
+
+Sources, in order: a real SMPL folder (``EMDB_SMPL_DIR`` or the ``model_dir`` argument, holding
+``SMPL_{NEUTRAL,MALE,FEMALE}.{pkl,npz}``, or ``smpl/`` below it) or the embedded procedural model
+(:mod:`emdb_core.body.procedural`, generated once and cached under ``EMDB_CACHE_DIR``, default
+``~/.cache/emdb-pipeline``). Both load through ``smplx.SMPL`` from an SMPL-layout dict.
+
+Frames: SMPL's body frame (y up, facing +z); ``trans`` and outputs in the caller's world frame.
+Shapes: B frames; vertices (B, V, 3) [m]; joints (B, 24, 3) [m] are ``J_regressor`` applied to the
+posed vertices (the evaluation convention); ``rot_global`` (B, 24, 3, 3) global joint rotations.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import smplx
+import torch
+from smplx.lbs import batch_rigid_transform, batch_rodrigues
+
+from emdb_core.body import procedural
+from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
+from emdb_core.body.skeleton import NUM_JOINTS, PARENTS
+
+GENDERS = ("neutral", "male", "female")
+SMPL_DIR_ENV = "EMDB_SMPL_DIR"
+CACHE_DIR_ENV = "EMDB_CACHE_DIR"
+
+
+def cache_dir() -> Path:
+    """Folder for generated artefacts such as the procedural model files."""
+    return Path(os.environ.get(CACHE_DIR_ENV, Path.home() / ".cache" / "emdb-pipeline"))
+
+
+def procedural_model_path(gender: str) -> Path:
+    """Path of the cached procedural model for ``gender``, generated (atomically) if missing."""
+    path = cache_dir() / "body" / f"PROCEDURAL_{gender.upper()}_v{procedural.GENERATOR_VERSION}.pkl"
+    if not path.is_file():
+        write_model_pkl(path, procedural.build_model(gender))
+    return path
+
+
+def find_smpl_file(model_dir: str | os.PathLike, gender: str) -> Path:
+    """Locate ``SMPL_{GENDER}.pkl|npz`` (also SMPL's original ``basicModel_*`` names) in a folder."""
+    model_dir = Path(model_dir)
+    short = {"neutral": "neutral", "male": "m", "female": "f"}[gender]
+    names = [f"SMPL_{gender.upper()}.pkl", f"SMPL_{gender.upper()}.npz",
+             f"basicModel_{short}_lbs_10_207_0_v1.0.0.pkl", f"basicmodel_{short}_lbs_10_207_0_v1.1.0.pkl"]
+    for folder in (model_dir, model_dir / "smpl"):
+        for name in names:
+            if (folder / name).is_file():
+                return folder / name
+    raise ModelFileError(f"{model_dir}: no SMPL file for gender '{gender}' (looked for {', '.join(names)})")
+
+
+@dataclass
+class BodyOutput:
+    """Posed body: ``vertices`` (B, V, 3), ``joints`` (B, 24, 3), ``rot_global`` (B, 24, 3, 3)."""
+
+    vertices: torch.Tensor
+    joints: torch.Tensor
+    rot_global: torch.Tensor
+
+
+class BodyModel(torch.nn.Module):
+    """SMPL-layout body model loaded through ``smplx.SMPL``.
+
+    ``source`` says what was loaded: ``"smpl"`` for real SMPL files, ``"procedural"`` otherwise."""
+
+    def __init__(self, gender: str = "neutral", model_dir: str | os.PathLike | None = None,
+                 device: str | torch.device = "cpu") -> None:
+        super().__init__()
+        if gender not in GENDERS:
+            raise ValueError(f"unknown gender {gender!r}; expected one of {GENDERS}")
+        model_dir = model_dir or os.environ.get(SMPL_DIR_ENV) or None
+        self.path = find_smpl_file(model_dir, gender) if model_dir else procedural_model_path(gender)
+        self.source = "smpl" if model_dir else "procedural"
+        self.gender = gender
+        data = load_model_dict(self.path)
+        self.smpl = smplx.SMPL(model_path=None, data_struct=smplx.utils.Struct(**data), num_betas=10,
+                               gender=gender, create_global_orient=False, create_body_pose=False,
+                               create_betas=False, create_transl=False)
+        self.faces = np.asarray(data["f"], dtype=np.int64)
+        self.register_buffer("faces_t", torch.as_tensor(self.faces))
+        self.to(device)
+
+    @property
+    def device(self) -> torch.device:
+        return self.smpl.v_template.device
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.smpl.v_template.shape[0])
+
+    @property
+    def J_regressor(self) -> torch.Tensor:
+        return self.smpl.J_regressor
+
+    def _prepare(self, poses_root, poses_body, trans, betas):
+        dt = self.smpl.v_template.dtype
+        as_t = lambda x: torch.as_tensor(x, dtype=dt, device=self.device)  # noqa: E731
+        poses_root, poses_body, trans = as_t(poses_root), as_t(poses_body), as_t(trans)
+        B = poses_root.shape[0]
+        betas = as_t(np.zeros(10) if betas is None else betas)
+        betas = betas.expand(B, -1) if betas.dim() == 1 else betas
+        if poses_body.shape != (B, 69) or poses_root.shape != (B, 3) or trans.shape != (B, 3):
+            raise ValueError(f"expected poses_root (B,3), poses_body (B,69), trans (B,3); got "
+                             f"{tuple(poses_root.shape)}, {tuple(poses_body.shape)}, {tuple(trans.shape)}")
+        return poses_root, poses_body, trans, betas
+
+    def forward(self, poses_root, poses_body, trans, betas=None) -> BodyOutput:
+        """Dense forward over B frames (axis-angle poses [rad], trans [m], betas (10,) or (B, 10))."""
+        poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
+        out = self.smpl(betas=betas, global_orient=poses_root, body_pose=poses_body, transl=trans)
+        vertices = out.vertices
+        joints = torch.einsum("jv,bvc->bjc", self.J_regressor, vertices)
+        rot_global = self._rigid(poses_root, poses_body, betas)[1][..., :3, :3]
+        return BodyOutput(vertices, joints, rot_global)
+
+    def _rigid(self, poses_root, poses_body, betas):
+        """Rotation matrices (B, 24, 3, 3), shaped rest vertices (B, V, 3) and transforms A."""
+        B = poses_root.shape[0]
+        rot = batch_rodrigues(torch.cat([poses_root, poses_body], dim=1).reshape(-1, 3)).view(B, NUM_JOINTS, 3, 3)
+        v_shaped = self.smpl.v_template + torch.einsum("bl,vcl->bvc", betas, self.smpl.shapedirs)
+        J = torch.einsum("jv,bvc->bjc", self.J_regressor, v_shaped)
+        _, A = batch_rigid_transform(rot, J, self.smpl.parents)
+        return rot, A, v_shaped
+
+    def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids) -> BodyOutput:
+        """Pose only ``vertex_ids`` (K,): vertices (B, K, 3); joints and rot_global as in
+        :meth:`forward` (joints from the regressor's support vertices only)."""
+        poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
+        ids = torch.as_tensor(np.asarray(vertex_ids), dtype=torch.long, device=self.device)
+        support = self.regressor_support
+        all_ids = torch.cat([ids, support])
+        rot, A, v_shaped = self._rigid(poses_root, poses_body, betas)
+        B = rot.shape[0]
+        ident = torch.eye(3, dtype=rot.dtype, device=rot.device)
+        pose_feature = (rot[:, 1:] - ident).reshape(B, -1)
+        posedirs = self.smpl.posedirs.view(-1, self.num_vertices, 3)[:, all_ids]  # (207, K, 3)
+        v_posed = v_shaped[:, all_ids] + torch.einsum("bp,pkc->bkc", pose_feature, posedirs)
+        T = torch.einsum("kj,bjxy->bkxy", self.smpl.lbs_weights[all_ids], A)
+        v = torch.einsum("bkxy,bky->bkx", T[..., :3, :3], v_posed) + T[..., :3, 3] + trans[:, None]
+        joints = torch.einsum("jk,bkc->bjc", self.J_regressor[:, support], v[:, len(ids):])
+        return BodyOutput(v[:, : len(ids)], joints, A[..., :3, :3])
+
+    @property
+    def regressor_support(self) -> torch.Tensor:
+        """Vertex ids with a non-zero ``J_regressor`` weight."""
+        if not hasattr(self, "_support"):
+            self._support = torch.nonzero(self.J_regressor.abs().sum(0) > 0).flatten()
+        return self._support
+
+    def rest_vertices(self, betas=None) -> np.ndarray:
+        """Shaped rest-pose (T-pose) vertices (V, 3) [m] for ``betas`` (10,)."""
+        b = torch.zeros(1, 10, dtype=self.smpl.v_template.dtype, device=self.device)
+        if betas is not None:
+            b[0] = torch.as_tensor(betas, dtype=b.dtype)
+        return self._rigid(torch.zeros(1, 3, device=self.device), torch.zeros(1, 69, device=self.device), b)[2][0].cpu().numpy()
+
+
+def numpy_forward(model: BodyModel, poses_root: np.ndarray, poses_body: np.ndarray, trans: np.ndarray,
+                  betas: np.ndarray | None = None, batch: int = 512) -> dict[str, np.ndarray]:
+    """Dense forward in batches without gradients; returns float64 numpy arrays."""
+    outs: dict[str, list[np.ndarray]] = {"vertices": [], "joints": [], "rot_global": []}
+    with torch.no_grad():
+        for s in range(0, len(poses_root), batch):
+            o = model(poses_root[s:s + batch], poses_body[s:s + batch], trans[s:s + batch], betas)
+            for k in outs:
+                outs[k].append(getattr(o, k).double().cpu().numpy())
+    return {k: np.concatenate(v) for k, v in outs.items()}
+

@@ -1,0 +1,1 @@
+"""Rotations, rigid transforms and camera geometry (numpy and torch)."""

@@ -1,0 +1,1 @@
+"""Readers and writers of the raw capture formats and of the project's artefacts."""

@@ -1,0 +1,70 @@
+"""The EMDB release pickle (``P{k}_{seq}_data.pkl``): writer and a restricted reader.
+
+The reader only admits builtins and numpy array reconstruction, so a malicious pickle cannot run
+code. Keys, dtypes and shapes follow ``formats.md``.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emdb_core.atomic import atomic_write
+from emdb_core.io.errors import InputFileError
+
+_ALLOWED = {
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"), ("builtins", "bool"), ("builtins", "int"), ("builtins", "float"),
+    ("builtins", "str"), ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"),
+    ("collections", "OrderedDict"), ("_codecs", "encode"),
+}
+
+
+class _SafeUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) not in _ALLOWED:
+            raise pickle.UnpicklingError(f"global '{module}.{name}' is not allowed")
+        return super().find_class(module, name)
+
+
+def write_emdb_pickle(path: str | os.PathLike, data: dict[str, Any]) -> None:
+    atomic_write(path, lambda fh: pickle.dump(data, fh, protocol=4))
+
+
+def read_emdb_pickle(path: str | os.PathLike) -> dict[str, Any]:
+    """Load an EMDB pickle allowing only numpy/builtin types."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "file not found")
+    try:
+        with open(path, "rb") as fh:
+            data = _SafeUnpickler(fh, encoding="latin1").load()
+    except Exception as exc:  # noqa: BLE001
+        raise InputFileError(path, f"cannot load EMDB pickle ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict):
+        raise InputFileError(path, "expected a dict")
+    return data
+
+
+def emdb_record(name: str, gender: str, poses_root: np.ndarray, poses_body: np.ndarray, trans: np.ndarray,
+                betas: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
+                kp2d: np.ndarray, good_frames_mask: np.ndarray, bboxes: np.ndarray,
+                emdb1: bool = False, emdb2: bool = False) -> dict[str, Any]:
+    """Assemble the release dict with the documented keys, dtypes and shapes."""
+    n = len(poses_root)
+    invalid = np.nonzero(~good_frames_mask | (bboxes[:, 2] <= bboxes[:, 0]) | (bboxes[:, 3] <= bboxes[:, 1]))[0]
+    return {
+        "gender": gender, "name": name, "emdb1": bool(emdb1), "emdb2": bool(emdb2), "n_frames": int(n),
+        "good_frames_mask": good_frames_mask.astype(bool),
+        "camera": {"intrinsics": K.astype(np.float64), "extrinsics": T_cam_world.astype(np.float64),
+                   "width": int(width), "height": int(height)},
+        "smpl": {"poses_root": poses_root.astype(np.float64), "poses_body": poses_body.astype(np.float64),
+                 "trans": trans.astype(np.float64), "betas": betas.astype(np.float64)},
+        "kp2d": kp2d.astype(np.float64),
+        "bboxes": {"bboxes": bboxes.astype(np.float64), "invalid_idxs": invalid.astype(np.int64)},
+    }

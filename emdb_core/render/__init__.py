@@ -1,0 +1,1 @@
+"""Software rendering (numpy z-buffer rasteriser) of meshes into RGB, depth and masks."""

@@ -1,0 +1,58 @@
+"""``emdb-simulate``: write a simulated raw capture root plus its hidden ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tqdm import tqdm
+
+from emdb_core.synthetic.simulate import SimConfig, simulate
+
+
+def _resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must look like 320x240, got {text!r}") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise argparse.ArgumentTypeError(f"resolution {w}x{h} out of range")
+    return w, h
+
+
+def _override(text: str) -> tuple[str, float]:
+    key, _, value = text.partition("=")
+    return key, float(value)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--out", type=Path, required=True, help="raw capture root to write")
+    ap.add_argument("--gt-out", type=Path, default=None, help="ground-truth root (default: OUT/../ground_truth)")
+    ap.add_argument("--subjects", type=int, default=2)
+    ap.add_argument("--sequences", type=int, default=2, help="per subject; the first is a studio (MVS) sequence")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--resolution", type=_resolution, default=(320, 240))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profile", default="paper", choices=["paper", "clean"])
+    ap.add_argument("--studio-fps", type=float, default=10.0)
+    ap.add_argument("--apriltag-seconds", type=float, default=15.0)
+    ap.add_argument("--set", type=_override, action="append", default=[], metavar="PARAM=VALUE",
+                    help="override a noise-profile parameter, e.g. --set em_rot_sigma_deg=3")
+    a = ap.parse_args(argv)
+    if a.subjects < 1 or a.sequences < 1 or a.seconds < 4.0:
+        ap.error("need >= 1 subject, >= 1 sequence and >= 4 s (T-pose and clap come first)")
+    cfg = SimConfig(out=a.out, gt_out=a.gt_out or a.out.parent / "ground_truth", subjects=a.subjects,
+                    sequences=a.sequences, seconds=a.seconds, width=a.resolution[0], height=a.resolution[1],
+                    seed=a.seed, profile=a.profile, studio_fps=a.studio_fps, apriltag_seconds=a.apriltag_seconds,
+                    overrides=dict(a.set))
+    cfg.noise  # validate profile and overrides before writing anything
+    total = 1 + a.subjects * (1 + a.sequences)
+    with tqdm(total=total, desc="simulating", unit="unit") as bar:
+        for done in simulate(cfg):
+            bar.set_postfix_str(done)
+            bar.update()
+
+
+if __name__ == "__main__":
+    main()
