@@ -63,15 +63,19 @@ class R3DWriter:
 
     def add(self, rgb: np.ndarray, depth_m: np.ndarray, conf: np.ndarray) -> None:
         ok, jpg = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        self._zip.writestr(f"rgbd/{self.n}.jpg", jpg.tobytes())
-        self._zip.writestr(f"rgbd/{self.n}.depth", encode_depth(depth_m))
-        self._zip.writestr(f"rgbd/{self.n}.conf", encode_conf(conf))
+        self._put(f"rgbd/{self.n}.jpg", jpg.tobytes())
+        self._put(f"rgbd/{self.n}.depth", encode_depth(depth_m))
+        self._put(f"rgbd/{self.n}.conf", encode_conf(conf))
         self.n += 1
+
+    def _put(self, name: str, data: bytes) -> None:
+        # a fixed entry date keeps archives byte-identical for identical content
+        self._zip.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)
 
     def close(self, meta: R3DMeta) -> None:
         if len(meta.T_world_cam_gl) != self.n:
             raise ValueError(f"{self.path}: {self.n} frames written but {len(meta.T_world_cam_gl)} poses")
-        self._zip.writestr("metadata", json.dumps(meta.to_json()))
+        self._put("metadata", json.dumps(meta.to_json()).encode())
         self._zip.close()
         self._ctx.__exit__(None, None, None)
 

@@ -131,7 +131,7 @@ def write_em(path: Path, log: EMLog) -> None:
     write_em_log(path, log)
 
 
-def studio_cameras(n: int, width: int, height: int, radius: float = 2.2) -> list[StudioCamera]:
+def studio_cameras(n: int, width: int, height: int, radius: float = 1.5) -> list[StudioCamera]:
     """``n`` OpenCV cameras on a circle around the studio origin (y up, ground y = 0)."""
     from emdb_core.geometry.rotations import look_at
 
@@ -139,7 +139,7 @@ def studio_cameras(n: int, width: int, height: int, radius: float = 2.2) -> list
     cams = []
     for i in range(n):
         a = 2 * np.pi * i / n + 0.3
-        eye = np.array([radius * np.sin(a), 1.6 + 0.3 * (i % 2), radius * np.cos(a)])
+        eye = np.array([radius * np.sin(a), 1.3 + 0.2 * (i % 2), radius * np.cos(a)])
         R_wc = look_at(eye, np.array([0.0, 1.1, 0.0]))
         T_cw = rigid(R_wc.T, -R_wc.T @ eye)
         cams.append(StudioCamera(f"cam{i}", K, T_cw, width, height))

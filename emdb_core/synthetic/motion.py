@@ -217,13 +217,11 @@ def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> M
     act = ACTIVITIES[activity](np.maximum(t - ACTIVITY_START_S, 0.0), rng)
     w_act = _smoothstep((t - (ACTIVITY_START_S - 0.5)) / 0.5)
     m = _zeros(t)
-    # clap: arms swing forward and meet at CLAP_S with a sharp velocity reversal
+    # clap: arms swing forward at constant speed, meet at CLAP_S and rebound (a velocity reversal)
     u = np.abs(t - CLAP_S) / 0.5
-    reach = np.where(u < 1, 1 - u ** 2, 0.0) * (1 - 0.85 * np.clip((t - CLAP_S) / 0.5, 0, 1))
-    reach = np.where(t > CLAP_S, np.where(u < 1, (1 - u) ** 2, 0.0), reach)
-    closeness = np.where(np.abs(t - CLAP_S) < 0.5, 1 - np.abs(t - CLAP_S) / 0.5, 0.0)
-    _set(m, "left_shoulder", 1, -78 * reach - 10 * closeness ** 3)
-    _set(m, "right_shoulder", 1, 78 * reach + 10 * closeness ** 3)
+    reach = np.where(u < 1, np.where(t <= CLAP_S, 1 - u, (1 - u) ** 2), 0.0)
+    _set(m, "left_shoulder", 1, -78 * reach - 10 * reach ** 3)
+    _set(m, "right_shoulder", 1, 78 * reach + 10 * reach ** 3)
     _set(m, "left_elbow", 1, -20 * reach)
     _set(m, "right_elbow", 1, 20 * reach)
     m.euler_deg = (1 - w_act)[:, None, None] * m.euler_deg + w_act[:, None, None] * act.euler_deg

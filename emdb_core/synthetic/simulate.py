@@ -109,12 +109,12 @@ def write_rig_recording(cfg: SimConfig, cams, rng: np.random.Generator) -> dict:
     R_o = random_rotation(rng, np.radians(20), n_obj)
     t_o = rng.normal(0, 0.02, (n_obj, 3))
     M = rigid(R_o, np.einsum("nij,nj->ni", R_o, t_o))
-    centres = np.array([[0, 1.1, 0]]) + rng.normal(0, 0.25, (n_obj, 3)) * [1, 0.4, 1]
+    centres = np.array([[0, 1.1, 0]]) + rng.normal(0, 0.15, (n_obj, 3)) * [1, 0.4, 1]
     T_tag = np.zeros((n, n_obj, 4, 4))
     for o in range(n_obj):
         w = rng.uniform(0.2, 0.6, 3)
         ph = rng.uniform(0, 2 * np.pi, 3)
-        pos = centres[o] + 0.2 * np.sin(np.outer(t, w) + ph)
+        pos = centres[o] + 0.12 * np.sin(np.outer(t, w) + ph)
         yaw = rng.uniform(0, 2 * np.pi) + 2 * np.pi * t / cfg.apriltag_seconds * rng.choice([-1, 1])
         tilt = 0.35 * np.sin(0.7 * t + ph[0])
         aa = np.stack([tilt, yaw, 0.2 * np.sin(0.5 * t + ph[1])], axis=1)

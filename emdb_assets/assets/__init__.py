@@ -1,0 +1,1 @@
+"""Asset definitions, one module per pipeline step."""

@@ -1,0 +1,60 @@
+"""Raw-capture assets: the validated inventory of the raw root and a demo-frame preview."""
+
+
+import json
+
+import dagster as dg
+
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.atomic import atomic_write_bytes
+from emdb_core.ingest.inventory import inventory
+from emdb_core.io.images import write_image
+from emdb_core.render.preview import preview_frame
+
+
+def _markdown_table(rows: list[dict]) -> str:
+    if not rows:
+        return "(no sequences)"
+    keys = list(rows[0])
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(f"{r[k]:.1f}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |"
+              for r in rows]
+    return "\n".join(lines)
+
+
+@dg.asset(group_name="ingest", code_version="1")
+def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+    """Every sequence of the raw root, each file opened and validated by its reader."""
+    rows = inventory(roots.raw)
+    context.log.info(f"{len(rows)} sequences validated under {roots.raw}")
+
+
+    atomic_write_bytes(roots.outputs / "raw_capture_inventory.json", json.dumps(rows, indent=1).encode())
+    return dg.MaterializeResult(metadata={
+        "sequences": len(rows),
+        "frames": sum(r["n_frames"] for r in rows),
+        "inventory": dg.MetadataValue.md(_markdown_table(rows)),
+        "path": dg.MetadataValue.path(str(roots.outputs / "raw_capture_inventory.json")),
+    })
+
+
+@dg.asset(group_name="ingest", deps=[raw_capture_inventory], code_version="1")
+def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
+                       body_model: BodyModelResource) -> dg.MaterializeResult:
+    """RGB (with OpenPose keypoints) | depth | mask of frame 60 of the first sequence, as PNG."""
+    rows = inventory(roots.raw)
+    if not rows:
+        raise dg.Failure(f"no sequences under {roots.raw}")
+    first = rows[0]
+    seq_dir = roots.raw / first["subject"] / first["sequence"]
+    frame = min(60, first["n_frames"] - 1)
+    panel = preview_frame(seq_dir, None, frame)
+    out = roots.outputs / "previews" / f"{first['subject']}_{first['sequence']}_{frame:05d}.png"
+    write_image(out, panel)
+    model = body_model.load()
+    context.log.info(f"preview written to {out}; body model source: {model.source} ({model.path})")
+    return dg.MaterializeResult(metadata={
+        "preview": dg.MetadataValue.path(str(out)),
+        "image": dg.MetadataValue.md(f"![preview](file://{out.resolve()})"),
+        "body_model": model.source,
+    })

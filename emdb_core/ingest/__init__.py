@@ -1,0 +1,1 @@
+"""Discovery and validation of raw capture roots."""

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# One command: set up, simulate the embedded demo capture, materialise the pipeline's assets.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+export DAGSTER_HOME="$PWD/dagster_home" EMDB_RAW_ROOT="$PWD/data/raw" EMDB_OUTPUT_ROOT="$PWD/data/outputs"
+if [ ! -f data/raw/.complete ]; then
+  rm -rf data/raw data/ground_truth
+  .venv/bin/emdb-simulate --out data/raw --gt-out data/ground_truth --subjects 2 --sequences 2 --seconds 10 \
+    --resolution 320x240 --seed 0 --profile paper
+  touch data/raw/.complete
+fi
+.venv/bin/dagster asset materialize -m emdb_assets.definitions --select '*'
+.venv/bin/emdb-render-frame data/raw/P0/seq01_jog_circle \
+  --gt data/ground_truth/P0/seq01_jog_circle/P0_seq01_jog_circle_data.pkl --frame 90 --out docs/demo_frame.png

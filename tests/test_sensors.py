@@ -1,0 +1,50 @@
+import numpy as np
+import torch
+
+from emdb_core.body.model import BodyModel
+from emdb_core.geometry.rotations import random_rotation
+from emdb_core.sensors.body_sensors import BodySensors
+from emdb_core.sensors.placement import SENSOR_NAMES
+from emdb_core.sensors.virtual import anchor_frame, apply_offsets, remove_offsets, to_frame
+
+
+def test_anchor_frame_analytic():
+    R = anchor_frame(torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[1.0, 1.0, 0.5]]))[0]
+    s = 2 ** -0.5
+    assert torch.allclose(R[:, 0], torch.tensor([s, s, 0.0]))
+    assert torch.allclose(R[:, 2], torch.tensor([0.0, 0.0, 1.0]))
+    assert torch.allclose(R[:, 1], torch.tensor([-s, s, 0.0]))
+    assert abs(torch.det(R).item() - 1) < 1e-6
+
+
+def test_offsets_round_trip():
+    rng = np.random.default_rng(0)
+    R = torch.as_tensor(random_rotation(rng, np.pi, 12))
+    p = torch.as_tensor(rng.normal(size=(12, 3)))
+    v = torch.as_tensor(rng.normal(0, 0.03, (12, 3)))
+    Q = torch.as_tensor(random_rotation(rng, 0.5, 12))
+    ps, Rs = apply_offsets(p, R, v, Q)
+    assert torch.allclose(ps, p + (R @ v[..., None])[..., 0])
+    p2, R2 = remove_offsets(ps, Rs, v, Q)
+    assert torch.allclose(p2, p) and torch.allclose(R2, R)
+    pl, Rl = to_frame(ps, Rs, ps[0], Rs[0])
+    assert torch.allclose(pl[0], torch.zeros(3, dtype=pl.dtype), atol=1e-12) and torch.allclose(Rl[0], torch.eye(3, dtype=Rl.dtype))
+
+
+def test_twelve_sensors_on_the_right_body_parts():
+    model = BodyModel("neutral")
+    bs = BodySensors(model)
+    assert bs.names == list(SENSOR_NAMES) and len(bs.names) == 12
+    p, R = bs.anchor_frames(np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), None)
+    pos = dict(zip(bs.names + ["source"], p[0].numpy()))
+    assert pos["left_wrist"][0] > 0.5 and pos["right_wrist"][0] < -0.5
+    assert pos["head"][1] > 0.5 and pos["back"][2] < -0.05 and pos["source"][2] < -0.05
+    assert pos["left_lower_leg"][1] < pos["left_upper_leg"][1] < 0
+    assert all(p_[1] > -0.9 for p_ in pos.values())  # none on the feet
+    # normals point outwards: the back sensor's z axis looks backwards
+    assert R[0, bs.names.index("back"), 2, 2] < -0.8
+    # offsets move sensors by R~ v
+    v = torch.zeros(13, 3)
+    v[:, 2] = 0.02
+    ps, _ = bs.sensors(np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), None, v, torch.eye(3).repeat(13, 1, 1))
+    assert torch.allclose((ps - p).norm(dim=-1), torch.full((1, 13), 0.02), atol=1e-6)
