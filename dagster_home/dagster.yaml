@@ -1,12 +1,6 @@
-# Instance configuration: sqlite storage and compute logs under dagster_home/ (set DAGSTER_HOME to
-# this folder's absolute path; scripts/demo.sh does). Runtime files here are ignored by git.
-storage:
-  sqlite:
-    base_dir: storage
-compute_logs:
-  module: dagster.core.storage.local_compute_log_manager
-  class: LocalComputeLogManager
-  config:
-    base_dir: logs
+# Dagster instance configuration. Point DAGSTER_HOME at this folder (scripts/demo.sh does):
+# run, event-log and schedule storage are SQLite databases under $DAGSTER_HOME (history/, storage/,
+# schedules/) and compute logs go to $DAGSTER_HOME/storage, Dagster's defaults. Runtime files here
+# are ignored by git.
 telemetry:
   enabled: false

@@ -3,6 +3,7 @@ so a crash or kill never leaves a half-written artefact."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Callable, Iterator
@@ -34,3 +35,8 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Atomically write ``data`` to ``path``."""
     atomic_write(path, lambda fh: fh.write(data))
+
+
+def atomic_write_json(path: str | os.PathLike, doc: object) -> None:
+    """Atomically write ``doc`` as indented JSON."""
+    atomic_write_bytes(path, json.dumps(doc, indent=1).encode())

@@ -110,6 +110,7 @@ def test_apriltags_found_with_accurate_pose(sim):
     meta = json.loads((root / "meta.json").read_text())
     truth = json.loads((sim.gt_out / "rig" / "truth.json").read_text())
     T_world_tag = np.asarray(truth["T_world_tag"]).reshape(meta["n_frames"], -1, 4, 4)
+    assert T_world_tag.shape[1] == 6
     det = Detector(families="tag36h11")
     pos, ang, found = [], [], set()
     for cam in cams:
@@ -136,6 +137,9 @@ def test_studio_data_parses(sim):
     cal = np.load(sim.out / "P0" / "calibration" / "registration.npz")
     assert cal["poses_body"].shape == (30, 69)
     assert read_em_log(sim.out / "P0" / "calibration" / "em.parquet").p.shape[0] == 30 * 12
+    poses = json.loads((sim.out / "P0" / "phone_tag" / "arkit_poses.json").read_text())["poses"]
+    assert np.asarray(poses).shape == (30, 7)
+    assert len(list((sim.out / "P0" / "phone_tag" / "images").glob("cam*/*.jpg"))) == 4 * 30
 
 
 def test_unknown_profile_and_parameter_rejected(tmp_path):

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emdb_core.body.skeleton import JOINT
 from emdb_core.render.rasterizer import rasterize
 
 LIGHT_DIR = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
@@ -90,8 +91,6 @@ def render_view(vertices_world: np.ndarray, faces: np.ndarray, vertex_colour: np
 
 def body_colours(weights: np.ndarray, rest_vertices: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Per-vertex albedo (V, 3): shirt, trousers, skin, hair and shoes by body part, with stripes."""
-    from emdb_core.body.skeleton import JOINT
-
     part = np.argmax(weights, axis=1)
     skin = np.array([0.85, 0.65, 0.5]) * rng.uniform(0.7, 1.05)
     shirt = rng.uniform(0.15, 0.9, size=3)

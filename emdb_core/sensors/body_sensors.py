@@ -35,4 +35,5 @@ class BodySensors:
         """Sensor and source poses (B, S+1, 3)/(B, S+1, 3, 3) in the body's world frame for offsets
         ``v_offset`` (S+1, 3) or (B, S+1, 3) [m] and ``Q_offset`` (S+1, 3, 3) or (B, S+1, 3, 3)."""
         p, R = self.anchor_frames(poses_root, poses_body, trans, betas)
-        return apply_offsets(p, R, torch.as_tensor(v_offset, dtype=p.dtype), torch.as_tensor(Q_offset, dtype=p.dtype))
+        as_t = lambda x: torch.as_tensor(x, dtype=p.dtype, device=p.device)  # noqa: E731
+        return apply_offsets(p, R, as_t(v_offset), as_t(Q_offset))

@@ -37,11 +37,12 @@ class AnchorSet:
     def frames(self, v_sub: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Anchor positions (B, S, 3) and orientations (B, S, 3, 3) from posed ``v_sub`` (B, K, 3)
         holding the vertices :attr:`vertex_ids` in order."""
-        p = v_sub[:, self.anchor_local]
-        helper = v_sub[:, self.helper_local]
-        tri = v_sub[:, self.faces_local]  # (B, S, F, 3, 3)
+        dev = v_sub.device
+        p = v_sub[:, self.anchor_local.to(dev)]
+        helper = v_sub[:, self.helper_local.to(dev)]
+        tri = v_sub[:, self.faces_local.to(dev)]  # (B, S, F, 3, 3)
         fn = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
-        n = (fn * self.faces_mask[None, :, :, None].to(fn.dtype)).sum(dim=2)
+        n = (fn * self.faces_mask.to(device=dev, dtype=fn.dtype)[None, :, :, None]).sum(dim=2)
         return p, anchor_frame(n, helper - p)
 
 
