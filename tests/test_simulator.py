@@ -5,9 +5,9 @@ import zipfile
 import lzfse
 import numpy as np
 import pytest
-from pupil_apriltags import Detector
 
 from conftest import run_sim
+from emdb_core.calibration.apriltag_detection import TagDetector
 from emdb_core.geometry.rotations import geodesic_deg
 from emdb_core.io.audio import read_wav
 from emdb_core.io.em_log import read_em_log
@@ -111,17 +111,16 @@ def test_apriltags_found_with_accurate_pose(sim):
     truth = json.loads((sim.gt_out / "rig" / "truth.json").read_text())
     T_world_tag = np.asarray(truth["T_world_tag"]).reshape(meta["n_frames"], -1, 4, 4)
     assert T_world_tag.shape[1] == 6
-    det = Detector(families="tag36h11")
     pos, ang, found = [], [], set()
-    for cam in cams:
-        fx, fy, cx, cy = cam.K[0, 0], cam.K[1, 1], cam.K[0, 2], cam.K[1, 2]
-        for i in range(meta["n_frames"]):
-            img = read_image(root / "images" / cam.name / f"{i:05d}.jpg", gray=True)
-            for d in det.detect(img, True, (fx, fy, cx + 0.5, cy + 0.5), meta["tag_size_m"]):
-                T = cam.T_cam_world @ T_world_tag[i, d.tag_id]
-                pos.append(np.linalg.norm(d.pose_t.ravel() - T[:3, 3]) * 1000)
-                ang.append(geodesic_deg(d.pose_R, T[:3, :3]))
-                found.add(d.tag_id)
+    with TagDetector() as det:
+        for cam in cams:
+            for i in range(meta["n_frames"]):
+                img = read_image(root / "images" / cam.name / f"{i:05d}.jpg", gray=True)
+                for d in det.detect(img, cam.K, meta["tag_size_m"]):
+                    T = cam.T_cam_world @ T_world_tag[i, d.tag_id]
+                    pos.append(np.linalg.norm(d.t_cam_tag - T[:3, 3]) * 1000)
+                    ang.append(geodesic_deg(d.R_cam_tag, T[:3, :3]))
+                    found.add(d.tag_id)
     assert found == set(range(6))
     assert np.median(pos) < 2.0 and np.median(ang) < 0.5, (np.median(pos), np.median(ang))
 

@@ -1,15 +1,18 @@
 """Raw-capture assets: the validated inventory of the raw root and a demo-frame preview."""
 
 
+import base64
 import json
 
 import dagster as dg
 
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_write_bytes
+from emdb_core.atomic import atomic_write_json
 from emdb_core.ingest.inventory import inventory
 from emdb_core.io.images import write_image
 from emdb_core.render.preview import preview_frame
+
+INVENTORY_FILE = "raw_capture_inventory.json"
 
 
 def _markdown_table(rows: list[dict]) -> str:
@@ -29,12 +32,12 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
     context.log.info(f"{len(rows)} sequences validated under {roots.raw}")
 
 
-    atomic_write_bytes(roots.outputs / "raw_capture_inventory.json", json.dumps(rows, indent=1).encode())
+    atomic_write_json(roots.outputs / INVENTORY_FILE, rows)
     return dg.MaterializeResult(metadata={
         "sequences": len(rows),
         "frames": sum(r["n_frames"] for r in rows),
         "inventory": dg.MetadataValue.md(_markdown_table(rows)),
-        "path": dg.MetadataValue.path(str(roots.outputs / "raw_capture_inventory.json")),
+        "path": dg.MetadataValue.path(str(roots.outputs / INVENTORY_FILE)),
     })
 
 
@@ -42,7 +45,7 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
 def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
                        body_model: BodyModelResource) -> dg.MaterializeResult:
     """RGB (with OpenPose keypoints) | depth | mask of frame 60 of the first sequence, as PNG."""
-    rows = inventory(roots.raw)
+    rows = json.loads((roots.outputs / INVENTORY_FILE).read_text())
     if not rows:
         raise dg.Failure(f"no sequences under {roots.raw}")
     first = rows[0]
@@ -51,10 +54,11 @@ def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
     panel = preview_frame(seq_dir, None, frame)
     out = roots.outputs / "previews" / f"{first['subject']}_{first['sequence']}_{frame:05d}.png"
     write_image(out, panel)
+    png = base64.b64encode(out.read_bytes()).decode()
     model = body_model.load()
     context.log.info(f"preview written to {out}; body model source: {model.source} ({model.path})")
     return dg.MaterializeResult(metadata={
         "preview": dg.MetadataValue.path(str(out)),
-        "image": dg.MetadataValue.md(f"![preview](file://{out.resolve()})"),
+        "image": dg.MetadataValue.md(f"![preview](data:image/png;base64,{png})"),
         "body_model": model.source,
     })

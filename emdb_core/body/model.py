@@ -12,6 +12,8 @@ posed vertices (the evaluation convention); ``rot_global`` (B, 24, 3, 3) global 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,10 +60,11 @@ def find_smpl_file(model_dir: str | os.PathLike, gender: str) -> Path:
 
 @dataclass
 class BodyOutput:
-    """Posed body: ``vertices`` (B, V, 3), ``joints`` (B, 24, 3), ``rot_global`` (B, 24, 3, 3)."""
+    """Posed body: ``vertices`` (B, V, 3), ``joints`` (B, 24, 3) (None when not asked for),
+    ``rot_global`` (B, 24, 3, 3)."""
 
     vertices: torch.Tensor
-    joints: torch.Tensor
+    joints: torch.Tensor | None
     rot_global: torch.Tensor
 
 
@@ -80,9 +83,10 @@ class BodyModel(torch.nn.Module):
         self.source = "smpl" if model_dir else "procedural"
         self.gender = gender
         data = load_model_dict(self.path)
-        self.smpl = smplx.SMPL(model_path=None, data_struct=smplx.utils.Struct(**data), num_betas=10,
-                               gender=gender, create_global_orient=False, create_body_pose=False,
-                               create_betas=False, create_transl=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # smplx prints a warning about 10 betas
+            self.smpl = smplx.SMPL(model_path=None, data_struct=smplx.utils.Struct(**data), num_betas=10,
+                                   gender=gender, create_global_orient=False, create_body_pose=False,
+                                   create_betas=False, create_transl=False)
         self.faces = np.asarray(data["f"], dtype=np.int64)
         self.register_buffer("faces_t", torch.as_tensor(self.faces))
         self.to(device)
@@ -129,12 +133,12 @@ class BodyModel(torch.nn.Module):
         _, A = batch_rigid_transform(rot, J, self.smpl.parents)
         return rot, A, v_shaped
 
-    def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids) -> BodyOutput:
-        """Pose only ``vertex_ids`` (K,): vertices (B, K, 3); joints and rot_global as in
-        :meth:`forward` (joints from the regressor's support vertices only)."""
+    def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids, joints: bool = True) -> BodyOutput:
+        """Pose only ``vertex_ids`` (K,): vertices (B, K, 3); rot_global as in :meth:`forward`;
+        joints as in :meth:`forward` if ``joints`` (posing the regressor's support vertices too)."""
         poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
         ids = torch.as_tensor(np.asarray(vertex_ids), dtype=torch.long, device=self.device)
-        support = self.regressor_support
+        support = self.regressor_support if joints else ids[:0]
         all_ids = torch.cat([ids, support])
         rot, A, v_shaped = self._rigid(poses_root, poses_body, betas)
         B = rot.shape[0]
@@ -144,8 +148,8 @@ class BodyModel(torch.nn.Module):
         v_posed = v_shaped[:, all_ids] + torch.einsum("bp,pkc->bkc", pose_feature, posedirs)
         T = torch.einsum("kj,bjxy->bkxy", self.smpl.lbs_weights[all_ids], A)
         v = torch.einsum("bkxy,bky->bkx", T[..., :3, :3], v_posed) + T[..., :3, 3] + trans[:, None]
-        joints = torch.einsum("jk,bkc->bjc", self.J_regressor[:, support], v[:, len(ids):])
-        return BodyOutput(v[:, : len(ids)], joints, A[..., :3, :3])
+        J = torch.einsum("jk,bkc->bjc", self.J_regressor[:, support], v[:, len(ids):]) if joints else None
+        return BodyOutput(v[:, : len(ids)], J, A[..., :3, :3])
 
     @property
     def regressor_support(self) -> torch.Tensor:

@@ -51,7 +51,8 @@ def encode_conf(conf: np.ndarray) -> bytes:
 
 
 class R3DWriter:
-    """Streams frames into an ``.r3d`` zip; the archive appears atomically on :meth:`close`."""
+    """Streams frames into an ``.r3d`` zip; the archive appears atomically on :meth:`close`. Use it
+    as a context manager so that a failure before ``close`` leaves no partial archive behind."""
 
     def __init__(self, path: str | os.PathLike, jpeg_quality: int = 90) -> None:
         self.path = Path(path)
@@ -78,6 +79,16 @@ class R3DWriter:
         self._put("metadata", json.dumps(meta.to_json()).encode())
         self._zip.close()
         self._ctx.__exit__(None, None, None)
+        self._ctx = None
+
+    def __enter__(self) -> "R3DWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._ctx is not None:  # not closed: discard the temporary archive
+            self._zip.close()
+            self._ctx.__exit__(exc_type or RuntimeError, exc, tb)
+            self._ctx = None
 
 
 class R3DReader:

@@ -52,17 +52,17 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, activity: s
     kp25 = body25_from_body(body["joints"], body["vertices"])
     good = np.zeros(n, bool)
     bboxes = np.zeros((n, 4))
-    writer = R3DWriter(seq / "phone.r3d")
-    for i in range(n):
-        view = render_view(body["vertices"][i], subject.model.faces, colours, env, K, T_cam_world[i], width, height)
-        writer.add(view.rgb, *lidar_depth(view.depth, view.mask, dw, dh, noise, rng))
-        write_image(seq / "masks" / f"{i:05d}.png", view.mask.astype(np.uint8) * 255)
-        ys, xs = np.nonzero(view.mask)
-        if len(xs) > 20:
-            good[i] = True
-            bboxes[i] = [xs.min(), ys.min(), xs.max(), ys.max()]
-        write_keypoints(seq / "keypoints", i, kp25[i], T_cam_world[i], K, width, height, noise, rng)
-    writer.close(R3DMeta(K, width, height, dw, dh, fps, cv_to_gl_pose(T_arkit)))
+    with R3DWriter(seq / "phone.r3d") as writer:
+        for i in range(n):
+            view = render_view(body["vertices"][i], subject.model.faces, colours, env, K, T_cam_world[i], width, height)
+            writer.add(view.rgb, *lidar_depth(view.depth, view.mask, dw, dh, noise, rng))
+            write_image(seq / "masks" / f"{i:05d}.png", view.mask.astype(np.uint8) * 255)
+            ys, xs = np.nonzero(view.mask)
+            if len(xs) > 20:
+                good[i] = True
+                bboxes[i] = [xs.min(), ys.min(), xs.max(), ys.max()]
+            write_keypoints(seq / "keypoints", i, kp25[i], T_cam_world[i], K, width, height, noise, rng)
+        writer.close(R3DMeta(K, width, height, dw, dh, fps, cv_to_gl_pose(T_arkit)))
     write_wav(seq / "audio.wav", clap_audio(seconds, CLAP_S, noise, rng), AUDIO_RATE_HZ)
     atomic_write_json(seq / "meta.json", {"subject": subject.name, "sequence": name, "activity": activity,
                                           "location": location, "fps": fps, "n_frames": n})
