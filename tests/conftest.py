@@ -8,7 +8,8 @@ import pytest
 
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
-SMALL = dict(subjects=1, sequences=2, seconds=5.0, width=160, height=120, apriltag_seconds=3.0, studio_fps=10.0)
+SMALL = dict(studio_cameras=4, subjects=1, sequences=2, seconds=5.0, width=160, height=120, apriltag_seconds=3.0, studio_fps=10.0,
+             calibration_fps=10.0)
 
 
 def run_sim(root: Path, **kw) -> SimConfig:

@@ -16,7 +16,7 @@ from emdb_core.io.images import read_image, read_mask
 from emdb_core.io.openpose import read_openpose_folder
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_mesh, read_studio_cameras
-from emdb_core.synthetic.motion import CLAP_S
+from emdb_core.sync.clap import em_clap
 
 
 def _digest(root):
@@ -92,16 +92,8 @@ def test_clap_at_recorded_time_in_audio_and_em(sim):
         env = np.convolve(np.abs(audio), np.ones(32) / 32, mode="same")
         onset = np.argmax(env > 0.5 * env.max()) / rate
         assert abs(onset - truth["clap_time_phone_s"]) < 0.005
-        em = read_em_log(seq / "em.parquet")
-        acc = []
-        grid = np.arange(em.timestamp_s.min(), em.timestamp_s.max(), 1 / 60)
-        for name in ("left_wrist", "right_wrist"):
-            sel = em.sensor_id == em.sensor_names.index(name)
-            p = np.stack([np.interp(grid, em.timestamp_s[sel], em.p[sel, c]) for c in range(3)], 1)
-            p = np.apply_along_axis(lambda x: np.convolve(x, np.ones(3) / 3, mode="same"), 0, p)
-            acc.append(np.linalg.norm(np.diff(p, 2, axis=0), axis=1) * 3600)
-        peak = grid[1 + np.argmax(np.sum(acc, axis=0)[5:-5]) + 5]
-        assert abs(peak - truth["clap_time_em_s"]) < 0.05
+        em_time = em_clap(read_em_log(seq / "em.parquet")).time_s
+        assert abs(em_time - truth["clap_time_em_s"]) < 0.005
 
 
 def test_apriltags_found_with_accurate_pose(sim):

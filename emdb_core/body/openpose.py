@@ -11,6 +11,7 @@ toe/heel: 6617/6624/6787. Joints are J_regressor joints; vertex ids are SMPL's (
 from __future__ import annotations
 
 import numpy as np
+import torch
 from smplx.vertex_ids import vertex_ids
 
 BODY25_NAMES = ("Nose", "Neck", "RShoulder", "RElbow", "RWrist", "LShoulder", "LElbow", "LWrist", "MidHip",
@@ -27,8 +28,9 @@ BODY25_SOURCES = (
 BODY25_VERTEX_IDS = np.array([i for k, i in BODY25_SOURCES if k == "v"])
 
 
-def body25_from_body(joints: np.ndarray, vertices: np.ndarray) -> np.ndarray:
-    """BODY_25 3D keypoints (..., 25, 3) from joints (..., 24, 3) and vertices (..., V, 3)."""
+def body25_from_body(joints, vertices):
+    """BODY_25 3D keypoints (..., 25, 3) from joints (..., 24, 3) and vertices (..., V, 3); numpy
+    arrays or torch tensors."""
     out = []
     for kind, idx in BODY25_SOURCES:
         if kind == "j":
@@ -37,4 +39,6 @@ def body25_from_body(joints: np.ndarray, vertices: np.ndarray) -> np.ndarray:
             out.append(vertices[..., idx, :])
         else:
             out.append(0.5 * (joints[..., 1, :] + joints[..., 2, :]))
+    if isinstance(joints, torch.Tensor):
+        return torch.stack(out, dim=-2)
     return np.stack(out, axis=-2)

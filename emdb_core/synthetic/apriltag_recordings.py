@@ -60,24 +60,27 @@ class TagImageWriter:
         self.backgrounds = {}
         for cam in cameras:
             yy, xx = np.mgrid[0:cam.height, 0:cam.width]
-            self.backgrounds[cam.name] = 110 + 25 * np.sin(xx / 97.0 + len(self.backgrounds)) * np.cos(yy / 53.0)
+            bg = 110 + 25 * np.sin(xx / 97.0 + len(self.backgrounds)) * np.cos(yy / 53.0)
+            self.backgrounds[cam.name] = bg.astype(np.uint8)
 
     def write(self, frame: int, tags: list[tuple[int, np.ndarray]]) -> None:
         """Render tags (id, T_world_tag (4, 4)) into every camera for ``frame``."""
         for cam in self.cameras:
             bg = self.backgrounds[cam.name]
-            img = (bg + self.rng.normal(0, 2, bg.shape)).clip(0, 255).astype(np.uint8)
+            img = bg + self.rng.integers(0, 6, bg.shape, dtype=np.uint8)  # sensor noise, sigma ~1.7
             write_image(self.folder / cam.name / f"{frame:05d}.jpg",
                         render_tags(img, tags, cam.K, cam.T_cam_world, TAG_SIZE_M), jpeg_quality=95)
 
 
 def hand_motion(t: np.ndarray, centre: np.ndarray, rng: np.random.Generator, spin_s: float) -> np.ndarray:
     """Smooth hand-held motion (T, 4, 4) near ``centre``: wobbling position, one slow turn about the
-    vertical every ``spin_s`` seconds, so every camera sees the tag's face (its -z axis) at times."""
+    vertical every ``spin_s`` seconds, so every camera sees the tag's face (its -z axis) at times,
+    and tilts of up to 40 deg about the two horizontal axes, so that rotations about every axis
+    constrain the offsets."""
     w, ph = rng.uniform(0.2, 0.6, 3), rng.uniform(0, 2 * np.pi, 3)
     pos = centre + 0.12 * np.sin(np.outer(t, w) + ph)
     yaw = rng.uniform(0, 2 * np.pi) + 2 * np.pi * t / spin_s * rng.choice([-1, 1])
-    aa = np.stack([0.35 * np.sin(0.7 * t + ph[0]), yaw, 0.2 * np.sin(0.5 * t + ph[1])], axis=1)
+    aa = np.stack([0.7 * np.sin(0.9 * t + ph[0]), yaw, 0.6 * np.sin(1.3 * t + ph[1])], axis=1)
     return rigid(aa_to_matrix(aa) @ np.diag([1.0, -1.0, -1.0]), pos)
 
 

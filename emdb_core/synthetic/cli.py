@@ -35,7 +35,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--resolution", type=_resolution, default=(320, 240))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--profile", default="paper", choices=["paper", "clean"])
-    ap.add_argument("--studio-fps", type=float, default=10.0)
+    ap.add_argument("--studio-cameras", type=int, default=8, help="calibrated studio cameras around the stage")
+    ap.add_argument("--studio-fps", type=float, default=10.0, help="frame rate of the 15 s Apriltag recordings")
+    ap.add_argument("--calibration-fps", type=float, default=30.0, help="frame rate of the 3 s body calibration")
     ap.add_argument("--apriltag-seconds", type=float, default=15.0)
     ap.add_argument("--set", type=_override, action="append", default=[], metavar="PARAM=VALUE",
                     help="override a noise-profile parameter, e.g. --set em_rot_sigma_deg=3")
@@ -44,7 +46,8 @@ def main(argv: list[str] | None = None) -> None:
         ap.error("need >= 1 subject, >= 1 sequence and >= 4 s (T-pose and clap come first)")
     cfg = SimConfig(out=a.out, gt_out=a.gt_out or a.out.parent / "ground_truth", subjects=a.subjects,
                     sequences=a.sequences, seconds=a.seconds, width=a.resolution[0], height=a.resolution[1],
-                    seed=a.seed, profile=a.profile, studio_fps=a.studio_fps, apriltag_seconds=a.apriltag_seconds,
+                    seed=a.seed, profile=a.profile, studio_cameras=a.studio_cameras, studio_fps=a.studio_fps, calibration_fps=a.calibration_fps,
+                    apriltag_seconds=a.apriltag_seconds,
                     overrides=dict(a.set))
     cfg.noise  # validate profile and overrides before writing anything
     total = 1 + a.subjects * (1 + a.sequences)

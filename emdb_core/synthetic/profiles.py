@@ -15,6 +15,7 @@ class NoiseProfile:
     em_loss_enter: float = 0.004  # Gilbert-Elliott burst loss: good->bad per sample
     em_loss_leave: float = 0.25  # bad->good per sample
     em_rate_hz: float = 60.0
+    em_random_phase: bool = True  # EM samples fall anywhere between video frames
     arkit_pos_sigma_m: float = 0.02
     arkit_rot_sigma_deg: float = 0.6
     arkit_drift_m_per_s: float = 0.003
@@ -38,7 +39,7 @@ class NoiseProfile:
 
 PROFILES = {
     "paper": NoiseProfile(),
-    "clean": NoiseProfile(em_pos_sigma_m=0.0, em_rot_sigma_deg=0.0, em_slip_m=0.0, em_slip_deg=0.0,
+    "clean": NoiseProfile(em_random_phase=False, em_pos_sigma_m=0.0, em_rot_sigma_deg=0.0, em_slip_m=0.0, em_slip_deg=0.0,
                           em_loss_enter=0.0, arkit_pos_sigma_m=0.0, arkit_rot_sigma_deg=0.0, arkit_drift_m_per_s=0.0,
                           depth_rel_sigma=0.0, depth_hole_fraction=0.0, kp_pixel_sigma=0.0, kp_outlier_rate=0.0,
                           kp_miss_rate=0.0, second_person_rate=0.0, audio_noise=0.0, registration_sigma_deg=0.0,

@@ -37,7 +37,8 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, activity: s
     seed = int(rng.integers(1 << 30))
     track = body_track(subject, activity, t, seed, START_XZ, ground_y)
     clock_offset = float(rng.uniform(5.0, 50.0))
-    t_em_phone = np.arange(-EM_MARGIN_S, seconds + EM_MARGIN_S, 1.0 / noise.em_rate_hz)
+    phase = rng.uniform(0, 1.0 / noise.em_rate_hz) if noise.em_random_phase else 0.0
+    t_em_phone = np.arange(-EM_MARGIN_S, seconds + EM_MARGIN_S, 1.0 / noise.em_rate_hz) + phase
     p_w, R_w = sensor_poses(subject, body_track(subject, activity, t_em_phone, seed, START_XZ, ground_y), noise, rng)
     write_em_log(seq / "em.parquet", em_log_from_world(p_w, R_w, t_em_phone + clock_offset, subject.sensors.names,
                                                        noise, rng))

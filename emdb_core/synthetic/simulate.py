@@ -14,6 +14,7 @@ Ground truth (only evaluation reads it)::
     GT/rig/truth.json                       source and tag offsets, true tag tracks
     GT/P{k}/truth.json                      betas, true skin-to-sensor offsets
     GT/P{k}/phone_tag_truth.json            ARKit-to-studio transform, phone-to-tag offset
+    GT/P{k}/calibration_truth.json          true body poses and source-tag track of the calibration
     GT/P{k}/{seq}/P{k}_{seq}_data.pkl       EMDB release layout (world = the phone's ARKit frame)
     GT/P{k}/{seq}/truth.json                clock offset, clap times, ARKit estimate
 """
@@ -51,10 +52,11 @@ class SimConfig:
     fps: float = 30.0
     seed: int = 0
     profile: str = "paper"
-    studio_cameras: int = 4
+    studio_cameras: int = 8
     studio_width: int = 1280
     studio_height: int = 720
-    studio_fps: float = 10.0
+    studio_fps: float = 10.0  # the 15 s Apriltag recordings (rig, phone)
+    calibration_fps: float = 30.0  # the 3 s body-calibration sequence
     apriltag_seconds: float = 15.0
     calibration_seconds: float = 3.0
     overrides: dict = field(default_factory=dict)
@@ -95,7 +97,8 @@ def simulate(cfg: SimConfig) -> Iterator[str]:
         atomic_write_json(base / "subject.json", {"name": subject.name, "gender": subject.gender,
                                                   "sensor_names": subject.sensors.names})
         write_scan(base / "studio", subject, cams, noise, rng)
-        write_calibration(base / "calibration", subject, cams, rig, cfg.calibration_seconds, cfg.studio_fps, noise, rng)
+        write_calibration(base / "calibration", gt / "calibration_truth.json", subject, cams, rig, cfg.calibration_seconds, cfg.calibration_fps, noise,
+                          rng)
         write_phone_tag_recording(base / "phone_tag", gt / "phone_tag_truth.json", cams, cfg.apriltag_seconds,
                                   cfg.studio_fps, noise, rng)
         atomic_write_json(gt / "truth.json", {

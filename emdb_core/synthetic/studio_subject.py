@@ -27,7 +27,8 @@ A_POSE_SHOULDER_RAD = 0.8
 
 def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: NoiseProfile,
                rng: np.random.Generator) -> None:
-    """A-pose scan (body + a 6-14 mm clothing layer + noise, subdivided, feet on y = 0) and the
+    """A-pose scan in minimal, tight clothing (body + a 2-6 mm layer + noise, subdivided, feet on
+    y = 0) and the
     OpenPose keypoints of each studio view."""
     body = np.zeros((1, 69))
     body[0, 3 * 15 + 2], body[0, 3 * 16 + 2] = -A_POSE_SHOULDER_RAD, A_POSE_SHOULDER_RAD  # joints 16, 17
@@ -35,7 +36,7 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
     lift = np.array([0.0, -out["vertices"][0][:, 1].min(), 0.0])
     v = out["vertices"][0] + lift
     normals = trimesh.Trimesh(v, subject.model.faces, process=False).vertex_normals
-    cloth = 0.006 + 0.008 * (np.sin(v[:, 1] * 9) > 0)
+    cloth = 0.004 + 0.002 * np.sin(v[:, 1] * 9)
     v_scan = v + normals * cloth[:, None] + rng.normal(0, noise.scan_noise_m, v.shape)
     write_mesh(folder / "scan.ply", *trimesh.remesh.subdivide(v_scan, subject.model.faces))
     write_studio_cameras(folder / "cameras.json", cams)
@@ -46,8 +47,8 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
         write_openpose_frame(folder / "scan_keypoints" / cam.name, 0, [np.concatenate([uv, np.full((25, 1), 0.9)], 1)])
 
 
-def write_calibration(folder: Path, subject: Subject, cams: list[StudioCamera], rig: RigTruth, seconds: float,
-                      fps: float, noise: NoiseProfile, rng: np.random.Generator) -> None:
+def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[StudioCamera], rig: RigTruth,
+                      seconds: float, fps: float, noise: NoiseProfile, rng: np.random.Generator) -> None:
     """The 3 s calibration sequence in the studio: EM log (timecode-synced), the studio's SMPL
     registration (with registration noise) and images of the source's tag."""
     n = int(round(seconds * fps))
@@ -61,11 +62,13 @@ def write_calibration(folder: Path, subject: Subject, cams: list[StudioCamera], 
     jitter = aa_to_matrix(rng.normal(0, np.radians(noise.registration_sigma_deg), (n, 24, 3)))
     pose_reg = matrix_to_aa(jitter @ aa_to_matrix(pose)).reshape(n, 72)
     np.savez(folder / "registration.npz", poses_root=pose_reg[:, :3], poses_body=pose_reg[:, 3:],
-             trans=track.trans, betas=subject.betas, frame_times_s=t)
+             trans=track.trans, frame_times_s=t)
     T_tag0 = rigid(R_w[:, -1], p_w[:, -1]) @ invert_rigid(rig.M_source)
     images = TagImageWriter(folder / "source_tag", cams, rng)
     for i in range(n):
         images.write(i, [(SOURCE_TAG_ID, T_tag0[i])])
+    atomic_write_json(gt_path, {"poses_root": track.poses_root.tolist(), "poses_body": track.poses_body.tolist(),
+                                "trans": track.trans.tolist(), "T_world_tag0": T_tag0.reshape(n, 16).tolist()})
     atomic_write_json(folder / "meta.json", {"fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
                                              "em_time_of_frame0_s": CALIBRATION_EM_TIME_OF_FRAME0_S,
                                              "source_tag_id": SOURCE_TAG_ID, "sync": "LTC timecode"})

@@ -1,0 +1,68 @@
+"""Calibration against the simulator's truth (paper noise): rig source offset, body shape, skin
+offsets. One dedicated capture with a full 15 s Apriltag recording (studio at 10 fps)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_sim
+from emdb_core.body.model import BodyModel
+from emdb_core.calibration.body_calibration import calibrate_skin_offsets
+from emdb_core.calibration.rig import calibrate_rig
+from emdb_core.calibration.shape import register_shape, tpose_vertex_error, triangulate_keypoints
+from emdb_core.geometry.rotations import geodesic_deg
+from emdb_core.io.openpose import frame_name, read_openpose_frame
+from emdb_core.io.studio import read_mesh, read_studio_cameras
+from emdb_core.sensors.body_sensors import BodySensors
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    return run_sim(tmp_path_factory.mktemp("calib"), sequences=1, seconds=4.0, width=64, height=48,
+                   apriltag_seconds=15.0, studio_fps=10.0, calibration_fps=30.0, studio_cameras=8, seed=11)
+
+
+@pytest.fixture(scope="module")
+def rig(capture):
+    return calibrate_rig(capture.out / "rig" / "apriltag_recording")
+
+
+@pytest.fixture(scope="module")
+def shape(capture):
+    truth = json.loads((capture.gt_out / "P0" / "truth.json").read_text())
+    model = BodyModel(truth["gender"])
+    studio = capture.out / "P0" / "studio"
+    cams = read_studio_cameras(studio / "cameras.json")
+    kp3d = triangulate_keypoints(cams, [read_openpose_frame(studio / "scan_keypoints" / c.name / frame_name(0))[0]
+                                        for c in cams])
+    scan = read_mesh(studio / "scan.ply")
+    return model, truth, register_shape(model, np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d)
+
+
+def test_source_offset_accuracy(capture, rig):
+    offsets, track = rig
+    truth = json.loads((capture.gt_out / "rig" / "truth.json").read_text())
+    assert np.linalg.norm(offsets.t_source - truth["t_tag_to_source"]) <= 0.002
+    assert geodesic_deg(offsets.R_source, np.asarray(truth["R_tag_to_source"])) <= 0.5
+    assert np.median(np.linalg.norm(offsets.t_tags - np.asarray(truth["t_sensor_to_tag"]), axis=1)) <= 0.003
+    assert track.seen().mean() > 0.9 and np.nanmedian(track.rms_px) < 1.0
+    assert 0.003 < offsets.pos_median_m < 0.03  # EM noise (1 cm) dominates the residual
+
+
+def test_shape_registration(shape):
+    model, truth, fit = shape
+    err = tpose_vertex_error(model, fit.betas, np.asarray(truth["betas"]))
+    assert err <= 0.005, err
+    assert err < 0.5 * tpose_vertex_error(model, np.zeros(10), np.asarray(truth["betas"]))
+    assert fit.keypoint_rms_m < 0.01 and fit.model_to_scan_m < 0.01
+
+
+def test_skin_to_sensor_offsets(capture, rig, shape):
+    model, truth, fit = shape
+    skin = calibrate_skin_offsets(capture.out / "P0" / "calibration", capture.out / "P0" / "studio" / "cameras.json",
+                                  BodySensors(model), fit.betas, rig[0])
+    pos = np.linalg.norm(skin.v - np.asarray(truth["v_offset"]), axis=1)
+    ang = geodesic_deg(skin.Q, np.asarray(truth["Q_offset"]))
+    assert np.median(pos) <= 0.005 and np.median(ang) <= 2.0, (pos, ang)
+    assert np.all(skin.n_frames >= 10)
