@@ -11,6 +11,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
+import numpy as np
+
 
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
@@ -40,3 +42,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
 def atomic_write_json(path: str | os.PathLike, doc: object) -> None:
     """Atomically write ``doc`` as indented JSON."""
     atomic_write_bytes(path, json.dumps(doc, indent=1).encode())
+
+
+def atomic_savez(path: str | os.PathLike, **arrays: object) -> None:
+    """Atomically write numpy arrays as an ``.npz`` file."""
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))

@@ -10,6 +10,17 @@ if [ ! -f data/raw/.complete ]; then
     --resolution 320x240 --seed 0 --profile paper
   touch data/raw/.complete
 fi
-.venv/bin/dagster asset materialize -m emdb_assets.definitions --select '*'
+dagster=(.venv/bin/dagster asset materialize -m emdb_assets.definitions)
+partitions=$(.venv/bin/emdb-register-partitions)
+subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
+sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
+"${dagster[@]}" --select 'raw_capture_inventory,demo_frame_preview,em_source_offsets'
+for subject in $subjects; do
+  "${dagster[@]}" --select 'subject_shape,skin_to_sensor_offsets' --partition "$subject"
+done
+for sequence in $sequences; do
+  "${dagster[@]}" --select synced_streams --partition "$sequence"
+done
 .venv/bin/emdb-render-frame data/raw/P0/seq01_jog_circle \
   --gt data/ground_truth/P0/seq01_jog_circle/P0_seq01_jog_circle_data.pkl --frame 90 --out docs/demo_frame.png
+echo "demo done: artefacts under data/outputs, Dagster instance under dagster_home"

@@ -49,3 +49,22 @@ def test_truncated_r3d_and_bad_openpose(tmp_path, sim):
     (tmp_path / "000000000000_keypoints.json").write_text('{"people": [{"pose_keypoints_2d": [1, 2]}]}')
     with pytest.raises(InputFileError, match=r"people\[0\].pose_keypoints_2d"):
         read_openpose_frame(tmp_path / "000000000000_keypoints.json")
+
+
+def test_subject_keypoints_chosen_consistently(sim):
+    from emdb_core.ingest.keypoints import select_subject
+    from emdb_core.io.emdb_pickle import read_emdb_pickle
+    from emdb_core.io.images import read_mask
+    from emdb_core.io.openpose import read_openpose_folder
+
+    seq = next(sim.out.glob("P0/seq01*"))
+    frames = read_openpose_folder(seq / "keypoints", 150)
+    chosen = select_subject(frames, lambda i: read_mask(seq / "masks" / f"{i:05d}.png"))
+    assert chosen.choices > 3 and chosen.empty == 0
+    gt = read_emdb_pickle(next((sim.gt_out / "P0" / seq.name).glob("*_data.pkl")))
+    body25 = [1, 2, 3, 4, 5, 6, 7, 9, 10, 11, 12, 13, 14]
+    smpl = [12, 17, 19, 21, 16, 18, 20, 2, 5, 8, 1, 4, 7]
+    kp = chosen.keypoints[:, body25]
+    err = np.linalg.norm(kp[..., :2] - gt["kp2d"][:, smpl], axis=-1)
+    per_frame = np.array([np.median(e[c > 0]) for e, c in zip(err, kp[..., 2])])
+    assert per_frame.max() < 10.0  # the subject every time, never the second person

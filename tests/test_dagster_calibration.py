@@ -1,0 +1,29 @@
+import dagster as dg
+import numpy as np
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+
+
+def test_calibration_and_sync_assets(sim, tmp_path):
+    instance = dg.DagsterInstance.ephemeral()
+    subjects, sequences = register(instance, sim.out)
+    assert subjects == ["P0"] and sequences == ["P0_seq00_arm_rotations", "P0_seq01_jog_circle"]
+    assert register(instance, sim.out) == ([], [])  # idempotent
+    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)),
+                 "body_model": BodyModelResource()}
+    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
+    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
+    result = dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key="P0",
+                            resources=resources, instance=instance)
+    assert result.success
+    checks = {e.asset_check_key.name: e.passed for e in result.get_asset_check_evaluations()}
+    assert checks == {"fits_scan": True, "residuals_plausible": True}
+    skin = np.load(tmp_path / "P0" / "skin_to_sensor_offsets.npz")
+    assert skin["v"].shape == (12, 3) and np.all(np.linalg.norm(skin["v"], axis=1) < 0.06)
+    result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_seq01_jog_circle",
+                            resources=resources, instance=instance)
+    assert result.success
+    streams = np.load(tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz")
+    assert streams["p_em"].shape == (150, 12, 3) and 5.0 < float(streams["clock_offset_s"]) < 50.0
