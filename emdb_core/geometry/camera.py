@@ -34,11 +34,6 @@ def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
-def transform_points(T: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Apply rigid transforms (4, 4) or (N, 4, 4) to points (..., 3) (broadcast over leading dims)."""
-    return np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
-
-
 def project(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray:
     """Project camera-frame points (..., 3) to pixels (..., 2); pixel centres at integer coordinates."""
     z = np.clip(p_cam[..., 2:3], 1e-6, None)
