@@ -25,5 +25,8 @@ def test_calibration_and_sync_assets(sim, tmp_path):
     result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_seq01_jog_circle",
                             resources=resources, instance=instance)
     assert result.success
+    meta = result.get_asset_materialization_events()[0].event_specific_data.materialization.metadata
+    assert meta["clap_alignment"].value.startswith("![clap](data:image/png;base64,")
+    assert meta["keypoint_frames_with_several_people"].value > 0
     streams = np.load(tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz")
     assert streams["p_em"].shape == (150, 12, 3) and 5.0 < float(streams["clock_offset_s"]) < 50.0

@@ -25,6 +25,21 @@ def test_clock_offset_within_5ms(sim):
     assert np.median(errs) <= 0.005 and max(errs) <= 1 / 30, errs
 
 
+def test_clap_plot_shows_both_signals(sim):
+    import cv2
+
+    from emdb_core.sync.streams import clap_plot_png, sync_sequence
+
+    streams = sync_sequence(_seq(sim)[0])
+    img = cv2.imdecode(np.frombuffer(clap_plot_png(streams), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (240, 640, 3)
+    blue = (img[..., 0] > 150) & (img[..., 2] < 100)
+    red = (img[..., 2] > 150) & (img[..., 0] < 100)
+    peak_col = lambda m: np.nonzero(m[28:40].any(axis=0))[0].mean()  # noqa: E731  top rows: the peaks
+    assert abs(peak_col(blue) - peak_col(red)) < 8  # aligned within 8 px of 640 (0.8 s span)
+    assert streams.keypoints.keypoints.shape == (150, 25, 3)
+
+
 def test_no_clap_is_an_error():
     rng = np.random.default_rng(0)
     with pytest.raises(ClapNotFoundError, match="no clap"):

@@ -1,6 +1,7 @@
 """Calibration assets: the rig's source offset (once), each subject's shape and skin-to-sensor
 offsets, and each sequence's synced streams. Artefacts are ``.npz`` files under the output root."""
 
+import base64
 import json
 
 import dagster as dg
@@ -16,7 +17,7 @@ from emdb_core.calibration.source_offsets import SourceOffsets
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
-from emdb_core.sync.streams import sync_sequence
+from emdb_core.sync.streams import clap_plot_png, sync_sequence
 
 
 def _table(header: list[str], rows: list[list]) -> dg.MetadataValue:
@@ -114,12 +115,14 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg
     atomic_savez(out, **streams.arrays())
     missing = streams.em.missing_fraction
     ok = streams.sync.confidence >= 15 and missing < 0.2
+    plot = base64.b64encode(clap_plot_png(streams)).decode()
     return dg.MaterializeResult(
         metadata={"path": dg.MetadataValue.path(str(out)), "clock_offset_s": streams.sync.offset_s,
                   "clap_audio_s": streams.sync.audio.time_s, "clap_em_s": streams.sync.em.time_s,
                   "clap_confidence": streams.sync.confidence, "missing_fraction": missing,
                   "keypoint_frames_with_several_people": streams.keypoints.choices,
                   "keypoint_frames_without_detection": streams.keypoints.empty,
-                  "frames": len(streams.em.frame_times_s)},
+                  "frames": len(streams.em.frame_times_s),
+                  "clap_alignment": dg.MetadataValue.md(f"![clap](data:image/png;base64,{plot})")},
         check_results=[dg.AssetCheckResult(check_name="clap_and_packets", passed=bool(ok), metadata={
             "clap_confidence": streams.sync.confidence, "missing_fraction": missing})])
