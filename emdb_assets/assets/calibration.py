@@ -8,6 +8,7 @@ import dagster as dg
 import numpy as np
 
 from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
+from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_savez
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
@@ -32,7 +33,7 @@ def _load(path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-@dg.asset(group_name="calibration", code_version="1",
+@dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording],
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="em_source_offsets", blocking=True)])
 def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """O_0 (source tag -> EM origin) and the tag offsets O_s from the rig's Apriltag recording."""
@@ -54,7 +55,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) ->
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-@dg.asset(group_name="calibration", code_version="1", partitions_def=subject_partitions,
+@dg.asset(group_name="calibration", code_version="1", partitions_def=subject_partitions, deps=[raw_subject_studio],
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   body_model: BodyModelResource) -> dg.MaterializeResult:
@@ -81,7 +82,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
 
 
 @dg.asset(group_name="calibration", code_version="1", partitions_def=subject_partitions,
-          deps=[em_source_offsets, subject_shape],
+          deps=[em_source_offsets, subject_shape, raw_subject_studio],
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots,
                            body_model: BodyModelResource) -> dg.MaterializeResult:
@@ -105,7 +106,7 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
             "median_position_residual_mm": 1000 * float(np.median(skin.pos_rms_m))})])
 
 
-@dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions,
+@dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
           check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True)])
 def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """EM->phone clock offset from the clap and the EM resampled to the video frames."""
