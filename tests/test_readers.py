@@ -68,3 +68,15 @@ def test_subject_keypoints_chosen_consistently(sim):
     err = np.linalg.norm(kp[..., :2] - gt["kp2d"][:, smpl], axis=-1)
     per_frame = np.array([np.median(e[c > 0]) for e, c in zip(err, kp[..., 2])])
     assert per_frame.max() < 10.0  # the subject every time, never the second person
+
+
+def test_unzipped_r3d_folder_reads_like_the_archive(sim, tmp_path):
+    import zipfile
+
+    archive = next(sim.out.glob("P0/seq00*/phone.r3d"))
+    with zipfile.ZipFile(archive) as z:
+        z.extractall(tmp_path / "unzipped")
+    a, b = R3DReader(archive), R3DReader(tmp_path / "unzipped")
+    assert a.n_frames == b.n_frames == 150
+    assert np.array_equal(a.rgb(7), b.rgb(7)) and np.array_equal(a.depth(7), b.depth(7))
+    assert np.allclose(a.meta.T_world_cam_gl, b.meta.T_world_cam_gl)
