@@ -74,7 +74,7 @@ class TagDetector:
         return out
 
     def close(self) -> None:
-        det = self._det
+        det = getattr(self, "_det", None)  # None when __init__ failed
         if det is not None and det.tag_detector_ptr is not None:
             det.libc.apriltag_detector_destroy.restype = None
             det.libc.apriltag_detector_destroy(det.tag_detector_ptr)
