@@ -7,8 +7,9 @@ import json
 import dagster as dg
 import numpy as np
 
-from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.metadata import markdown_table
+from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_savez
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
@@ -19,13 +20,6 @@ from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sync.streams import clap_plot_png, sync_sequence
-
-
-def _table(header: list[str], rows: list[list]) -> dg.MetadataValue:
-    fmt = lambda x: f"{x:.4g}" if isinstance(x, float) else str(x)  # noqa: E731
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(fmt(x) for x in r) + " |" for r in rows]
-    return dg.MetadataValue.md("\n".join(lines))
 
 
 def _load(path) -> dict[str, np.ndarray]:
@@ -50,7 +44,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) ->
                   "median_position_residual_mm": 1000 * offsets.pos_median_m,
                   "median_rotation_residual_deg": offsets.rot_median_deg,
                   "tags_seen_fraction": float(track.seen().mean()),
-                  "t_source_mm": _table(["x", "y", "z"], [list(1000 * offsets.t_source)])},
+                  "t_source_mm": markdown_table(["x", "y", "z"], [list(1000 * offsets.t_source)])},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=bool(ok), metadata={
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
@@ -74,7 +68,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
     ok = fit.model_to_scan_m < 0.01 and fit.keypoint_rms_m < 0.03
     return dg.MaterializeResult(
         metadata={"path": dg.MetadataValue.path(str(out)), "gender": gender,
-                  "betas": _table([f"b{i}" for i in range(10)], [list(fit.betas)]),
+                  "betas": markdown_table([f"b{i}" for i in range(10)], [list(fit.betas)]),
                   "keypoint_rms_mm": 1000 * fit.keypoint_rms_m, "scan_to_model_mm": 1000 * fit.scan_to_model_m,
                   "model_to_scan_mm": 1000 * fit.model_to_scan_m, "keypoints_used": fit.n_keypoints},
         check_results=[dg.AssetCheckResult(check_name="fits_scan", passed=bool(ok),
@@ -101,7 +95,7 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
             for n, v, r, a, k in zip(skin.sensor_names, skin.v, skin.pos_rms_m, skin.rot_rms_deg, skin.n_frames)]
     return dg.MaterializeResult(
         metadata={"path": dg.MetadataValue.path(str(out)),
-                  "offsets": _table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
+                  "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=ok, metadata={
             "median_position_residual_mm": 1000 * float(np.median(skin.pos_rms_m))})])
 

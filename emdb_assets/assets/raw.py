@@ -6,6 +6,7 @@ import json
 
 import dagster as dg
 
+from emdb_assets.metadata import markdown_table
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_json
 from emdb_core.ingest.inventory import inventory
@@ -13,16 +14,6 @@ from emdb_core.io.images import write_image
 from emdb_core.render.preview import preview_frame
 
 INVENTORY_FILE = "raw_capture_inventory.json"
-
-
-def _markdown_table(rows: list[dict]) -> str:
-    if not rows:
-        return "(no sequences)"
-    keys = list(rows[0])
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(f"{r[k]:.1f}" if isinstance(r[k], float) else str(r[k]) for k in keys) + " |"
-              for r in rows]
-    return "\n".join(lines)
 
 
 @dg.asset(group_name="ingest", code_version="1")
@@ -36,7 +27,7 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
     return dg.MaterializeResult(metadata={
         "sequences": len(rows),
         "frames": sum(r["n_frames"] for r in rows),
-        "inventory": dg.MetadataValue.md(_markdown_table(rows)),
+        "inventory": markdown_table(list(rows[0]) if rows else [], [list(r.values()) for r in rows]),
         "path": dg.MetadataValue.path(str(roots.outputs / INVENTORY_FILE)),
     })
 
