@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 import dagster as dg
+import torch
 
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
 
@@ -27,10 +28,15 @@ class CaptureRoots(dg.ConfigurableResource):
 
 class BodyModelResource(dg.ConfigurableResource):
     """Body model: real SMPL files from ``smpl_dir`` (or env ``EMDB_SMPL_DIR``), else the embedded
-    procedural model. ``device`` is ``cpu`` or ``cuda``."""
+    procedural model. ``device`` is ``cpu`` or ``cuda``. ``torch_threads`` CPU threads per step
+    (default 1: the multiprocess executor runs steps side by side, and two multi-threaded steps on
+    the same cores slow each other down many times over; 0 leaves torch's default)."""
 
     smpl_dir: str = os.environ.get(SMPL_DIR_ENV, "")
     device: str = os.environ.get("EMDB_DEVICE", "cpu")
+    torch_threads: int = int(os.environ.get("EMDB_TORCH_THREADS", "1"))
 
     def load(self, gender: str = "neutral") -> BodyModel:
+        if self.torch_threads > 0:
+            torch.set_num_threads(self.torch_threads)
         return BodyModel(gender, self.smpl_dir or None, self.device)

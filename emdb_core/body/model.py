@@ -25,6 +25,7 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 
 from emdb_core.body import procedural
 from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
+from emdb_core.body.posed_subset import JointBlend, PosedSubset
 from emdb_core.body.skeleton import NUM_JOINTS, PARENTS
 
 GENDERS = ("neutral", "male", "female")
@@ -109,7 +110,7 @@ class BodyModel(torch.nn.Module):
         poses_root, poses_body, trans = as_t(poses_root), as_t(poses_body), as_t(trans)
         B = poses_root.shape[0]
         betas = as_t(np.zeros(10) if betas is None else betas)
-        betas = betas.expand(B, -1) if betas.dim() == 1 else betas
+        betas = betas[None] if betas.dim() == 1 else betas  # (1, 10) when shared by all frames
         if poses_body.shape != (B, 69) or poses_root.shape != (B, 3) or trans.shape != (B, 3):
             raise ValueError(f"expected poses_root (B,3), poses_body (B,69), trans (B,3); got "
                              f"{tuple(poses_root.shape)}, {tuple(poses_body.shape)}, {tuple(trans.shape)}")
@@ -118,45 +119,36 @@ class BodyModel(torch.nn.Module):
     def forward(self, poses_root, poses_body, trans, betas=None) -> BodyOutput:
         """Dense forward over B frames (axis-angle poses [rad], trans [m], betas (10,) or (B, 10))."""
         poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
-        out = self.smpl(betas=betas, global_orient=poses_root, body_pose=poses_body, transl=trans)
+        out = self.smpl(betas=betas.expand(poses_root.shape[0], -1), global_orient=poses_root, body_pose=poses_body, transl=trans)
         vertices = out.vertices
         joints = torch.einsum("jv,bvc->bjc", self.J_regressor, vertices)
         rot_global = self._rigid(poses_root, poses_body, betas)[1][..., :3, :3]
         return BodyOutput(vertices, joints, rot_global)
 
     def _rigid(self, poses_root, poses_body, betas):
-        """Rotation matrices (B, 24, 3, 3), shaped rest vertices (B, V, 3) and transforms A."""
+        """Rotation matrices (B, 24, 3, 3), shaped rest vertices (B or 1, V, 3) and transforms A;
+        betas (B or 1, 10), shaped once when shared."""
         B = poses_root.shape[0]
         rot = batch_rodrigues(torch.cat([poses_root, poses_body], dim=1).reshape(-1, 3)).view(B, NUM_JOINTS, 3, 3)
         v_shaped = self.smpl.v_template + torch.einsum("bl,vcl->bvc", betas, self.smpl.shapedirs)
-        J = torch.einsum("jv,bvc->bjc", self.J_regressor, v_shaped)
+        J = torch.einsum("jv,bvc->bjc", self.J_regressor, v_shaped).expand(B, -1, -1)
         _, A = batch_rigid_transform(rot, J, self.smpl.parents)
         return rot, A, v_shaped
 
     def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids, joints: bool = True) -> BodyOutput:
-        """Pose only ``vertex_ids`` (K,): vertices (B, K, 3); rot_global as in :meth:`forward`;
-        joints as in :meth:`forward` if ``joints`` (posing the regressor's support vertices too)."""
-        poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
-        ids = torch.as_tensor(np.asarray(vertex_ids), dtype=torch.long, device=self.device)
-        support = self.regressor_support if joints else ids[:0]
-        all_ids = torch.cat([ids, support])
-        rot, A, v_shaped = self._rigid(poses_root, poses_body, betas)
-        B = rot.shape[0]
-        ident = torch.eye(3, dtype=rot.dtype, device=rot.device)
-        pose_feature = (rot[:, 1:] - ident).reshape(B, -1)
-        posedirs = self.smpl.posedirs.view(-1, self.num_vertices, 3)[:, all_ids]  # (207, K, 3)
-        v_posed = v_shaped[:, all_ids] + torch.einsum("bp,pkc->bkc", pose_feature, posedirs)
-        T = torch.einsum("kj,bjxy->bkxy", self.smpl.lbs_weights[all_ids], A)
-        v = torch.einsum("bkxy,bky->bkx", T[..., :3, :3], v_posed) + T[..., :3, 3] + trans[:, None]
-        J = torch.einsum("jk,bkc->bjc", self.J_regressor[:, support], v[:, len(ids):]) if joints else None
-        return BodyOutput(v[:, : len(ids)], J, A[..., :3, :3])
+        """Pose only ``vertex_ids`` ((K,) or per frame (B, K)): vertices (B, K, 3); rot_global as in
+        :meth:`forward`; joints as in :meth:`forward` if ``joints`` (see :mod:`posed_subset`)."""
+        return BodyOutput(*self.posed_subset(betas, vertex_ids)(*self._prepare(poses_root, poses_body, trans, None)[:3], joints))
 
-    @property
-    def regressor_support(self) -> torch.Tensor:
-        """Vertex ids with a non-zero ``J_regressor`` weight."""
-        if not hasattr(self, "_support"):
-            self._support = torch.nonzero(self.J_regressor.abs().sum(0) > 0).flatten()
-        return self._support
+    def posed_subset(self, betas, vertex_ids) -> PosedSubset:
+        """A reusable :class:`PosedSubset` of ``vertex_ids`` for fixed ``betas`` (10,)."""
+        if not hasattr(self, "_joint_blend"):
+            self._joint_blend = JointBlend(self.smpl)
+        dt = self.smpl.v_template.dtype
+        b = torch.zeros(10, dtype=dt, device=self.device) if betas is None else torch.as_tensor(betas, dtype=dt, device=self.device)
+        if b.dim() != 1:
+            raise ValueError(f"the sparse forward needs one betas (10,) for all frames, got {tuple(b.shape)}")
+        return PosedSubset(self.smpl, self._joint_blend, b, vertex_ids)
 
     def rest_vertices(self, betas=None) -> np.ndarray:
         """Shaped rest-pose (T-pose) vertices (V, 3) [m] for ``betas`` (10,)."""

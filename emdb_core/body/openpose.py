@@ -31,12 +31,20 @@ BODY25_VERTEX_IDS = np.array([i for k, i in BODY25_SOURCES if k == "v"])
 def body25_from_body(joints, vertices):
     """BODY_25 3D keypoints (..., 25, 3) from joints (..., 24, 3) and vertices (..., V, 3); numpy
     arrays or torch tensors."""
+    return body25_from_landmarks(joints, vertices[..., BODY25_VERTEX_IDS, :])
+
+
+def body25_from_landmarks(joints, landmarks):
+    """BODY_25 keypoints from joints (..., 24, 3) and the landmark vertices (..., 10, 3) listed in
+    :data:`BODY25_VERTEX_IDS` order (what a sparse forward of those ids gives)."""
     out = []
+    k = 0
     for kind, idx in BODY25_SOURCES:
         if kind == "j":
             out.append(joints[..., idx, :])
         elif kind == "v":
-            out.append(vertices[..., idx, :])
+            out.append(landmarks[..., k, :])
+            k += 1
         else:
             out.append(0.5 * (joints[..., 1, :] + joints[..., 2, :]))
     if isinstance(joints, torch.Tensor):

@@ -67,3 +67,12 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return np.stack([x, y, z], axis=1)
+
+
+def continuous_quaternions(q: np.ndarray) -> np.ndarray:
+    """Flip signs along axis 0 so consecutive quaternions (T, ..., 4) have a positive dot product."""
+    q = q.copy()
+    for t in range(1, len(q)):
+        flip = np.sum(q[t] * q[t - 1], axis=-1) < 0
+        q[t][flip] *= -1
+    return q

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from emdb_core.geometry.rotations import matrix_to_quat_wxyz
+from emdb_core.geometry.rotations import continuous_quaternions, matrix_to_quat_wxyz
 from emdb_core.io.em_log import EMLog
 
 
@@ -32,15 +32,6 @@ class SyncedEM:
     @property
     def missing_fraction(self) -> float:
         return float(1.0 - self.valid.mean())
-
-
-def continuous_quaternions(q: np.ndarray) -> np.ndarray:
-    """Flip signs along axis 0 so consecutive quaternions (T, ..., 4) have a positive dot product."""
-    q = q.copy()
-    for t in range(1, len(q)):
-        flip = np.sum(q[t] * q[t - 1], axis=-1) < 0
-        q[t][flip] *= -1
-    return q
 
 
 def resample_to_frames(log: EMLog, clock_offset_s: float, frame_times_s: np.ndarray,

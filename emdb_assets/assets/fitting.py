@@ -1,0 +1,124 @@
+"""Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations,
+and the smoothed stage 2. Artefacts are ``.npz`` files beside the sequence's synced streams.
+
+The subject's shape and skin-to-sensor offsets are read from their artefacts; their lineage into
+these per-sequence assets awaits the subject-to-sequence partition mapping (issue 6), so the
+files' content hashes are recorded in the metadata instead.
+"""
+
+import base64
+import time
+
+import dagster as dg
+import numpy as np
+
+from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.metadata import markdown_table
+from emdb_assets.partitions import sequence_partitions, split_sequence_key
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.atomic import atomic_savez
+from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.smoothing import smooth_fit
+from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
+from emdb_core.fitting.stage2 import Stage2Config, ablation, fit_stage2
+from emdb_core.ingest.fingerprint import file_sha256
+from emdb_core.render.plots import line_plot_png
+from emdb_core.sensors.body_sensors import BodySensors
+
+TERM_COLOURS = {"rec": (200, 80, 0), "bp": (0, 140, 0), "2d": (0, 0, 200), "pcl": (160, 0, 160), "prior": (0, 140, 140)}
+
+
+class FitConfig(dg.Config):
+    """Solver mode ("fast" or "paper") and the depth points kept per frame."""
+
+    mode: str = "fast"
+    max_points: int = 400
+
+
+def _paths(roots: CaptureRoots, key: str) -> dict:
+    subject, sequence = split_sequence_key(key)
+    out = roots.outputs / subject / sequence
+    return {"raw": roots.raw / subject / sequence, "out": out, "synced": out / "synced_streams.npz",
+            "shape": roots.outputs / subject / "subject_shape.npz",
+            "offsets": roots.outputs / subject / "skin_to_sensor_offsets.npz"}
+
+
+def _load_fit(path) -> BodyFit:
+    with np.load(path, allow_pickle=False) as z:
+        return BodyFit.from_arrays({k: z[k] for k in z.files})
+
+
+def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
+    """Energies per term, solver facts and a plot of the per-frame terms."""
+    rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
+    frames = np.arange(fit.n_frames)
+    series = [(frames, v, TERM_COLOURS[k], k) for k, v in fit.energies.items() if np.ptp(v) > 0]
+    meta = {"path": dg.MetadataValue.path(str(path)), "frames": fit.n_frames, "objective": fit.objective,
+            "energies": markdown_table(["term", "sum", "mean per frame", "max"], rows),
+            **{k: float(v) for k, v in fit.stats.items()}}
+    if series:
+        png = base64.b64encode(line_plot_png(series, f"{title}: weighted terms per frame (each scaled to its range)",
+                                             "frame")).decode()
+        meta["residuals_per_frame"] = dg.MetadataValue.md(f"![residuals](data:image/png;base64,{png})")
+    return meta
+
+
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[synced_streams])
+def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
+               body_model: BodyModelResource) -> dg.MaterializeResult:
+    """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
+    p = _paths(roots, context.partition_key)
+    inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
+    context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
+    fit = fit_stage1(BodySensors(body_model.load(inputs.gender)), inputs, Stage1Config(mode=config.mode))
+    out = p["out"] / "stage1_fit.npz"
+    atomic_savez(out, **fit.arrays())
+    meta = _fit_metadata(fit, out, "stage 1")
+    meta.update({"mode": config.mode, "subject_shape_sha256": file_sha256(p["shape"]),
+                 "skin_to_sensor_offsets_sha256": file_sha256(p["offsets"])})
+    return dg.MaterializeResult(metadata=meta)
+
+
+def stage2_asset(variant: str) -> dg.AssetsDefinition:
+    """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
+    name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
+
+    @dg.asset(name=name, group_name="fitting", code_version="1", partitions_def=sequence_partitions,
+              deps=[stage1_fit, synced_streams],
+              description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
+    def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
+                body_model: BodyModelResource) -> dg.MaterializeResult:
+        p = _paths(roots, context.partition_key)
+        inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
+        s1 = _load_fit(p["out"] / "stage1_fit.npz")
+        cfg = ablation(Stage2Config(mode=config.mode), variant)
+        context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")
+        start = time.perf_counter()
+        fit = fit_stage2(BodySensors(body_model.load(inputs.gender)), inputs, s1, cfg)
+        context.log.info(f"stage 2 {variant} done in {time.perf_counter() - start:.1f} s")
+        out = p["out"] / f"{name}.npz"
+        atomic_savez(out, **fit.arrays())
+        return dg.MaterializeResult(metadata={**_fit_metadata(fit, out, name), "mode": config.mode})
+
+    return _stage2
+
+
+stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
+
+
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[stage2_fits[0]])
+def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+    """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
+    p = _paths(roots, context.partition_key)
+    fit = _load_fit(p["out"] / "stage2_fit.npz")
+    smoothed = smooth_fit(fit)
+    out = p["out"] / "stage2_smoothed.npz"
+    atomic_savez(out, **smoothed.arrays())
+    step = np.linalg.norm(np.diff(smoothed.trans, axis=0), axis=1)
+    raw_step = np.linalg.norm(np.diff(fit.trans, axis=0), axis=1)
+    return dg.MaterializeResult(metadata={
+        "path": dg.MetadataValue.path(str(out)), "frames": smoothed.n_frames,
+        "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - fit.trans).mean()),
+        "frame_to_frame_step_mm_before": 1000 * float(raw_step.mean()),
+        "frame_to_frame_step_mm_after": 1000 * float(step.mean())})

@@ -1,0 +1,1 @@
+"""Evaluation: metrics and protocols (``../shared/reference/metrics.md``)."""

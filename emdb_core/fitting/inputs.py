@@ -1,0 +1,123 @@
+"""What stages 1 and 2 read for one sequence: the synced EM and keypoints, the subject's shape and
+skin-to-sensor offsets, the phone's cameras and the person's depth points in the world frame.
+
+World = the phone's ARKit frame (y up); cameras are OpenCV (x right, y down, z forward);
+``T_cam_world`` (T, 4, 4) maps world points into the camera.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid
+from emdb_core.io.errors import InputFileError
+from emdb_core.io.images import read_mask
+from emdb_core.io.record3d import R3DReader
+
+
+@dataclass
+class SequenceInputs:
+    """Per-frame inputs of one sequence (T frames, S sensors, N points at most per frame).
+
+    ``p_em`` (T, S, 3) [m] and ``R_em`` (T, S, 3, 3) EM-local sensor poses, ``valid`` (T, S);
+    ``v_offset`` (S, 3) [m], ``Q_offset`` (S, 3, 3) skin-to-sensor offsets; ``betas`` (10,);
+    ``keypoints`` (T, 25, 3) OpenPose (x, y [px], confidence); ``K`` (3, 3); ``T_cam_world``
+    (T, 4, 4); ``points_world`` (T, N, 3) [m] masked depth points, the first ``n_points[t]`` valid;
+    ``image_size`` (width, height) [px]."""
+
+    name: str
+    gender: str
+    betas: np.ndarray
+    p_em: np.ndarray
+    R_em: np.ndarray
+    valid: np.ndarray
+    v_offset: np.ndarray
+    Q_offset: np.ndarray
+    keypoints: np.ndarray
+    K: np.ndarray
+    T_cam_world: np.ndarray
+    points_world: np.ndarray
+    n_points: np.ndarray
+    image_size: tuple[int, int]
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.p_em)
+
+    def clip(self, start: int, stop: int) -> "SequenceInputs":
+        """Frames [start, stop) as their own inputs."""
+        per_frame = ("p_em", "R_em", "valid", "keypoints", "T_cam_world", "points_world", "n_points")
+        kw = {f: getattr(self, f)[start:stop] if f in per_frame else getattr(self, f)
+              for f in self.__dataclass_fields__}
+        return SequenceInputs(**kw)
+
+
+def masked_points(depth_m: np.ndarray, confidence: np.ndarray, mask: np.ndarray, K: np.ndarray,
+                  T_world_cam: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """World points (M, 3) of the depth pixels (dh, dw) fully inside the person ``mask`` (H, W)
+    with high confidence (2). Depth intrinsics are the RGB ``K`` scaled to the depth resolution."""
+    dh, dw = depth_m.shape
+    W, H = image_size
+    inside = cv2.resize(mask.astype(np.float32), (dw, dh), interpolation=cv2.INTER_AREA) >= 0.999
+    ok = inside & (confidence == 2) & (depth_m > 0)
+    v, u = np.nonzero(ok)
+    z = depth_m[v, u].astype(np.float64)
+    x_full = (u + 0.5) * W / dw - 0.5
+    y_full = (v + 0.5) * H / dh - 0.5
+    p_cam = np.stack([(x_full - K[0, 2]) / K[0, 0] * z, (y_full - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+
+
+def phone_point_clouds(seq_dir: Path, max_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, R3DReader]:
+    """Masked depth points of every frame, at most ``max_points`` each (a fixed random subset):
+    points (T, N, 3) [m, world], counts (T,), ``T_world_cam`` (T, 4, 4) OpenCV, and the reader."""
+    r3d = R3DReader(seq_dir / "phone.r3d")
+    T_world_cam = gl_to_cv_pose(r3d.meta.T_world_cam_gl)
+    size = (r3d.meta.width, r3d.meta.height)
+    rng = np.random.default_rng(seed)
+    pts = np.zeros((r3d.n_frames, max_points, 3))
+    counts = np.zeros(r3d.n_frames, dtype=np.int64)
+    for i in range(r3d.n_frames):
+        mask = read_mask(seq_dir / "masks" / f"{i:05d}.png", (r3d.meta.height, r3d.meta.width))
+        p = masked_points(r3d.depth(i), r3d.confidence(i), mask, r3d.meta.K, T_world_cam[i], size)
+        if len(p) > max_points:
+            p = p[np.sort(rng.choice(len(p), max_points, replace=False))]
+        pts[i, : len(p)] = p
+        counts[i] = len(p)
+    return pts, counts, T_world_cam, r3d
+
+
+def _npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in keys}
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found") from None
+    except KeyError as exc:
+        raise InputFileError(path, "missing array", str(exc)) from None
+
+
+def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offsets_npz: Path,
+                         max_points: int = 400) -> SequenceInputs:
+    """Assemble the inputs from the raw sequence folder and the calibration/sync artefacts."""
+    synced = _npz(synced_npz, ("p_em", "R_em", "valid", "keypoints_2d", "sensor_names"))
+    shape = _npz(shape_npz, ("betas", "gender"))
+    offsets = _npz(offsets_npz, ("v", "Q", "sensor_names"))
+    if list(synced["sensor_names"]) != list(offsets["sensor_names"]):
+        raise InputFileError(offsets_npz, f"sensors {list(offsets['sensor_names'])} differ from the EM log's "
+                                          f"{list(synced['sensor_names'])}", "sensor_names")
+    pts, counts, T_world_cam, r3d = phone_point_clouds(seq_dir, max_points)
+    T = len(synced["p_em"])
+    if r3d.n_frames != T:
+        raise InputFileError(seq_dir / "phone.r3d", f"{r3d.n_frames} frames, synced streams have {T}")
+    valid = synced["valid"].astype(bool)
+    return SequenceInputs(
+        name=f"{seq_dir.parent.name}_{seq_dir.name}", gender=str(shape["gender"]), betas=shape["betas"].astype(np.float64),
+        p_em=np.where(valid[..., None], synced["p_em"], 0.0), R_em=np.where(valid[..., None, None], synced["R_em"], 0.0),
+        valid=valid, v_offset=offsets["v"], Q_offset=offsets["Q"], keypoints=synced["keypoints_2d"].astype(np.float64),
+        K=r3d.meta.K, T_cam_world=invert_rigid(T_world_cam), points_world=pts, n_points=counts,
+        image_size=(r3d.meta.width, r3d.meta.height))

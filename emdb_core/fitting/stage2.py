@@ -1,0 +1,309 @@
+"""Stage 2: world alignment (paper "Stage 2", supplementary "EMP Implementation Details").
+
+E_S2 = λ_2D E_2D + λ_rec E*_rec + λ_prior E_prior + λ_pcl E_pcl per frame, in the world frame
+(the phone's ARKit frame, y up). Choices the paper leaves open, documented here:
+
+* E*_rec evaluates E_rec (eq. 1) on the body with stage 1's root orientation and translation and
+  the current body pose θ_b, so it constrains θ_b only and the EM-local frame needs no world pose.
+* The paper does not state E_2D's unit. Residuals here are in percent of the image width, so λ_2D
+  means the same at any resolution; ρ is Geman-McClure with σ = 5 % (about SMPLify's 100 px on
+  the paper's 1920-px images). In this unit λ_2D = 0.01 weighs a keypoint error against E*_rec
+  roughly as their noise levels do (keypoints ≈ 0.6 % of the width, EM 1 cm / 2.5°); pixel units
+  at 1920 px would make E_2D about 400 times stronger and stage 2 would follow the keypoint
+  noise (measured in ``benchmarks/stage_fits.py``).
+* E_pcl uses at most ``max_points`` masked depth points per frame (chosen when loading).
+
+Initialisation (both modes): frame 0's translation is the mean of its masked depth points, its
+root the upright rotation facing the camera (every sequence starts in a T-pose facing it), its
+body pose stage 1's.
+
+Modes:
+
+* ``paper`` — the paper's recipe: frame by frame, Adam (lr 0.01, 100 iterations), each frame
+  warm-started from the previous output, the closest triangles re-selected every iteration on the
+  dense mesh.
+* ``fast`` (default) — the same objective over windows of frames at once: L-BFGS (strong Wolfe)
+  on the window, a sparse body forward (only the keypoint landmarks, the joint regressor's
+  support, the sensor anchors and the triangles the depth points currently touch), closest
+  triangles re-selected at each of ``refreshes`` rounds, and the warm start replaced by a temporal
+  coupling (squared second differences of root orientation and translation, weight ``coupling``,
+  reported apart from E_S2) plus a per-frame translation guess from the depth points.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from smplx.lbs import batch_rodrigues
+
+from emdb_core.body.openpose import BODY25_VERTEX_IDS, body25_from_landmarks
+from emdb_core.fitting.batched_lbfgs import CurvatureHistory, batched_lbfgs
+from emdb_core.fitting.inputs import SequenceInputs
+from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.terms import e_2d, e_pcl, e_prior, e_rec, project_points
+from emdb_core.geometry.alignment import umeyama
+from emdb_core.geometry.camera import invert_rigid
+from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
+from emdb_core.sensors.body_sensors import BodySensors
+from emdb_core.sensors.virtual import apply_offsets
+
+MODES = ("fast", "paper")
+
+
+@dataclass(frozen=True)
+class Stage2Config:
+    mode: str = "fast"
+    use_rec: bool = True  # False: the "no E*_rec" ablation
+    use_prior: bool = True  # False: the "no E_prior" ablation
+    lambda_2d: float = 0.01
+    lambda_rec: float = 1.0
+    lambda_prior: float = 1.0
+    lambda_pcl: float = 10.0
+    lambda_p: float = 1.0
+    lambda_r: float = 1.0
+    tau: float = 0.5
+    gm_sigma: float = 5.0  # Geman-McClure scale, percent of the image width
+    keypoint_unit_px: float | None = None  # None: percent of the width; else pixels of this width
+    lr: float = 0.01  # paper mode
+    iterations: int = 100  # paper mode
+    batch: int = 64  # fast mode: frames solved together (memory grows with it)
+    refreshes: int = 3  # fast mode: closest-triangle re-selections
+    max_iter: int = 15  # fast mode: L-BFGS evaluations per refresh
+    lift_depth_m: float = 0.04  # fast mode init: a joint lies this far behind the visible surface
+    face_candidates: int = 3  # nearest vertices whose triangles are candidates
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown stage 2 mode {self.mode!r}; expected one of {MODES}")
+
+    @property
+    def variant(self) -> str:
+        """'full', 'no_rec' or 'no_prior' (or 'no_rec_no_prior')."""
+        parts = [p for p, on in (("no_rec", self.use_rec), ("no_prior", self.use_prior)) if not on]
+        return "_".join(parts) or "full"
+
+
+ABLATIONS = {"full": {}, "no_rec": {"use_rec": False}, "no_prior": {"use_prior": False}}
+
+
+def ablation(cfg: Stage2Config, name: str) -> Stage2Config:
+    """``cfg`` with the named ablation of :data:`ABLATIONS` switched on."""
+    if name not in ABLATIONS:
+        raise ValueError(f"unknown stage 2 ablation {name!r}; expected one of {sorted(ABLATIONS)}")
+    return replace(cfg, **ABLATIONS[name])
+
+
+class FastLayout:
+    """The per-frame vertex subset of a fast-mode window: keypoint landmarks, sensor anchors, then
+    the vertices of each frame's selected triangles (padded); ``tri_local`` (B, N, 3) indexes the
+    triangles' corners in that subset."""
+
+    def __init__(self, problem: "Stage2Problem", face_ids: np.ndarray) -> None:
+        faces = problem.model.faces[face_ids]  # (B, N, 3)
+        per_frame = [np.unique(f) for f in faces]
+        width = max(len(u) for u in per_frame)
+        fixed = np.concatenate([BODY25_VERTEX_IDS, problem.sensors.set.vertex_ids])
+        ids = np.stack([np.concatenate([fixed, u, np.full(width - len(u), u[0])]) for u in per_frame])
+        tri = np.stack([len(fixed) + np.searchsorted(u, f) for u, f in zip(per_frame, faces)])
+        self.subset = problem.model.posed_subset(problem.inputs.betas, ids)
+        self.tri_local = torch.as_tensor(tri, device=problem.model.device)
+
+
+class Stage2Problem:
+    """E_S2 of one sequence given its inputs and stage 1's fit."""
+
+    def __init__(self, sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config) -> None:
+        self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
+        self.model = sensors.model
+        dev, dt = self.model.device, self.model.smpl.v_template.dtype
+        self.t = lambda x: torch.as_tensor(np.asarray(x), dtype=dt, device=dev)  # noqa: E731
+        i = inputs
+        self.keypoints, self.K, self.T_cam_world = self.t(i.keypoints), self.t(i.K), self.t(i.T_cam_world)
+        self.points, self.n_points = self.t(i.points_world), torch.as_tensor(i.n_points, device=dev)
+        self.p_em, self.R_em, self.valid = self.t(i.p_em), self.t(i.R_em), torch.as_tensor(i.valid, device=dev)
+        self.v_offset, self.Q_offset = self.t(i.v_offset), self.t(i.Q_offset)
+        self.s1_root, self.s1_body, self.s1_trans = self.t(s1.poses_root), self.t(s1.poses_body), self.t(s1.trans)
+        self.faces = torch.as_tensor(self.model.faces, device=dev)
+        self.closest = ClosestFaces(self.model.faces, self.model.num_vertices, cfg.face_candidates)
+        self.landmarks = torch.as_tensor(BODY25_VERTEX_IDS, device=dev)
+        self.anchor_ids = torch.as_tensor(sensors.set.vertex_ids, device=dev)
+        self.J0 = self.model.posed_subset(inputs.betas, [0]).J_rest[0]  # rest pelvis, the root's pivot
+        self.pixel_scale = (cfg.keypoint_unit_px or 100.0) / i.image_size[0]
+
+    def dense_vertices(self, root: torch.Tensor, body: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+        with torch.no_grad():
+            return self.model(root, body, trans, self.inputs.betas).vertices.cpu().numpy()
+
+    def select_faces(self, sl: slice, vertices: np.ndarray) -> np.ndarray:
+        """Closest triangle ids (len, N) of the frames' depth points to the meshes (len, V, 3)."""
+        return self.closest.select(self.inputs.points_world[sl], self.inputs.n_points[sl], vertices)
+
+    def energies(self, sl: slice, root: torch.Tensor, body: torch.Tensor, trans: torch.Tensor,
+                 layout: FastLayout | None) -> dict[str, torch.Tensor]:
+        """Weighted per-frame terms {"2d", "pcl", "rec", "prior"} for frames ``sl``: on the sparse
+        ``layout`` or, without one, on the dense mesh with its closest triangles selected now."""
+        cfg = self.cfg
+        if layout is None:
+            out = self.model(root, body, trans, self.inputs.betas)
+            verts, joints = out.vertices, out.joints
+            landmarks, anchors = verts[:, self.landmarks], verts[:, self.anchor_ids]
+            tri = self.faces[torch.as_tensor(self.select_faces(sl, verts.detach().cpu().numpy()), device=verts.device)]
+        else:
+            verts, joints, _ = layout.subset(root, body, trans)
+            n_lm, n_a = len(self.landmarks), len(self.anchor_ids)
+            landmarks, anchors, tri = verts[:, :n_lm], verts[:, n_lm:n_lm + n_a], layout.tri_local
+        corner = lambda k: torch.gather(verts, 1, tri[..., k, None].expand(-1, -1, 3))  # noqa: E731
+        sq = point_triangle_sq(self.points[sl], corner(0), corner(1), corner(2))
+        x = project_points(self.K, self.T_cam_world[sl], body25_from_landmarks(joints, landmarks))
+        zero = torch.zeros(root.shape[0], dtype=root.dtype, device=root.device)
+        terms = {"2d": cfg.lambda_2d * e_2d(x, self.keypoints[sl], cfg.tau, cfg.gm_sigma, self.pixel_scale),
+                 "pcl": cfg.lambda_pcl * e_pcl(sq, self.n_points[sl]), "rec": zero, "prior": zero}
+        if cfg.use_rec:
+            p_a, R_a = self.sensors.set.frames(self.with_stage1_root(anchors, root, trans, sl))
+            p_v, R_v = apply_offsets(p_a[:, :-1], R_a[:, :-1], self.v_offset, self.Q_offset)
+            terms["rec"] = cfg.lambda_rec * e_rec(p_v, R_v, self.p_em[sl], self.R_em[sl], self.valid[sl],
+                                                  cfg.lambda_p, cfg.lambda_r)
+        if cfg.use_prior:
+            terms["prior"] = cfg.lambda_prior * e_prior(body, self.s1_body[sl])
+        return terms
+
+    def with_stage1_root(self, v: torch.Tensor, root: torch.Tensor, trans: torch.Tensor, sl: slice) -> torch.Tensor:
+        """Posed vertices (B, K, 3) moved from the current root (orientation about the rest pelvis
+        and translation) to stage 1's: what E*_rec poses, the body pose unchanged."""
+        R_cur, R_s1 = batch_rodrigues(root), batch_rodrigues(self.s1_root[sl])
+        M = R_s1 @ R_cur.transpose(1, 2)
+        return torch.einsum("bij,bkj->bki", M, v - self.J0 - trans[:, None]) + self.J0 + self.s1_trans[sl, None]
+
+    def initial_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """Frame 0's root orientation (3,) facing the camera upright and translation (3,): the mean
+        of its masked depth points (the stage 1 pelvis offset is irrelevant at this accuracy)."""
+        n = int(self.inputs.n_points[0])
+        if n == 0:
+            raise ValueError(f"{self.inputs.name}: no masked depth points in frame 0 to initialise stage 2")
+        trans = self.inputs.points_world[0, :n].mean(axis=0)
+        cam = invert_rigid(self.inputs.T_cam_world[0])[:3, 3]
+        d = cam - trans
+        return np.array([0.0, np.arctan2(d[0], d[2]), 0.0]), trans
+
+    def point_means(self) -> np.ndarray:
+        """Mean masked depth point per frame (T, 3), NaN without points."""
+        i = self.inputs
+        mask = np.arange(i.points_world.shape[1])[None] < i.n_points[:, None]
+        with np.errstate(invalid="ignore"):
+            return (i.points_world * mask[..., None]).sum(1) / i.n_points[:, None]
+
+
+def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame root orientation and translation (T, 3) each, from the keypoints lifted to 3D.
+
+    Each confident keypoint takes the depth of the nearest masked depth point in the image (plus
+    ``lift_depth_m``) and is back-projected into the world; the rigid transform (Umeyama, no
+    scale, one outlier-rejecting pass) from stage 1's keypoints (EM-local) onto them moves the
+    stage 1 body into the world. Frames with fewer than ``min_keypoints`` lifted keypoints take
+    the previous frame's transform (frame 0: :meth:`Stage2Problem.initial_frame`)."""
+    i, cfg = problem.inputs, problem.cfg
+    T = i.n_frames
+    with torch.no_grad():
+        out = problem.model.forward_sparse(problem.s1_root, problem.s1_body, problem.s1_trans, i.betas, BODY25_VERTEX_IDS)
+        kp_em = body25_from_landmarks(out.joints, out.vertices).double().cpu().numpy()  # (T, 25, 3)
+    T_wc = invert_rigid(i.T_cam_world)
+    p_cam = np.einsum("tij,tnj->tni", i.T_cam_world[:, :3, :3], i.points_world) + i.T_cam_world[:, None, :3, 3]
+    z = np.clip(p_cam[..., 2], 1e-6, None)
+    uv = np.stack([i.K[0, 0] * p_cam[..., 0] / z + i.K[0, 2], i.K[1, 1] * p_cam[..., 1] / z + i.K[1, 2]], -1)
+    valid_pt = np.arange(i.points_world.shape[1])[None] < i.n_points[:, None]
+    d2 = np.square(i.keypoints[:, :, None, :2] - uv[:, None]).sum(-1)
+    d2[~np.broadcast_to(valid_pt[:, None], d2.shape)] = np.inf
+    near = d2.argmin(-1)
+    radius = 0.02 * i.image_size[0]
+    usable = (i.keypoints[..., 2] >= cfg.tau) & (np.take_along_axis(d2, near[..., None], -1)[..., 0] < radius ** 2)
+    depth = np.take_along_axis(z, near, 1) + cfg.lift_depth_m
+    ray = np.stack([(i.keypoints[..., 0] - i.K[0, 2]) / i.K[0, 0], (i.keypoints[..., 1] - i.K[1, 2]) / i.K[1, 1],
+                    np.ones((T, 25))], -1)
+    kp_world = np.einsum("tij,tnj->tni", T_wc[:, :3, :3], depth[..., None] * ray) + T_wc[:, None, :3, 3]
+    w = usable.astype(float)
+    _, R, t = umeyama(kp_em, kp_world, w, scale=False)
+    resid = np.linalg.norm(np.einsum("tij,tnj->tni", R, kp_em) + t[:, None] - kp_world, axis=-1)
+    med = np.median(np.where(usable, resid, np.nan), axis=1, keepdims=True)
+    w = w * (resid <= np.maximum(2.5 * np.nan_to_num(med, nan=0.0), 0.05))
+    _, R, t = umeyama(kp_em, kp_world, w, scale=False)
+    R1 = aa_to_matrix(problem.s1_root.double().cpu().numpy())
+    J0 = problem.J0.double().cpu().numpy()
+    root = matrix_to_aa(R @ R1)
+    trans = np.einsum("tij,tj->ti", R, J0 + problem.s1_trans.double().cpu().numpy()) + t - J0
+    ok = w.sum(1) >= min_keypoints
+    root0, trans0 = problem.initial_frame()
+    for f in range(T):
+        if not ok[f]:
+            root[f], trans[f] = (root[f - 1], trans[f - 1]) if f else (root0, trans0)
+    return root, trans
+
+
+def _fit_fast(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
+    cfg, T = problem.cfg, problem.inputs.n_frames
+    root0, trans0 = lifted_initialisation(problem)
+    x_all = np.concatenate([root0, problem.s1_body.double().cpu().numpy(), trans0], axis=1)
+    evaluations = 0
+    for s in range(0, T, cfg.batch):
+        sl = slice(s, min(T, s + cfg.batch))
+        x = problem.t(x_all[sl])
+        history = CurvatureHistory()
+        for _ in range(cfg.refreshes):
+            layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x[:, :3], x[:, 3:72], x[:, 72:])))
+
+            def per_frame(x: torch.Tensor) -> torch.Tensor:
+                return sum(problem.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values())
+
+            x, n, history = batched_lbfgs(per_frame, x, cfg.max_iter, state=history)
+            evaluations += n
+        x_all[sl] = x.double().cpu().numpy()
+    return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations
+
+
+def _fit_paper(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
+    cfg, T = problem.cfg, problem.inputs.n_frames
+    root0, trans0 = problem.initial_frame()
+    root, body, trans = problem.t(root0[None]), problem.s1_body[:1].clone(), problem.t(trans0[None])
+    out = [np.zeros((T, 3)), np.zeros((T, 69)), np.zeros((T, 3))]
+    for f in range(T):
+        params = [p.detach().clone().requires_grad_(True) for p in (root, body, trans)]
+        opt = torch.optim.Adam(params, lr=cfg.lr)
+        for _ in range(cfg.iterations):
+            opt.zero_grad()
+            loss = sum(e.sum() for e in problem.energies(slice(f, f + 1), *params, None).values())
+            loss.backward()
+            opt.step()
+        root, body, trans = (p.detach() for p in params)
+        for o, p in zip(out, (root, body, trans)):
+            o[f] = p[0].double().cpu().numpy()
+    return tuple(out) + (T * cfg.iterations,)
+
+
+def evaluate_stage2(problem: Stage2Problem, root: np.ndarray, body: np.ndarray, trans: np.ndarray,
+                    batch: int = 256) -> dict[str, np.ndarray]:
+    """Per-frame weighted E_S2 terms (T,) of given parameters, closest triangles on the dense mesh."""
+    out: dict[str, list[np.ndarray]] = {}
+    with torch.no_grad():
+        for s in range(0, len(root), batch):
+            sl = slice(s, min(len(root), s + batch))
+            terms = problem.energies(sl, problem.t(root[sl]), problem.t(body[sl]), problem.t(trans[sl]), None)
+            for k, v in terms.items():
+                out.setdefault(k, []).append(v.double().cpu().numpy())
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config = Stage2Config()) -> BodyFit:
+    """Ω^S2 in the world frame for all frames of ``inputs`` from stage 1's ``s1``."""
+    if s1.n_frames != inputs.n_frames:
+        raise ValueError(f"{inputs.name}: stage 1 has {s1.n_frames} frames, the inputs {inputs.n_frames}")
+    start = time.perf_counter()
+    problem = Stage2Problem(sensors, inputs, s1, cfg)
+    solve = _fit_paper if cfg.mode == "paper" else _fit_fast
+    root, body, trans, evaluations = solve(problem)
+    seconds = time.perf_counter() - start
+    energies = evaluate_stage2(problem, root, body, trans)
+    stats = {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / inputs.n_frames}
+    return BodyFit(root, body, trans, inputs.betas, "world", energies, stats)

@@ -1,0 +1,73 @@
+"""The energy terms of EMP stages 1 and 2 (paper eqs. 1-4), per frame, in torch.
+
+Units: positions [m], rotations as matrices, poses axis-angle [rad], keypoints [px]. Every term
+returns one value per frame (T,) so callers can sum, weigh or report per frame.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from emdb_core.body.skeleton import JOINT
+
+# E_bp: box limits on the axis-angle components of the body joints where anatomy is one-sided
+# (knees and elbows bend one way; SMPL's x axis flexes the knee, y/-y the elbows). Exceeding a
+# bound costs its square; inside the box the term is zero, so it only stops impossible angles.
+JOINT_BOUNDS_RAD = {
+    "left_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)), "right_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)),
+    "left_elbow": ((-0.6, 0.6), (-2.8, 0.1), (-0.6, 0.6)), "right_elbow": ((-0.6, 0.6), (-0.1, 2.8), (-0.6, 0.6)),
+}
+_BOUND_INDEX = torch.tensor([3 * (JOINT[j] - 1) + a for j in JOINT_BOUNDS_RAD for a in range(3)])
+_BOUND_LO = torch.tensor([b[a][0] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
+_BOUND_HI = torch.tensor([b[a][1] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
+
+
+def e_rec(p_virtual: torch.Tensor, R_virtual: torch.Tensor, p_meas: torch.Tensor, R_meas: torch.Tensor,
+          valid: torch.Tensor, lambda_p: float = 1.0, lambda_r: float = 1.0) -> torch.Tensor:
+    """Eq. 1: Σ_s λ_p ||p_s - p_s^v||² + λ_r ||R_s - R_s^v||²_F over the valid sensors; (T,).
+    Shapes: p (T, S, 3) [m], R (T, S, 3, 3), valid (T, S) bool; measurements finite where valid."""
+    w = valid.to(p_virtual.dtype)
+    pos = (p_meas - p_virtual).square().sum(-1)
+    rot = (R_meas - R_virtual).square().sum((-1, -2))
+    return ((lambda_p * pos + lambda_r * rot) * w).sum(-1)
+
+
+def e_bp(poses_body: torch.Tensor) -> torch.Tensor:
+    """Joint-angle plausibility (T,): squared excess of :data:`JOINT_BOUNDS_RAD` [rad²]."""
+    x = poses_body[:, _BOUND_INDEX.to(poses_body.device)]
+    lo, hi = _BOUND_LO.to(x), _BOUND_HI.to(x)
+    return (torch.relu(lo - x).square() + torch.relu(x - hi).square()).sum(-1)
+
+
+def geman_mcclure(sq: torch.Tensor, sigma: float) -> torch.Tensor:
+    """ρ(r) = σ² r² / (σ² + r²) of squared residuals ``sq``."""
+    return sigma ** 2 * sq / (sigma ** 2 + sq)
+
+
+def project_points(K: torch.Tensor, T_cam_world: torch.Tensor, X_world: torch.Tensor) -> torch.Tensor:
+    """Pixels (T, N, 2) of world points (T, N, 3) through K (3, 3) and extrinsics (T, 4, 4)."""
+    X_cam = torch.einsum("tij,tnj->tni", T_cam_world[:, :3, :3], X_world) + T_cam_world[:, None, :3, 3]
+    x = torch.einsum("ij,tnj->tni", K, X_cam)
+    return x[..., :2] / x[..., 2:3].clamp_min(1e-6)
+
+
+def e_2d(x_proj: torch.Tensor, keypoints: torch.Tensor, tau: float, sigma: float, pixel_scale: float) -> torch.Tensor:
+    """Eq. 2: Σ_i 1[c_i ≥ τ] ρ(x̂_i - x_i); (T,). ``x_proj`` (T, 25, 2) and ``keypoints`` (T, 25, 3)
+    (x, y, confidence) in pixels; residuals are multiplied by ``pixel_scale`` first (into the unit
+    of ``sigma``)."""
+    use = (keypoints[..., 2] >= tau).to(x_proj.dtype)
+    sq = ((x_proj - keypoints[..., :2]) * pixel_scale).square().sum(-1)
+    return (geman_mcclure(sq, sigma) * use).sum(-1)
+
+
+def e_prior(poses_body: torch.Tensor, poses_body_s1: torch.Tensor) -> torch.Tensor:
+    """Eq. 3: ||θ_b^S1 - θ_b||² [rad²]; (T,)."""
+    return (poses_body - poses_body_s1).square().sum(-1)
+
+
+def e_pcl(sq_dist: torch.Tensor, n_points: torch.Tensor) -> torch.Tensor:
+    """Eq. 4: mean over the first ``n_points[t]`` of squared point-to-mesh distances (T, N) [m²];
+    (T,), zero for frames without points."""
+    N = sq_dist.shape[1]
+    mask = torch.arange(N, device=sq_dist.device)[None] < n_points[:, None]
+    return (sq_dist * mask).sum(-1) / n_points.clamp_min(1).to(sq_dist.dtype)

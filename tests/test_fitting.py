@@ -1,0 +1,128 @@
+"""Stages 1 and 2 end to end on the simulated capture (paper noise), through the Dagster assets,
+against the simulator's ground truth with the metrics of ``metrics.md``."""
+
+from __future__ import annotations
+
+import dagster as dg
+import numpy as np
+import pytest
+import torch
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation import metrics as M
+from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
+from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
+from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.sensors.body_sensors import BodySensors
+
+STUDIO, MOVING = "seq00_arm_rotations", "seq01_jog_circle"
+FITS = ("stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "stage2_smoothed")
+
+
+@pytest.fixture(scope="module")
+def fitted(sim, tmp_path_factory):
+    """Calibration, sync and all fitting assets of both sequences materialised; the output root."""
+    out = tmp_path_factory.mktemp("fit_outputs")
+    instance = dg.DagsterInstance.ephemeral()
+    register(instance, sim.out)
+    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(out)),
+                 "body_model": BodyModelResource(torch_threads=2)}
+    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, *stage2_fits,
+              stage2_smoothed]
+    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
+    assert dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key="P0",
+                          resources=resources, instance=instance).success
+    events = {}
+    for seq in (STUDIO, MOVING):
+        result = dg.materialize(assets, selection=[synced_streams, stage1_fit, *stage2_fits, stage2_smoothed],
+                                partition_key=f"P0_{seq}", resources=resources, instance=instance)
+        assert result.success
+        events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
+                       for e in result.get_asset_materialization_events()}
+    return out, events
+
+
+def _joints(model, fit):
+    return numpy_forward(model, fit["poses_root"], fit["poses_body"], fit["trans"], fit["betas"])
+
+
+@pytest.fixture(scope="module")
+def evaluated(sim, fitted):
+    """Per sequence and fit: MPJPE-PA [mm], MPJAE-PA [deg], jitter, aligned and absolute root errors [mm]."""
+    out, _ = fitted
+    model = BodyModel("male")
+    table = {}
+    for seq in (STUDIO, MOVING):
+        gt = read_emdb_pickle(sim.gt_out / "P0" / seq / f"P0_{seq}_data.pkl")
+        g = numpy_forward(model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"],
+                          gt["smpl"]["betas"])
+        for name in FITS:
+            p = _joints(model, np.load(out / "P0" / seq / f"{name}.npz"))
+            table[seq, name] = {
+                "mpjpe_pa": M.mpjpe_pa_mm(p["joints"], g["joints"]).mean(),
+                "mpjae_pa": M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"]).mean(),
+                "jitter": M.jitter(p["joints"]),
+                "root_aligned": 1000 * M.root_trajectory_error_m(p["joints"][:, 0], g["joints"][:, 0]).mean(),
+                "root_world": 1000 * np.linalg.norm(p["joints"][:, 0] - g["joints"][:, 0], axis=1).mean()}
+    return table
+
+
+def test_stage_accuracy_within_the_papers_figures(evaluated):
+    s1, s2 = evaluated[STUDIO, "stage1_fit"], evaluated[STUDIO, "stage2_fit"]
+    assert s1["mpjpe_pa"] <= 26.0 and s1["mpjae_pa"] <= 10.9
+    assert s2["mpjpe_pa"] <= 23.7 and s2["mpjae_pa"] <= 10.5
+    assert s2["root_world"] < 100.0 < s1["root_world"]  # stage 1 lives in EM-local space
+
+
+def test_stage2_tracks_the_root_better_than_stage1(evaluated):
+    s1, s2 = evaluated[MOVING, "stage1_fit"], evaluated[MOVING, "stage2_fit"]
+    assert s2["root_aligned"] < 0.5 * s1["root_aligned"]
+    assert s2["root_aligned"] < 100.0
+
+
+@pytest.mark.parametrize("seq", [STUDIO, MOVING])
+def test_each_ablation_is_worse_than_full_stage2(evaluated, seq):
+    full = evaluated[seq, "stage2_fit"]["mpjpe_pa"]
+    assert evaluated[seq, "stage2_fit_no_rec"]["mpjpe_pa"] > full
+    assert evaluated[seq, "stage2_fit_no_prior"]["mpjpe_pa"] > full
+
+
+def test_smoothing_reduces_jitter(evaluated):
+    for seq in (STUDIO, MOVING):
+        assert evaluated[seq, "stage2_smoothed"]["jitter"] < 0.5 * evaluated[seq, "stage2_fit"]["jitter"]
+
+
+def test_fit_metadata(fitted):
+    _, events = fitted
+    meta = events[STUDIO]
+    assert meta["stage2_fit"]["residuals_per_frame"].value.startswith("![residuals](data:image/png;base64,")
+    assert {"2d", "pcl", "rec", "prior"} <= set(meta["stage2_fit"]["energies"].value.split())
+    assert meta["stage2_fit"]["seconds_per_frame"].value > 0 and meta["stage1_fit"]["evaluations"].value > 0
+
+
+def test_fast_mode_matches_the_paper_recipe(sim, fitted):
+    """On a clip, fast reaches the paper recipe's objective (or lower) and its accuracy (or better)."""
+    out, _ = fitted
+    torch.set_num_threads(2)
+    n = 12
+    seq_dir = sim.out / "P0" / STUDIO
+    whole = load_sequence_inputs(seq_dir, out / "P0" / STUDIO / "synced_streams.npz", out / "P0" / "subject_shape.npz",
+                                 out / "P0" / "skin_to_sensor_offsets.npz")
+    sensors = BodySensors(BodyModel("male"))
+    s1 = {m: fit_stage1(sensors, whole, Stage1Config(mode=m)) for m in ("paper", "fast")}
+    assert s1["fast"].objective <= s1["paper"].objective
+    inputs = whole.clip(0, n)
+    s1_clip = BodyFit(*(getattr(s1["fast"], k)[:n] for k in ("poses_root", "poses_body", "trans")), whole.betas, "em")
+    s2 = {m: fit_stage2(sensors, inputs, s1_clip, Stage2Config(mode=m)) for m in ("paper", "fast")}
+    assert s2["fast"].objective <= s2["paper"].objective * (1 + 1e-3)
+    gt = read_emdb_pickle(sim.gt_out / "P0" / STUDIO / f"P0_{STUDIO}_data.pkl")
+    g = numpy_forward(sensors.model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")), gt["smpl"]["betas"])
+    err = {m: M.mpjpe_pa_mm(_joints(sensors.model, BodyFit.arrays(f))["joints"], g["joints"]).mean() for m, f in s2.items()}
+    assert err["fast"] <= err["paper"] + 0.5
+    assert s2["paper"].stats["evaluations"] == n * 100 and s2["fast"].stats["seconds"] < s2["paper"].stats["seconds"]

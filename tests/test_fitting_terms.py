@@ -1,0 +1,123 @@
+"""Analytic checks of the fitting building blocks: point-to-triangle distance, closest faces,
+alignment, the sparse body forward, the energy terms and the smoothing filter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from emdb_core.body.model import BodyModel
+from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.smoothing import smooth_fit
+from emdb_core.fitting.terms import e_2d, e_bp, e_rec, geman_mcclure
+from emdb_core.geometry.alignment import apply_similarity, umeyama
+from emdb_core.geometry.rotations import aa_to_matrix, geodesic_deg, random_rotation
+
+
+@pytest.fixture(scope="module")
+def model() -> BodyModel:
+    return BodyModel("female")
+
+
+def test_point_triangle_regions():
+    a, b, c = (torch.tensor(x, dtype=torch.float64) for x in ([0.0, 0, 0], [1.0, 0, 0], [0.0, 1, 0]))
+    p = torch.tensor([[0.2, 0.2, 0.5], [2.0, 0.0, 0.0], [0.5, -1.0, 0.0], [-1.0, -1.0, 1.0], [1.0, 1.0, 0.0]],
+                     dtype=torch.float64)
+    d = point_triangle_sq(p, a.expand_as(p), b.expand_as(p), c.expand_as(p))
+    # inside: plane; beyond vertex b; below edge ab; beyond vertex a (diagonal); beyond edge bc
+    assert torch.allclose(d, torch.tensor([0.25, 1.0, 1.0, 3.0, 0.5], dtype=torch.float64))
+
+
+def test_closest_faces_match_trimesh(model):
+    rng = np.random.default_rng(0)
+    v = model.rest_vertices()
+    mesh = trimesh.Trimesh(v, model.faces, process=False)
+    n = 60
+    pts = mesh.sample(n, seed=1) + rng.normal(0, 0.02, (n, 3))
+    faces = ClosestFaces(model.faces, model.num_vertices).select(pts[None], np.array([n]), v[None])[0]
+    tri = torch.as_tensor(v[model.faces[faces]])
+    ours = point_triangle_sq(torch.as_tensor(pts), tri[:, 0], tri[:, 1], tri[:, 2]).numpy()
+    all_tri = mesh.triangles  # brute force: every point against every triangle, by trimesh
+    F = len(all_tri)
+    closest = trimesh.triangles.closest_point(np.tile(all_tri, (n, 1, 1)), np.repeat(pts, F, axis=0))
+    dist = np.linalg.norm(closest - np.repeat(pts, F, axis=0), axis=1).reshape(n, F).min(axis=1)
+    assert np.quantile(np.abs(np.sqrt(ours) - dist), 0.99) < 1e-6
+    assert np.abs(np.sqrt(ours) - dist).max() < 2e-3  # a rare near-tie picks a face 2 mm off at most
+
+
+def test_umeyama_recovers_similarity():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(5, 30, 3))
+    R = random_rotation(rng, np.pi, 5)
+    s, t = rng.uniform(0.5, 2.0, 5), rng.normal(size=(5, 3))
+    y = apply_similarity(s, R, t, x)
+    s2, R2, t2 = umeyama(x, y)
+    assert np.allclose(s2, s) and np.allclose(R2, R) and np.allclose(t2, t)
+    _, R3, _ = umeyama(x, y, scale=False)
+    assert geodesic_deg(R3, R).max() < 1e-4
+
+
+def test_per_frame_sparse_forward_matches_dense(model):
+    rng = np.random.default_rng(3)
+    B = 4
+    root, body = rng.normal(0, 0.5, (B, 3)), rng.normal(0, 0.3, (B, 69))
+    trans, betas = rng.normal(0, 1, (B, 3)), rng.normal(0, 1, 10)
+    dense = model(root, body, trans, betas)
+    ids = np.stack([rng.choice(model.num_vertices, 50, replace=False) for _ in range(B)])
+    sparse = model.forward_sparse(root, body, trans, betas, ids)
+    expect = torch.stack([dense.vertices[i, ids[i]] for i in range(B)])
+    assert (expect - sparse.vertices).abs().max() < 1e-5
+    assert (dense.joints - sparse.joints).abs().max() < 1e-5
+
+
+def test_e_rec_counts_valid_sensors_only():
+    p = torch.zeros(1, 3, 3)
+    R = torch.eye(3).expand(1, 3, 3, 3)
+    p_meas = p.clone()
+    p_meas[0, 0, 0] = 0.1
+    R_meas = R.clone()
+    R_meas[0, 1] = torch.as_tensor(aa_to_matrix(np.array([0.0, 0.0, 0.2])), dtype=torch.float32)
+    valid = torch.tensor([[True, True, False]])
+    p_meas[0, 2] = 5.0  # an invalid sensor's value must not count
+    e = e_rec(p, R, p_meas, R_meas, valid)
+    assert torch.isclose(e, torch.tensor([0.01 + 8 * np.sin(0.1) ** 2], dtype=torch.float32), rtol=1e-5).all()
+
+
+def test_e_bp_zero_inside_limits_and_quadratic_outside():
+    body = torch.zeros(2, 69)
+    assert e_bp(body)[0] == 0
+    body[1, 3 * 3] = -0.5  # left knee bent backwards by 0.4 rad beyond its bound of -0.1
+    assert torch.isclose(e_bp(body)[1], torch.tensor(0.16))
+
+
+def test_e_2d_threshold_and_geman_mcclure():
+    x = torch.zeros(1, 25, 2)
+    kp = torch.zeros(1, 25, 3)
+    kp[0, :, 0] = 3.0
+    kp[0, :10, 2] = 0.9  # confident
+    kp[0, 10:, 2] = 0.4  # below tau = 0.5: ignored
+    e = e_2d(x, kp, 0.5, 5.0, 1.0)
+    assert torch.isclose(e, torch.tensor([10 * 25 * 9 / 34]))
+    assert geman_mcclure(torch.tensor(1e8), 5.0) < 25.0  # bounded by sigma^2
+
+
+def test_smoothing_keeps_smooth_motion_and_removes_noise():
+    rng = np.random.default_rng(4)
+    T = 120
+    t = np.arange(T) / 30
+    trans = np.stack([t, 0.5 * t ** 2, np.zeros(T)], 1)  # order 2: kept exactly
+    root = np.stack([np.zeros(T), 0.8 * t, np.zeros(T)], 1)
+    body = np.tile(rng.normal(0, 0.3, 69), (T, 1))
+    clean = BodyFit(root, body, trans, np.zeros(10), "world")
+    sm = smooth_fit(clean)
+    assert np.abs(sm.trans - trans).max() < 1e-9
+    assert geodesic_deg(aa_to_matrix(sm.poses_root), aa_to_matrix(root)).max() < 0.05
+    assert geodesic_deg(aa_to_matrix(sm.poses_body.reshape(T, 23, 3)), aa_to_matrix(body.reshape(T, 23, 3))).max() < 1e-5
+    noisy = BodyFit(root, body, trans + rng.normal(0, 0.01, trans.shape), np.zeros(10), "world")
+    residual = lambda f: np.abs(f.trans - trans).mean()  # noqa: E731
+    assert residual(smooth_fit(noisy)) < 0.7 * residual(noisy)
+    with pytest.raises(ValueError, match="window"):
+        smooth_fit(BodyFit(root[:5], body[:5], trans[:5], np.zeros(10), "world"))
