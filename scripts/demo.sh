@@ -19,7 +19,8 @@ for subject in $subjects; do
   "${dagster[@]}" --select 'subject_shape,skin_to_sensor_offsets' --partition "$subject"
 done
 for sequence in $sequences; do
-  "${dagster[@]}" --select synced_streams --partition "$sequence"
+  "${dagster[@]}" --select 'synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec,stage2_fit_no_prior,stage2_smoothed' \
+    --partition "$sequence"
 done
 .venv/bin/emdb-render-frame data/raw/P0/seq01_jog_circle \
   --gt data/ground_truth/P0/seq01_jog_circle/P0_seq01_jog_circle_data.pkl --frame 90 --out docs/demo_frame.png

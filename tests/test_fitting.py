@@ -19,6 +19,7 @@ from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
 from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.errors import InputFileError
 from emdb_core.sensors.body_sensors import BodySensors
 
 STUDIO, MOVING = "seq00_arm_rotations", "seq01_jog_circle"
@@ -104,6 +105,20 @@ def test_fit_metadata(fitted):
     assert meta["stage2_fit"]["residuals_per_frame"].value.startswith("![residuals](data:image/png;base64,")
     assert {"2d", "pcl", "rec", "prior"} <= set(meta["stage2_fit"]["energies"].value.split())
     assert meta["stage2_fit"]["seconds_per_frame"].value > 0 and meta["stage1_fit"]["evaluations"].value > 0
+
+
+def test_offsets_of_other_sensors_are_rejected(sim, fitted, tmp_path):
+    out, _ = fitted
+    with np.load(out / "P0" / "skin_to_sensor_offsets.npz") as z:
+        offsets = {k: z[k] for k in z.files}
+    offsets["sensor_names"] = offsets["sensor_names"][::-1]
+    bad = tmp_path / "offsets.npz"
+    np.savez(bad, **offsets)
+    with pytest.raises(InputFileError, match="offsets.npz.*differ"):
+        load_sequence_inputs(sim.out / "P0" / STUDIO, out / "P0" / STUDIO / "synced_streams.npz",
+                             out / "P0" / "subject_shape.npz", bad)
+    with pytest.raises(InputFileError, match="file not found"):
+        load_sequence_inputs(sim.out / "P0" / STUDIO, tmp_path / "missing.npz", out / "P0" / "subject_shape.npz", bad)
 
 
 def test_fast_mode_matches_the_paper_recipe(sim, fitted):

@@ -13,21 +13,19 @@ E_S2 = λ_2D E_2D + λ_rec E*_rec + λ_prior E_prior + λ_pcl E_pcl per frame, i
   noise (measured in ``benchmarks/stage_fits.py``).
 * E_pcl uses at most ``max_points`` masked depth points per frame (chosen when loading).
 
-Initialisation (both modes): frame 0's translation is the mean of its masked depth points, its
-root the upright rotation facing the camera (every sequence starts in a T-pose facing it), its
-body pose stage 1's.
-
 Modes:
 
 * ``paper`` — the paper's recipe: frame by frame, Adam (lr 0.01, 100 iterations), each frame
   warm-started from the previous output, the closest triangles re-selected every iteration on the
-  dense mesh.
-* ``fast`` (default) — the same objective over windows of frames at once: L-BFGS (strong Wolfe)
-  on the window, a sparse body forward (only the keypoint landmarks, the joint regressor's
-  support, the sensor anchors and the triangles the depth points currently touch), closest
-  triangles re-selected at each of ``refreshes`` rounds, and the warm start replaced by a temporal
-  coupling (squared second differences of root orientation and translation, weight ``coupling``,
-  reported apart from E_S2) plus a per-frame translation guess from the depth points.
+  dense mesh. Frame 0 starts as the paper says: translation at the mean of its masked depth
+  points, root upright and facing the camera (sequences start in a T-pose facing it), body pose
+  from stage 1.
+* ``fast`` (default) — the same objective, every frame its own problem, solved ``batch`` frames at
+  a time by :func:`batched_lbfgs` (per-frame curvature history and step length); a sparse body
+  forward (:class:`FastLayout`: keypoint landmarks, sensor anchors and the triangles each frame's
+  depth points touch, joints regressed exactly), closest triangles re-selected ``refreshes``
+  times. The warm start is replaced by a per-frame initialisation from the data
+  (:func:`lifted_initialisation`), so no frame waits for another.
 """
 
 from __future__ import annotations
@@ -80,12 +78,6 @@ class Stage2Config:
         if self.mode not in MODES:
             raise ValueError(f"unknown stage 2 mode {self.mode!r}; expected one of {MODES}")
 
-    @property
-    def variant(self) -> str:
-        """'full', 'no_rec' or 'no_prior' (or 'no_rec_no_prior')."""
-        parts = [p for p, on in (("no_rec", self.use_rec), ("no_prior", self.use_prior)) if not on]
-        return "_".join(parts) or "full"
-
 
 ABLATIONS = {"full": {}, "no_rec": {"use_rec": False}, "no_prior": {"use_prior": False}}
 
@@ -98,7 +90,7 @@ def ablation(cfg: Stage2Config, name: str) -> Stage2Config:
 
 
 class FastLayout:
-    """The per-frame vertex subset of a fast-mode window: keypoint landmarks, sensor anchors, then
+    """The per-frame vertex subset of a fast-mode batch: keypoint landmarks, sensor anchors, then
     the vertices of each frame's selected triangles (padded); ``tri_local`` (B, N, 3) indexes the
     triangles' corners in that subset."""
 
@@ -235,10 +227,11 @@ def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tup
     root = matrix_to_aa(R @ R1)
     trans = np.einsum("tij,tj->ti", R, J0 + problem.s1_trans.double().cpu().numpy()) + t - J0
     ok = w.sum(1) >= min_keypoints
-    root0, trans0 = problem.initial_frame()
-    for f in range(T):
-        if not ok[f]:
-            root[f], trans[f] = (root[f - 1], trans[f - 1]) if f else (root0, trans0)
+    if not ok[0]:
+        root[0], trans[0] = problem.initial_frame()
+    for f in np.nonzero(~ok)[0]:
+        if f:
+            root[f], trans[f] = root[f - 1], trans[f - 1]
     return root, trans
 
 

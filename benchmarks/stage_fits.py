@@ -1,0 +1,122 @@
+"""Stage 1 and stage 2, ``paper`` recipe against ``fast`` mode, on one simulated sequence.
+
+Simulates (once, cached) a capture with one subject and one studio sequence of ``--seconds``
+(default 34 s = 1020 frames at 30 fps, paper noise), runs the pipeline's calibration and sync
+assets on it, then fits stage 1 and stage 2 in both modes, each in its own process so the peak
+memory (max RSS) is the mode's own. Prints one Markdown table and writes it to
+``benchmarks/results/stage_fits.md``.
+
+    .venv/bin/python benchmarks/stage_fits.py [--seconds 34] [--threads 2] [--data DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import resource
+import time
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+import torch
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation import metrics as M
+from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
+from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
+from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.sensors.body_sensors import BodySensors
+from emdb_core.synthetic.simulate import SimConfig, simulate
+
+HERE = Path(__file__).resolve().parent
+SEQ = "seq00_arm_rotations"
+
+
+def prepare(data: Path, seconds: float) -> Path:
+    """Simulate and calibrate once; returns the output root holding the calibration and sync."""
+    raw, outputs = data / "raw", data / "outputs"
+    if not (data / ".complete").is_file():
+        cfg = SimConfig(out=raw, gt_out=data / "ground_truth", subjects=1, sequences=1, seconds=seconds)
+        for step in simulate(cfg):
+            print(f"simulated {step}", flush=True)
+        instance = dg.DagsterInstance.ephemeral()
+        register(instance, raw)
+        res = {"roots": CaptureRoots(raw_root=str(raw), output_root=str(outputs)), "body_model": BodyModelResource()}
+        assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
+        for selection, key in (([em_source_offsets], None), ([subject_shape, skin_to_sensor_offsets], "P0"),
+                               ([synced_streams], f"P0_{SEQ}")):
+            assert dg.materialize(assets, selection=selection, partition_key=key, resources=res, instance=instance).success
+        (data / ".complete").touch()
+    return outputs
+
+
+def run_mode(args: tuple) -> dict:
+    """One (stage, mode) in a fresh process: fit, evaluate, report its time and peak memory."""
+    data, stage, mode, threads = args
+    torch.set_num_threads(threads)
+    out = data / "outputs" / "P0"
+    inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / SEQ / "synced_streams.npz", out / "subject_shape.npz",
+                                  out / "skin_to_sensor_offsets.npz")
+    gt = read_emdb_pickle(data / "ground_truth" / "P0" / SEQ / f"P0_{SEQ}_data.pkl")
+    sensors = BodySensors(BodyModel(inputs.gender))
+    start = time.perf_counter()
+    if stage == 1:
+        fit = fit_stage1(sensors, inputs, Stage1Config(mode=mode))
+    else:
+        with np.load(out / SEQ / "stage1_fast.npz") as z:
+            s1 = BodyFit.from_arrays({k: z[k] for k in z.files})
+        fit = fit_stage2(sensors, inputs, s1, Stage2Config(mode=mode))
+    seconds = time.perf_counter() - start
+    if stage == 1 and mode == "fast":
+        np.savez(out / SEQ / "stage1_fast.npz", **fit.arrays())
+    g = numpy_forward(sensors.model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"], gt["smpl"]["betas"])
+    p = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
+    return {"stage": stage, "mode": mode, "frames": fit.n_frames, "s_per_frame": seconds / fit.n_frames,
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "objective": fit.objective,
+            "evaluations": int(fit.stats["evaluations"]),
+            "mpjpe_pa": float(M.mpjpe_pa_mm(p["joints"], g["joints"]).mean()),
+            "mpjae_pa": float(M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"]).mean()),
+            "jitter": M.jitter(p["joints"]), "gt_jitter": M.jitter(g["joints"])}
+
+
+def table(rows: list[dict], device: str) -> str:
+    paper = {r["stage"]: r["s_per_frame"] for r in rows if r["mode"] == "paper"}
+    lines = [f"Stage fits on one simulated sequence ({rows[0]['frames']} frames, {device}); GT jitter "
+             f"{rows[0]['gt_jitter']:.1f}", "",
+             "| stage | mode | s/frame | peak RSS MB | objective | evaluations | MPJPE-PA mm | MPJAE-PA deg | "
+             "jitter 10m/s³ | speed-up |", "|" + "---|" * 10]
+    for r in rows:
+        lines.append(f"| {r['stage']} | {r['mode']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | {r['objective']:.4f} | "
+                     f"{r['evaluations']} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
+                     f"{paper[r['stage']] / r['s_per_frame']:.1f}× |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=34.0, help="sequence length (34 s = 1020 frames)")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads per run")
+    ap.add_argument("--data", type=Path, default=HERE / ".cache" / "stage_fits", help="simulated capture (cached)")
+    args = ap.parse_args()
+    prepare(args.data, args.seconds)
+    device = f"CPU, {args.threads} torch threads"
+    rows = []
+    ctx = mp.get_context("spawn")
+    for stage, mode in ((1, "fast"), (1, "paper"), (2, "fast"), (2, "paper")):  # stage 2 starts from fast stage 1
+        with ctx.Pool(1) as pool:
+            rows.append(pool.apply(run_mode, ((args.data, stage, mode, args.threads),)))
+        print(f"stage {stage} {mode}: {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
+    text = table(rows, device)
+    print(text)
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / "stage_fits.md").write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
