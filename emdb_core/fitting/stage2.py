@@ -181,13 +181,6 @@ class Stage2Problem:
         d = cam - trans
         return np.array([0.0, np.arctan2(d[0], d[2]), 0.0]), trans
 
-    def point_means(self) -> np.ndarray:
-        """Mean masked depth point per frame (T, 3), NaN without points."""
-        i = self.inputs
-        mask = np.arange(i.points_world.shape[1])[None] < i.n_points[:, None]
-        with np.errstate(invalid="ignore"):
-            return (i.points_world * mask[..., None]).sum(1) / i.n_points[:, None]
-
 
 def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame root orientation and translation (T, 3) each, from the keypoints lifted to 3D.
