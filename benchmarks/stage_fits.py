@@ -69,8 +69,7 @@ def run_mode(args: tuple) -> dict:
     if stage == 1:
         fit = fit_stage1(sensors, inputs, Stage1Config(mode=mode))
     else:
-        with np.load(out / SEQ / "stage1_fast.npz") as z:
-            s1 = BodyFit.from_arrays({k: z[k] for k in z.files})
+        s1 = BodyFit.load(out / SEQ / "stage1_fast.npz")
         fit = fit_stage2(sensors, inputs, s1, Stage2Config(mode=mode))
     seconds = time.perf_counter() - start
     if stage == 1 and mode == "fast":

@@ -7,7 +7,6 @@ files' content hashes are recorded in the metadata instead.
 """
 
 import base64
-import time
 
 import dagster as dg
 import numpy as np
@@ -44,11 +43,6 @@ def _paths(roots: CaptureRoots, key: str) -> dict:
             "offsets": roots.outputs / subject / "skin_to_sensor_offsets.npz"}
 
 
-def _load_fit(path) -> BodyFit:
-    with np.load(path, allow_pickle=False) as z:
-        return BodyFit.from_arrays({k: z[k] for k in z.files})
-
-
 def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
@@ -69,7 +63,7 @@ def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: Capt
                body_model: BodyModelResource) -> dg.MaterializeResult:
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
     p = _paths(roots, context.partition_key)
-    inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
+    inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], max_points=0)  # no depth
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
     fit = fit_stage1(BodySensors(body_model.load(inputs.gender)), inputs, Stage1Config(mode=config.mode))
     out = p["out"] / "stage1_fit.npz"
@@ -91,12 +85,11 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
                 body_model: BodyModelResource) -> dg.MaterializeResult:
         p = _paths(roots, context.partition_key)
         inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
-        s1 = _load_fit(p["out"] / "stage1_fit.npz")
+        s1 = BodyFit.load(p["out"] / "stage1_fit.npz")
         cfg = ablation(Stage2Config(mode=config.mode), variant)
         context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")
-        start = time.perf_counter()
         fit = fit_stage2(BodySensors(body_model.load(inputs.gender)), inputs, s1, cfg)
-        context.log.info(f"stage 2 {variant} done in {time.perf_counter() - start:.1f} s")
+        context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
         out = p["out"] / f"{name}.npz"
         atomic_savez(out, **fit.arrays())
         return dg.MaterializeResult(metadata={**_fit_metadata(fit, out, name), "mode": config.mode})
@@ -111,7 +104,7 @@ stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
     p = _paths(roots, context.partition_key)
-    fit = _load_fit(p["out"] / "stage2_fit.npz")
+    fit = BodyFit.load(p["out"] / "stage2_fit.npz")
     smoothed = smooth_fit(fit)
     out = p["out"] / "stage2_smoothed.npz"
     atomic_savez(out, **smoothed.arrays())

@@ -73,7 +73,8 @@ def masked_points(depth_m: np.ndarray, confidence: np.ndarray, mask: np.ndarray,
 
 
 def phone_point_clouds(seq_dir: Path, max_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, R3DReader]:
-    """Masked depth points of every frame, at most ``max_points`` each (a fixed random subset):
+    """Masked depth points of every frame, at most ``max_points`` each (a fixed random subset; 0
+    reads no depth, for stage 1):
     points (T, N, 3) [m, world], counts (T,), ``T_world_cam`` (T, 4, 4) OpenCV, and the reader."""
     r3d = R3DReader(seq_dir / "phone.r3d")
     T_world_cam = gl_to_cv_pose(r3d.meta.T_world_cam_gl)
@@ -81,7 +82,7 @@ def phone_point_clouds(seq_dir: Path, max_points: int, seed: int = 0) -> tuple[n
     rng = np.random.default_rng(seed)
     pts = np.zeros((r3d.n_frames, max_points, 3))
     counts = np.zeros(r3d.n_frames, dtype=np.int64)
-    for i in range(r3d.n_frames):
+    for i in range(r3d.n_frames if max_points > 0 else 0):
         mask = read_mask(seq_dir / "masks" / f"{i:05d}.png", (r3d.meta.height, r3d.meta.width))
         p = masked_points(r3d.depth(i), r3d.confidence(i), mask, r3d.meta.K, T_world_cam[i], size)
         if len(p) > max_points:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,6 +39,12 @@ class BodyFit:
         out.update({f"energy_{k}": v for k, v in self.energies.items()})
         out.update({f"stat_{k}": np.float64(v) for k, v in self.stats.items()})
         return out
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "BodyFit":
+        """Read an artefact written from :meth:`arrays`."""
+        with np.load(path, allow_pickle=False) as z:
+            return cls.from_arrays({k: z[k] for k in z.files})
 
     @classmethod
     def from_arrays(cls, a: dict[str, np.ndarray]) -> "BodyFit":
