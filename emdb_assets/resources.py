@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import dagster as dg
@@ -12,10 +14,14 @@ from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
 
 
 class CaptureRoots(dg.ConfigurableResource):
-    """Raw capture root (read-only to the pipeline) and the output root for artefacts."""
+    """Raw capture root (read-only to the pipeline), the output root for artefacts, the studio
+    ground truth in EMDB pickle format (the simulator's, standing in for the multi-view studio;
+    sequences without one are not evaluated against it) and external methods' predictions."""
 
     raw_root: str = os.environ.get("EMDB_RAW_ROOT", "data/raw")
     output_root: str = os.environ.get("EMDB_OUTPUT_ROOT", "data/outputs")
+    ground_truth_root: str = os.environ.get("EMDB_GT_ROOT", "data/ground_truth")
+    predictions_root: str = os.environ.get("EMDB_PREDICTIONS_ROOT", "data/predictions")
 
     @property
     def raw(self) -> Path:
@@ -24,6 +30,23 @@ class CaptureRoots(dg.ConfigurableResource):
     @property
     def outputs(self) -> Path:
         return Path(self.output_root)
+
+    @property
+    def ground_truth(self) -> Path:
+        return Path(self.ground_truth_root)
+
+    @property
+    def predictions(self) -> Path:
+        return Path(self.predictions_root)
+
+    @property
+    def release(self) -> Path:
+        """The published dataset in the EMDB layout."""
+        return self.outputs / "release"
+
+    @property
+    def reports(self) -> Path:
+        return self.outputs / "reports"
 
 
 class BodyModelResource(dg.ConfigurableResource):
@@ -40,3 +63,7 @@ class BodyModelResource(dg.ConfigurableResource):
         if self.torch_threads > 0:
             torch.set_num_threads(self.torch_threads)
         return BodyModel(gender, self.smpl_dir or None, self.device)
+
+    def loader(self) -> Callable[[str], BodyModel]:
+        """``gender -> BodyModel``, each model loaded once."""
+        return functools.lru_cache(maxsize=None)(self.load)

@@ -16,12 +16,20 @@ subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
 sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
 "${dagster[@]}" --select 'raw_capture_inventory,demo_frame_preview,em_source_offsets'
 for subject in $subjects; do
-  "${dagster[@]}" --select 'subject_shape,skin_to_sensor_offsets' --partition "$subject"
+  "${dagster[@]}" --select 'subject_shape,skin_to_sensor_offsets,phone_pose_accuracy' --partition "$subject"
 done
 for sequence in $sequences; do
-  "${dagster[@]}" --select 'synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec,stage2_fit_no_prior,stage2_smoothed' \
+  "${dagster[@]}" --select \
+    'synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec,stage2_fit_no_prior,stage2_smoothed,sequence_evaluation' \
     --partition "$sequence"
 done
+"${dagster[@]}" --select 'accuracy_report,emdb1_split,emdb2_split'
+for sequence in $sequences; do
+  "${dagster[@]}" --select 'release_sequence' --partition "$sequence"
+done
+"${dagster[@]}" --select 'emdb_release,dataset_statistics,baseline_evaluation,global_evaluation'
 .venv/bin/emdb-render-frame data/raw/P0/seq01_jog_circle \
   --gt data/ground_truth/P0/seq01_jog_circle/P0_seq01_jog_circle_data.pkl --frame 90 --out docs/demo_frame.png
-echo "demo done: artefacts under data/outputs, Dagster instance under dagster_home"
+cat data/outputs/reports/accuracy_report.md
+echo "demo done: artefacts under data/outputs (release in data/outputs/release, reports in data/outputs/reports),"
+echo "Dagster instance under dagster_home"

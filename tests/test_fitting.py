@@ -3,16 +3,12 @@ against the simulator's ground truth with the metrics of ``metrics.md``."""
 
 from __future__ import annotations
 
-import dagster as dg
 import numpy as np
 import pytest
 import torch
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
-from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
-from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
 from emdb_core.fitting.inputs import load_sequence_inputs
 from emdb_core.fitting.result import BodyFit
@@ -22,31 +18,8 @@ from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
 from emdb_core.sensors.body_sensors import BodySensors
 
-STUDIO, MOVING = "seq00_arm_rotations", "seq01_jog_circle"
+from conftest import MOVING, STUDIO
 FITS = ("stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "stage2_smoothed")
-
-
-@pytest.fixture(scope="module")
-def fitted(sim, tmp_path_factory):
-    """Calibration, sync and all fitting assets of both sequences materialised; the output root."""
-    out = tmp_path_factory.mktemp("fit_outputs")
-    instance = dg.DagsterInstance.ephemeral()
-    register(instance, sim.out)
-    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(out)),
-                 "body_model": BodyModelResource(torch_threads=2)}
-    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, *stage2_fits,
-              stage2_smoothed]
-    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
-    assert dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key="P0",
-                          resources=resources, instance=instance).success
-    events = {}
-    for seq in (STUDIO, MOVING):
-        result = dg.materialize(assets, selection=[synced_streams, stage1_fit, *stage2_fits, stage2_smoothed],
-                                partition_key=f"P0_{seq}", resources=resources, instance=instance)
-        assert result.success
-        events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
-                       for e in result.get_asset_materialization_events()}
-    return out, events
 
 
 def _joints(model, fit):
@@ -69,7 +42,7 @@ def evaluated(sim, fitted):
                 "mpjpe_pa": M.mpjpe_pa_mm(p["joints"], g["joints"]).mean(),
                 "mpjae_pa": M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"]).mean(),
                 "jitter": M.jitter(p["joints"]),
-                "root_aligned": 1000 * M.root_trajectory_error_m(p["joints"][:, 0], g["joints"][:, 0]).mean(),
+                "root_aligned": 1000 * G.root_trajectory_error_m(p["joints"][:, 0], g["joints"][:, 0]).mean(),
                 "root_world": 1000 * np.linalg.norm(p["joints"][:, 0] - g["joints"][:, 0], axis=1).mean()}
     return table
 

@@ -1,13 +1,13 @@
 """Calibration assets: the rig's source offset (once), each subject's shape and skin-to-sensor
 offsets, and each sequence's synced streams. Artefacts are ``.npz`` files under the output root."""
 
-import base64
 import json
 
 import dagster as dg
 import numpy as np
 
 from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.artefacts import png_md
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -110,7 +110,6 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg
     atomic_savez(out, **streams.arrays())
     missing = streams.em.missing_fraction
     ok = streams.sync.confidence >= 15 and missing < 0.2
-    plot = base64.b64encode(clap_plot_png(streams)).decode()
     return dg.MaterializeResult(
         metadata={"path": dg.MetadataValue.path(str(out)), "clock_offset_s": streams.sync.offset_s,
                   "clap_audio_s": streams.sync.audio.time_s, "clap_em_s": streams.sync.em.time_s,
@@ -118,6 +117,6 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg
                   "keypoint_frames_with_several_people": streams.keypoints.choices,
                   "keypoint_frames_without_detection": streams.keypoints.empty,
                   "frames": len(streams.em.frame_times_s),
-                  "clap_alignment": dg.MetadataValue.md(f"![clap](data:image/png;base64,{plot})")},
+                  "clap_alignment": png_md(clap_plot_png(streams), "clap")},
         check_results=[dg.AssetCheckResult(check_name="clap_and_packets", passed=bool(ok), metadata={
             "clap_confidence": streams.sync.confidence, "missing_fraction": missing})])

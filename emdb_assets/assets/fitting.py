@@ -6,14 +6,13 @@ these per-sequence assets awaits the subject-to-sequence partition mapping (issu
 files' content hashes are recorded in the metadata instead.
 """
 
-import base64
-
 import dagster as dg
 import numpy as np
 
+from emdb_assets.artefacts import png_md, sequence_paths
 from emdb_assets.assets.calibration import synced_streams
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import sequence_partitions, split_sequence_key
+from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_savez
 from emdb_core.fitting.inputs import load_sequence_inputs
@@ -35,14 +34,6 @@ class FitConfig(dg.Config):
     max_points: int = 400
 
 
-def _paths(roots: CaptureRoots, key: str) -> dict:
-    subject, sequence = split_sequence_key(key)
-    out = roots.outputs / subject / sequence
-    return {"raw": roots.raw / subject / sequence, "out": out, "synced": out / "synced_streams.npz",
-            "shape": roots.outputs / subject / "subject_shape.npz",
-            "offsets": roots.outputs / subject / "skin_to_sensor_offsets.npz"}
-
-
 def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
@@ -52,9 +43,8 @@ def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
             "energies": markdown_table(["term", "sum", "mean per frame", "max"], rows),
             **{k: float(v) for k, v in fit.stats.items()}}
     if series:
-        png = base64.b64encode(line_plot_png(series, f"{title}: weighted terms per frame (each scaled to its range)",
-                                             "frame")).decode()
-        meta["residuals_per_frame"] = dg.MetadataValue.md(f"![residuals](data:image/png;base64,{png})")
+        meta["residuals_per_frame"] = png_md(line_plot_png(series, f"{title}: weighted terms per frame (each scaled "
+                                                           "to its range)", "frame"), "residuals")
     return meta
 
 
@@ -62,7 +52,7 @@ def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                body_model: BodyModelResource) -> dg.MaterializeResult:
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
-    p = _paths(roots, context.partition_key)
+    p = sequence_paths(roots, context.partition_key)
     inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], max_points=0)  # no depth
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
     fit = fit_stage1(BodySensors(body_model.load(inputs.gender)), inputs, Stage1Config(mode=config.mode))
@@ -83,7 +73,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                 body_model: BodyModelResource) -> dg.MaterializeResult:
-        p = _paths(roots, context.partition_key)
+        p = sequence_paths(roots, context.partition_key)
         inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
         s1 = BodyFit.load(p["out"] / "stage1_fit.npz")
         cfg = ablation(Stage2Config(mode=config.mode), variant)
@@ -103,7 +93,7 @@ stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 @dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[stage2_fits[0]])
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    p = _paths(roots, context.partition_key)
+    p = sequence_paths(roots, context.partition_key)
     fit = BodyFit.load(p["out"] / "stage2_fit.npz")
     smoothed = smooth_fit(fit)
     out = p["out"] / "stage2_smoothed.npz"
@@ -115,3 +105,7 @@ def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> d
         "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - fit.trans).mean()),
         "frame_to_frame_step_mm_before": 1000 * float(raw_step.mean()),
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})
+
+
+FIT_ASSETS = [stage1_fit, *stage2_fits, stage2_smoothed]
+FIT_NAMES = [a.key.to_user_string() for a in FIT_ASSETS]

@@ -1,11 +1,11 @@
 """Raw-capture assets: the validated inventory of the raw root and a demo-frame preview."""
 
 
-import base64
 import json
 
 import dagster as dg
 
+from emdb_assets.artefacts import png_md
 from emdb_assets.metadata import markdown_table
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_json
@@ -45,11 +45,10 @@ def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
     panel = preview_frame(seq_dir, None, frame)
     out = roots.outputs / "previews" / f"{first['subject']}_{first['sequence']}_{frame:05d}.png"
     write_image(out, panel)
-    png = base64.b64encode(out.read_bytes()).decode()
     model = body_model.load()
     context.log.info(f"preview written to {out}; body model source: {model.source} ({model.path})")
     return dg.MaterializeResult(metadata={
         "preview": dg.MetadataValue.path(str(out)),
-        "image": dg.MetadataValue.md(f"![preview](data:image/png;base64,{png})"),
+        "image": png_md(out.read_bytes(), "preview"),
         "body_model": model.source,
     })

@@ -26,7 +26,7 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 from emdb_core.body import procedural
 from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
 from emdb_core.body.posed_subset import JointBlend, PosedSubset
-from emdb_core.body.skeleton import NUM_JOINTS, PARENTS
+from emdb_core.body.skeleton import NUM_JOINTS
 
 GENDERS = ("neutral", "male", "female")
 SMPL_DIR_ENV = "EMDB_SMPL_DIR"
@@ -160,11 +160,14 @@ class BodyModel(torch.nn.Module):
 
 def numpy_forward(model: BodyModel, poses_root: np.ndarray, poses_body: np.ndarray, trans: np.ndarray,
                   betas: np.ndarray | None = None, batch: int = 512) -> dict[str, np.ndarray]:
-    """Dense forward in batches without gradients; returns float64 numpy arrays."""
+    """Dense forward in batches without gradients; ``betas`` (10,) shared or (B, 10) per frame;
+    returns float64 numpy arrays."""
     outs: dict[str, list[np.ndarray]] = {"vertices": [], "joints": [], "rot_global": []}
+    per_frame = betas is not None and np.ndim(betas) == 2
     with torch.no_grad():
         for s in range(0, len(poses_root), batch):
-            o = model(poses_root[s:s + batch], poses_body[s:s + batch], trans[s:s + batch], betas)
+            b = betas[s:s + batch] if per_frame else betas
+            o = model(poses_root[s:s + batch], poses_body[s:s + batch], trans[s:s + batch], b)
             for k in outs:
                 outs[k].append(getattr(o, k).double().cpu().numpy())
     return {k: np.concatenate(v) for k, v in outs.items()}

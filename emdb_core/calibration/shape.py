@@ -71,7 +71,7 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
     dt = torch.float32
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(scan_vertices), min(n_scan_points, len(scan_vertices)), replace=False)
-    scan_p, scan_n = scan_vertices[pick], scan_normals[pick]
+    scan_p = scan_vertices[pick]
     scan_tree = cKDTree(scan_vertices)
     kp_ok = np.isfinite(kp3d[:, 0])
     kp_t = torch.as_tensor(np.nan_to_num(kp3d), dtype=dt)

@@ -1,5 +1,6 @@
-"""Pose metrics of ``metrics.md``, vectorised over frames. Inputs in metres and rotation matrices,
-outputs per frame in the unit named by the function (mm, deg); jitter per sequence.
+"""Camera-relative and accuracy pose metrics of ``metrics.md``, vectorised over frames. Inputs in
+metres and rotation matrices, outputs per frame in the unit named by the function (mm, deg, m/s²);
+jitter per sequence. Global (trajectory) metrics live in :mod:`global_metrics`.
 
 Shapes: joints (T, 24, 3), vertices (T, V, 3), global joint rotations (T, 24, 3, 3).
 """
@@ -37,6 +38,26 @@ def mpjpe_pa_mm(pred_joints: np.ndarray, gt_joints: np.ndarray) -> np.ndarray:
     return 1000 * np.linalg.norm(apply_similarity(s, R, t, pred_joints) - gt_joints, axis=-1).mean(-1)
 
 
+def mve_mm(pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray) -> np.ndarray:
+    """Per-frame mean vertex error after pelvis alignment (each by its own joints) (T,) [mm]."""
+    d = pelvis_align(pred_verts, pred_joints) - pelvis_align(gt_verts, gt_joints)
+    return 1000 * np.linalg.norm(d, axis=-1).mean(-1)
+
+
+def mve_pa_mm(pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray) -> np.ndarray:
+    """Per-frame mean vertex error after the Procrustes transform fitted on the joints (T,) [mm]."""
+    s, R, t = procrustes(pred_joints, gt_joints)
+    return 1000 * np.linalg.norm(apply_similarity(s, R, t, pred_verts) - gt_verts, axis=-1).mean(-1)
+
+
+def accel_error_m_s2(pred_joints: np.ndarray, gt_joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
+    """Per-frame mean over joints of ||a_pred - a_gt|| with a the second difference × fps² of the
+    pelvis-aligned joints (T-2,) [m/s²]; frame k is centred on input frame k+1."""
+    p, g = pelvis_align(pred_joints, pred_joints), pelvis_align(gt_joints, gt_joints)
+    acc = lambda x: (x[2:] - 2 * x[1:-1] + x[:-2]) * fps ** 2  # noqa: E731
+    return np.linalg.norm(acc(p) - acc(g), axis=-1).mean(-1)
+
+
 def mpjae_deg(pred_rot: np.ndarray, gt_rot: np.ndarray, align_R: np.ndarray | None = None) -> np.ndarray:
     """Per-frame mean geodesic angle of the global rotations of :data:`MPJAE_JOINTS` (T,) [deg];
     ``align_R`` (T, 3, 3) left-multiplies the prediction first (the PA variant)."""
@@ -57,9 +78,3 @@ def jitter(joints: np.ndarray, fps: float = 30.0) -> float:
     x[:, list(JITTER_ZEROED_JOINTS)] = 0.0
     jerk = x[3:] - 3 * x[2:-1] + 3 * x[1:-2] - x[:-3]
     return float(np.linalg.norm(jerk, axis=-1).mean() * fps ** 3 / 10.0)
-
-
-def root_trajectory_error_m(pred_root: np.ndarray, gt_root: np.ndarray) -> np.ndarray:
-    """Per-frame root distance (T,) [m] after one rigid alignment (no scale) of the trajectory."""
-    s, R, t = umeyama(pred_root, gt_root, scale=False)
-    return np.linalg.norm(apply_similarity(s, R, t, pred_root) - gt_root, axis=-1)

@@ -34,18 +34,26 @@ def discover_sequences(raw_root: Path) -> list[tuple[str, str]]:
     return sorted((p.parent.parent.name, p.parent.name) for p in raw_root.glob("*/*/phone.r3d"))
 
 
-def inspect_sequence(raw_root: Path, subject: str, sequence: str) -> SequenceEntry:
-    """Open every raw file of one sequence with its reader (raises InputFileError on bad input)."""
-    seq = Path(raw_root) / subject / sequence
+def sequence_meta(seq: Path) -> dict:
+    """A raw sequence's ``meta.json`` (``location``, ``activity`` default to "unknown", "")."""
     try:
         meta = json.loads((seq / "meta.json").read_text())
     except (OSError, ValueError) as exc:
         raise InputFileError(seq / "meta.json", f"unreadable sequence metadata ({exc})") from None
+    if not isinstance(meta, dict):
+        raise InputFileError(seq / "meta.json", "expected a JSON object")
+    return {**meta, "location": str(meta.get("location", "unknown")), "activity": str(meta.get("activity", ""))}
+
+
+def inspect_sequence(raw_root: Path, subject: str, sequence: str) -> SequenceEntry:
+    """Open every raw file of one sequence with its reader (raises InputFileError on bad input)."""
+    seq = Path(raw_root) / subject / sequence
+    meta = sequence_meta(seq)
     r3d = R3DReader(seq / "phone.r3d")
     em = read_em_log(seq / "em.parquet")
     audio, rate = read_wav(seq / "audio.wav")
     kps = read_openpose_folder(seq / "keypoints", r3d.n_frames)
-    return SequenceEntry(subject, sequence, str(meta.get("location", "unknown")), str(meta.get("activity", "")),
+    return SequenceEntry(subject, sequence, meta["location"], meta["activity"],
                          r3d.n_frames, len(em.timestamp_s), len(em.sensor_names), len(audio) / rate,
                          sum(1 for k in kps if k))
 

@@ -36,18 +36,23 @@ def write_emdb_pickle(path: str | os.PathLike, data: dict[str, Any]) -> None:
     atomic_write(path, lambda fh: pickle.dump(data, fh, protocol=4))
 
 
-def read_emdb_pickle(path: str | os.PathLike) -> dict[str, Any]:
-    """Load an EMDB pickle allowing only numpy/builtin types."""
+def read_restricted_pickle(path: str | os.PathLike) -> Any:
+    """Load a pickle allowing only numpy/builtin types (EMDB releases, HybrIK outputs)."""
     path = Path(path)
     if not path.is_file():
         raise InputFileError(path, "file not found")
     try:
         with open(path, "rb") as fh:
-            data = _SafeUnpickler(fh, encoding="latin1").load()
+            return _SafeUnpickler(fh, encoding="latin1").load()
     except Exception as exc:  # noqa: BLE001
-        raise InputFileError(path, f"cannot load EMDB pickle ({type(exc).__name__}: {exc})") from None
+        raise InputFileError(path, f"cannot load pickle ({type(exc).__name__}: {exc})") from None
+
+
+def read_emdb_pickle(path: str | os.PathLike) -> dict[str, Any]:
+    """Load an EMDB pickle (restricted to numpy/builtin types) and check it is a dict."""
+    data = read_restricted_pickle(path)
     if not isinstance(data, dict):
-        raise InputFileError(path, "expected a dict")
+        raise InputFileError(Path(path), "expected a dict")
     return data
 
 

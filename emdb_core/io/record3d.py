@@ -19,6 +19,7 @@ import lzfse
 import numpy as np
 
 from emdb_core.atomic import atomic_path
+from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid
 from emdb_core.geometry.rotations import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from emdb_core.io.errors import InputFileError
 
@@ -91,6 +92,15 @@ class R3DWriter:
             self._ctx = None
 
 
+def poses_to_matrices(poses: np.ndarray) -> np.ndarray:
+    """Record3D/ARKit poses (N, 7) ``[qx, qy, qz, qw, tx, ty, tz]`` to camera-to-world (N, 4, 4)
+    in ARKit's (OpenGL) camera convention."""
+    T = np.tile(np.eye(4), (len(poses), 1, 1))
+    T[:, :3, :3] = quat_wxyz_to_matrix(np.concatenate([poses[:, 3:4], poses[:, :3]], axis=1))
+    T[:, :3, 3] = poses[:, 4:]
+    return T
+
+
 class R3DReader:
     """Validated access to an ``.r3d`` archive or its unzipped folder."""
 
@@ -135,15 +145,20 @@ class R3DReader:
             raise InputFileError(self.path, f"poses must be finite (N, 7), got {poses.shape}", "metadata.poses")
         if min(w, h, dw, dh) <= 0 or fps <= 0 or not np.all(np.isfinite(K)):
             raise InputFileError(self.path, "non-positive sizes/fps or non-finite K", "metadata")
-        T = np.tile(np.eye(4), (len(poses), 1, 1))
-        T[:, :3, :3] = quat_wxyz_to_matrix(np.concatenate([poses[:, 3:4], poses[:, :3]], axis=1))
-        T[:, :3, 3] = poses[:, 4:]
-        return R3DMeta(K, w, h, dw, dh, fps, T)
+        return R3DMeta(K, w, h, dw, dh, fps, poses_to_matrices(poses))
+
+    def T_cam_world(self) -> np.ndarray:
+        """World-to-camera extrinsics (T, 4, 4) in OpenCV convention from the ARKit poses."""
+        return invert_rigid(gl_to_cv_pose(self.meta.T_world_cam_gl))
+
+    def rgb_jpeg(self, i: int) -> bytes:
+        """The stored JPEG bytes of frame ``i``, unchanged."""
+        return self._read(f"rgbd/{i}.jpg")
 
     def rgb(self, i: int) -> np.ndarray:
         """RGB frame ``i`` (h, w, 3) uint8."""
         name = f"rgbd/{i}.jpg"
-        img = cv2.imdecode(np.frombuffer(self._read(name), np.uint8), cv2.IMREAD_COLOR)
+        img = cv2.imdecode(np.frombuffer(self.rgb_jpeg(i), np.uint8), cv2.IMREAD_COLOR)
         if img is None or img.shape[:2] != (self.meta.height, self.meta.width):
             raise InputFileError(self.path, "undecodable or wrongly sized JPEG", name)
         return img[..., ::-1]

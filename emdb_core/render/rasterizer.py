@@ -92,7 +92,8 @@ def _raster_chunk(chunk, s, tri_uv, tri_z, area, lo, hi, width, zbuf, best_face,
     # perspective-correct barycentrics
     zt = tri_z[chunk]
     q = np.stack([w0 / zt[:, 0:1], w1 / zt[:, 1:2], w2 / zt[:, 2:3]], axis=-1)
-    depth = 1.0 / q.sum(axis=-1)
+    with np.errstate(divide="ignore"):  # pixels outside a triangle: their depth is never used
+        depth = 1.0 / q.sum(axis=-1)
     f_i, p_i = np.nonzero(inside)
     pix = py[f_i, p_i] * width + px[f_i, p_i]
     d = depth[f_i, p_i]

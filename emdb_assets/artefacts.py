@@ -1,0 +1,57 @@
+"""Where each partition's artefacts and inputs live, and small readers shared by the asset modules."""
+
+import base64
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+
+from emdb_assets.partitions import sequence_partitions, split_sequence_key
+from emdb_assets.resources import CaptureRoots
+from emdb_core.evaluation.smpl_sequence import SmplSequence
+from emdb_core.fitting.result import BodyFit
+from emdb_core.ingest.inventory import sequence_meta
+from emdb_core.io.errors import InputFileError
+
+
+def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
+    """Paths of one sequence partition: its raw folder, its output folder and artefacts, its
+    subject's calibration artefacts, its ground-truth pickle and its release folder."""
+    subject, sequence = split_sequence_key(key)
+    out = roots.outputs / subject / sequence
+    return {"raw": roots.raw / subject / sequence, "out": out, "synced": out / "synced_streams.npz",
+            "shape": roots.outputs / subject / "subject_shape.npz",
+            "offsets": roots.outputs / subject / "skin_to_sensor_offsets.npz",
+            "ground_truth": roots.ground_truth / subject / sequence / f"{subject}_{sequence}_data.pkl",
+            "evaluation": out / "sequence_evaluation.parquet", "release": roots.release / subject / sequence}
+
+
+def png_md(png: bytes, alt: str) -> dg.MetadataValue:
+    return dg.MetadataValue.md(f"![{alt}](data:image/png;base64,{base64.b64encode(png).decode()})")
+
+
+def subject_gender(roots: CaptureRoots, key: str) -> str:
+    path = sequence_paths(roots, key)["shape"]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["gender"])
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found: materialise subject_shape first") from None
+
+
+def fit_sequence(roots: CaptureRoots, key: str, fit_name: str) -> SmplSequence:
+    """A fit artefact of one sequence as an :class:`SmplSequence` with the subject's gender."""
+    path = sequence_paths(roots, key)["out"] / f"{fit_name}.npz"
+    if not path.is_file():
+        raise InputFileError(path, f"file not found: materialise {fit_name} for {key} first")
+    fit = BodyFit.load(path)
+    return SmplSequence(fit.poses_root, fit.poses_body, fit.trans, fit.betas, subject_gender(roots, key), fit.frame)
+
+
+def sequence_keys(context: dg.AssetExecutionContext) -> list[str]:
+    return sorted(context.instance.get_dynamic_partitions(sequence_partitions.name))
+
+
+def location(roots: CaptureRoots, key: str) -> str:
+    subject, sequence = split_sequence_key(key)
+    return sequence_meta(roots.raw / subject / sequence)["location"]

@@ -1,0 +1,190 @@
+"""Release assets: the EMDB1/EMDB2 splits (computed criteria), each sequence's release folder in
+the EMDB format, the release index (read back with the public evaluation code's loading logic)
+and the dataset statistics.
+
+The released reference is :data:`RELEASED_FIT`, the final fit available: the smoothed stage 2
+until stage 3 lands (then ``emp_fit``).
+"""
+
+import json
+
+import cv2
+import dagster as dg
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from emdb_assets.artefacts import fit_sequence, location, png_md, sequence_keys, sequence_paths
+from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.assets.fitting import stage2_smoothed
+from emdb_assets.metadata import markdown_table
+from emdb_assets.partitions import sequence_key, sequence_partitions, split_sequence_key
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.atomic import atomic_path, atomic_write_bytes, atomic_write_json
+from emdb_core.evaluation.smpl_sequence import pose
+from emdb_core.geometry.camera import project
+from emdb_core.ingest.fingerprint import file_sha256
+from emdb_core.ingest.inventory import sequence_meta
+from emdb_core.io.errors import InputFileError
+from emdb_core.io.images import read_image
+from emdb_core.io.record3d import R3DReader
+from emdb_core.release.export import export_sequence, release_record
+from emdb_core.release.reader import load_sequence, reference_sequence, sequence_roots
+from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
+from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
+from emdb_core.release.visibility import mask_visibility
+from emdb_core.render.plots import histogram_png
+
+RELEASED_FIT = stage2_smoothed.key.to_user_string()
+SPLITS_FILE = "emdb_splits.parquet"
+
+
+class SplitsConfig(dg.Config):
+    """The documented criteria of :mod:`emdb_core.release.splits`."""
+
+    emdb1_fraction: float = SplitConfig.emdb1_fraction
+    min_root_path_m: float = SplitConfig.min_root_path_m
+    min_camera_path_m: float = SplitConfig.min_camera_path_m
+
+
+def read_split_members(roots: CaptureRoots, split: str) -> list[str]:
+    """Sequence keys in ``split`` ("emdb1" or "emdb2") from the splits table."""
+    path = roots.reports / SPLITS_FILE
+    try:
+        t = pq.read_table(path).to_pydict()
+    except FileNotFoundError:
+        raise InputFileError(path, "file not found: materialise emdb1_split/emdb2_split first") from None
+    return [name for name, member in zip(t["name"], t[split]) if member]
+
+
+@dg.multi_asset(group_name="release", specs=[
+    dg.AssetSpec("emdb1_split", deps=[stage2_smoothed, synced_streams], code_version="1",
+                 description="EMDB1: the most challenging in-the-wild sequences by a computed difficulty score."),
+    dg.AssetSpec("emdb2_split", deps=[stage2_smoothed, synced_streams], code_version="1",
+                 description="EMDB2: in-the-wild sequences with meaningful global trajectories.")])
+def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
+                body_model: BodyModelResource):
+    """Both splits from one table of per-sequence criteria (``reports/emdb_splits.parquet``)."""
+    cfg = SplitConfig(config.emdb1_fraction, config.min_root_path_m, config.min_camera_path_m)
+    model_for = body_model.loader()
+    features = []
+    for key in sequence_keys(context):
+        p = sequence_paths(roots, key)
+        seq = fit_sequence(roots, key, RELEASED_FIT)
+        r3d = R3DReader(p["raw"] / "phone.r3d")
+        with np.load(p["synced"], allow_pickle=False) as z:
+            keypoints = z["keypoints_2d"]
+        features.append(sequence_features(key, location(roots, key), seq.poses_body, pose(seq, model_for).joints,
+                                          r3d.T_cam_world(), keypoints, r3d.meta.fps, cfg))
+    rows = choose_splits(features, cfg)
+    out = roots.reports / SPLITS_FILE
+    with atomic_path(out) as tmp:
+        pq.write_table(pa.Table.from_pylist(rows), tmp)
+    header = ["name", "location", "difficulty", "pose_spread_rad", "occlusion", "local_speed_m_s", "root_path_m",
+              "camera_path_m", "emdb1", "emdb2"]
+    table = markdown_table(header, [[r[h] for h in header] for r in rows])
+    for split in ("emdb1", "emdb2"):
+        members = [r for r in rows if r[split]]
+        yield dg.MaterializeResult(asset_key=f"{split}_split", metadata={
+            "sequences": len(members), "frames": sum(r["n_frames"] for r in members),
+            "members": ", ".join(r["name"] for r in members) or "none", "criteria": table,
+            "path": dg.MetadataValue.path(str(out))})
+
+
+@dg.asset(group_name="release", code_version="1", partitions_def=sequence_partitions,
+          deps=[stage2_smoothed, "emdb1_split", "emdb2_split"])
+def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots,
+                     body_model: BodyModelResource) -> dg.MaterializeResult:
+    """The sequence's EMDB release folder: ``images/%05d.jpg``, ``{name}_data.pkl`` (the released
+    fit in the phone's world, ARKit cameras, kp2d from its joints, visibility from the masks, the
+    split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it)."""
+    key = context.partition_key
+    subject, sequence = split_sequence_key(key)
+    p = sequence_paths(roots, key)
+    seq = fit_sequence(roots, key, RELEASED_FIT)
+    model = body_model.load(seq.gender)
+    r3d = R3DReader(p["raw"] / "phone.r3d")
+    good, bboxes, _ = mask_visibility(p["raw"] / "masks", r3d.n_frames, (r3d.meta.height, r3d.meta.width))
+    flags = {split: key in read_split_members(roots, split) for split in ("emdb1", "emdb2")}
+    record = release_record(key, seq, pose(seq, body_model.loader()).joints, r3d.meta.K, r3d.T_cam_world(),
+                            (r3d.meta.width, r3d.meta.height), good, bboxes, flags["emdb1"], flags["emdb2"])
+
+    def progress(i: int, n: int) -> None:
+        if i % 100 == 0 or i == n:
+            context.log.info(f"{key}: overlay video frame {i}/{n}")
+
+    folder = export_sequence(roots.release, subject, sequence, record, r3d, model, progress)
+    mid = record["n_frames"] // 2
+    ok, png = cv2.imencode(".png", read_image(folder / "images" / f"{mid:05d}.jpg")[..., ::-1])
+    return dg.MaterializeResult(metadata={
+        "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
+        **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
+        "middle_frame": png_md(png.tobytes(), "release frame")})
+
+
+def kp2d_reprojection_px(data: dict, model_for) -> float:
+    """Largest distance [px] between a record's ``kp2d`` and its SMPL joints reprojected with its
+    own camera (good frames)."""
+    seq, T_cam_world = reference_sequence(data)
+    joints = pose(seq, model_for).transformed(T_cam_world).joints
+    good = data["good_frames_mask"]
+    if not good.any():
+        return 0.0
+    return float(np.linalg.norm(project(data["camera"]["intrinsics"], joints[good]) - data["kp2d"][good], axis=-1).max())
+
+
+@dg.asset(group_name="release", code_version="1", deps=[release_sequence],
+          check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True)])
+def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
+                 body_model: BodyModelResource) -> dg.MaterializeResult:
+    """The whole release read back as the public EMDB evaluation code reads it (``*/*/*_data.pkl``,
+    split flags from the pickles), checked against ``formats.md``; ``release/index.json`` lists it."""
+    model_for = body_model.loader()
+    expected = set(sequence_keys(context))
+    index, worst = [], 0.0
+    for folder in sequence_roots(roots.release):
+        data = load_sequence(folder)
+        name = sequence_key(folder.parent.name, folder.name)
+        if name not in expected:
+            continue
+        err = kp2d_reprojection_px(data, model_for)
+        worst = max(worst, err)
+        pkl = folder / f"{name}_data.pkl"
+        index.append({"name": name, "n_frames": data["n_frames"], "good_frames": int(data["good_frames_mask"].sum()),
+                      "emdb1": data["emdb1"], "emdb2": data["emdb2"], "gender": data["gender"],
+                      "kp2d_max_error_px": err, "sha256": file_sha256(pkl)})
+    missing = expected - {r["name"] for r in index}
+    if missing:
+        raise InputFileError(roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence")
+    atomic_write_json(roots.release / "index.json", index)
+    splits = {s: [r for r in index if r[s]] for s in ("emdb1", "emdb2")}
+    return dg.MaterializeResult(
+        metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),
+                  **{f"{s}_sequences": len(v) for s, v in splits.items()},
+                  **{f"{s}_frames": sum(r["n_frames"] for r in v) for s, v in splits.items()},
+                  "index": markdown_table(list(index[0]) if index else [], [list(r.values()) for r in index]),
+                  "path": dg.MetadataValue.path(str(roots.release))},
+        check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < 0.5,
+                                           metadata={"max_error_px": worst})])
+
+
+@dg.asset(group_name="release", code_version="1", deps=[emdb_release])
+def dataset_statistics(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+    """Paper Table 2 and the per-subject sequence tables of the release: subjects, sequences,
+    minutes, frames per location and gender, and the sequence-length distribution."""
+    index = json.loads((roots.release / "index.json").read_text())
+    infos = []
+    for r in index:
+        subject, sequence = split_sequence_key(r["name"])
+        meta = sequence_meta(roots.raw / subject / sequence)
+        infos.append(SequenceInfo(subject, sequence, meta["location"], meta["activity"], r["n_frames"],
+                                  float(meta.get("fps", 30.0)), r["gender"]))
+    stats = release_statistics(infos)
+    md = statistics_markdown(infos, stats)
+    atomic_write_json(roots.reports / "dataset_statistics.json", stats)
+    atomic_write_bytes(roots.reports / "dataset_statistics.md", md.encode())
+    hist = histogram_png(np.array([i.seconds for i in infos]), min(10, max(len(infos), 1)), "sequence lengths", "s")
+    return dg.MaterializeResult(metadata={
+        "statistics": dg.MetadataValue.md(md), "subjects": stats["subjects"], "sequences": stats["sequences"],
+        "minutes": stats["minutes"], "sequence_length_histogram": png_md(hist, "sequence lengths"),
+        "path": dg.MetadataValue.path(str(roots.reports / "dataset_statistics.md"))})

@@ -1,0 +1,48 @@
+"""One prediction against one reference record (an EMDB release pickle, or the simulator's ground
+truth in the same format) under each protocol; only the record's good frames are evaluated."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from emdb_core.evaluation.protocols import SequenceMetrics, accuracy_metrics, camera_relative_metrics, global_metrics
+from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose
+from emdb_core.release.reader import reference_sequence
+
+
+def _good(reference: dict[str, Any], pred: SmplSequence) -> tuple[np.ndarray, SmplSequence, np.ndarray]:
+    ref, T_cam_world = reference_sequence(reference)
+    if pred.n_frames != ref.n_frames:
+        raise ValueError(f"{reference['name']}: prediction has {pred.n_frames} frames, reference {ref.n_frames}")
+    good = np.asarray(reference["good_frames_mask"], bool)
+    return good, ref.select(good), T_cam_world[good]
+
+
+def evaluate_camera_relative(reference: dict[str, Any], pred_cam: SmplSequence, model_for: ModelFor,
+                             ignore_trans: bool = True) -> SequenceMetrics:
+    """EMDB1 protocol. ``ignore_trans`` zeroes the predicted translation as the public evaluation
+    engine does (only jitter changes: every other metric aligns the pelvis or by Procrustes)."""
+    if pred_cam.frame != "camera":
+        raise ValueError(f"{reference['name']}: the camera-relative protocol needs a camera-frame prediction")
+    good, ref, T_cam_world = _good(reference, pred_cam)
+    pred = pred_cam.select(good)
+    if ignore_trans:
+        pred.trans = np.zeros_like(pred.trans)
+    return camera_relative_metrics(reference["name"], pose(pred, model_for),
+                                   pose(ref, model_for).transformed(T_cam_world))
+
+
+def evaluate_accuracy(reference: dict[str, Any], pred: SmplSequence, model_for: ModelFor) -> SequenceMetrics:
+    """Paper Table 1 protocol (frame-invariant)."""
+    good, ref, _ = _good(reference, pred)
+    return accuracy_metrics(reference["name"], pose(pred.select(good), model_for), pose(ref, model_for))
+
+
+def evaluate_global(reference: dict[str, Any], pred_world: SmplSequence, model_for: ModelFor) -> SequenceMetrics:
+    """EMDB2 protocols on world trajectories."""
+    if pred_world.frame != "world":
+        raise ValueError(f"{reference['name']}: the global protocols need a world-frame prediction")
+    good, ref, _ = _good(reference, pred_world)
+    return global_metrics(reference["name"], pose(pred_world.select(good), model_for), pose(ref, model_for))

@@ -1,0 +1,82 @@
+"""Reading an EMDB release the way the public EMDB evaluation code does: find ``*/*/*_data.pkl``
+under the root, keep a split by the pickle's own flag, load ``{subject}_{sequence}_data.pkl`` from
+each sequence folder, and build the reference SMPL sequence (root and body poses, betas repeated
+per frame, world translation) with the world-to-camera extrinsics. Pickles load restricted to
+numpy/builtin types, and every record is checked against ``formats.md``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emdb_core.evaluation.smpl_sequence import SmplSequence
+from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.errors import InputFileError
+
+GENDERS = ("female", "male", "neutral")
+SPLITS = ("emdb1", "emdb2")
+
+
+def check_record(path: Path, d: dict[str, Any]) -> None:
+    """Raise :class:`InputFileError` unless ``d`` has the keys, types and shapes of ``formats.md``."""
+    def need(ok: bool, what: str) -> None:
+        if not ok:
+            raise InputFileError(path, what)
+
+    missing = {"gender", "name", "emdb1", "emdb2", "n_frames", "good_frames_mask", "camera", "smpl", "kp2d",
+               "bboxes"} - set(d)
+    need(not missing, f"missing keys {sorted(missing)}")
+    n = d["n_frames"]
+    need(isinstance(n, int) and n > 0, f"n_frames must be a positive int, got {n!r}")
+    need(d["gender"] in GENDERS, f"gender must be one of {GENDERS}, got {d['gender']!r}")
+    need(isinstance(d["name"], str) and isinstance(d["emdb1"], bool) and isinstance(d["emdb2"], bool),
+         "name must be a str, emdb1/emdb2 bools")
+    arrays = {("good_frames_mask",): ((n,), np.bool_), ("camera", "intrinsics"): ((3, 3), None),
+              ("camera", "extrinsics"): ((n, 4, 4), None), ("smpl", "poses_root"): ((n, 3), None),
+              ("smpl", "poses_body"): ((n, 69), None), ("smpl", "trans"): ((n, 3), None), ("smpl", "betas"): ((10,), None),
+              ("kp2d",): ((n, 24, 2), None), ("bboxes", "bboxes"): ((n, 4), None)}
+    for keys, (shape, dtype) in arrays.items():
+        a = d
+        for k in keys:
+            need(isinstance(a, dict) and k in a, f"missing key {'.'.join(keys)}")
+            a = a[k]
+        name = ".".join(keys)
+        need(isinstance(a, np.ndarray) and a.shape == shape, f"{name} must be an array {shape}, got "
+                                                             f"{getattr(a, 'shape', type(a).__name__)}")
+        if dtype is not None:
+            need(a.dtype == dtype, f"{name} must be {np.dtype(dtype)}, got {a.dtype}")
+        else:
+            need(np.issubdtype(a.dtype, np.floating) and bool(np.all(np.isfinite(a))), f"{name} must be finite floats")
+    need(isinstance(d["camera"].get("width"), int) and isinstance(d["camera"].get("height"), int),
+         "camera.width/height must be ints")
+    need(isinstance(d["bboxes"].get("invalid_idxs"), np.ndarray), "bboxes.invalid_idxs must be an array")
+
+
+def sequence_roots(root: Path, split: str | None = None) -> list[Path]:
+    """Sequence folders holding a ``*_data.pkl`` under ``root`` (sorted), those of ``split`` only if given."""
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+    roots = []
+    for pkl in sorted(root.glob("*/*/*_data.pkl")):
+        if split is None or load_sequence(pkl.parent)[split]:
+            roots.append(pkl.parent)
+    return roots
+
+
+def load_sequence(sequence_root: Path) -> dict[str, Any]:
+    """The checked record ``{subject}_{sequence}_data.pkl`` of a sequence folder."""
+    path = sequence_root / f"{sequence_root.parent.name}_{sequence_root.name}_data.pkl"
+    data = read_emdb_pickle(path)
+    check_record(path, data)
+    return data
+
+
+def reference_sequence(data: dict[str, Any]) -> tuple[SmplSequence, np.ndarray]:
+    """The record's SMPL sequence (world frame, betas repeated per frame) and its world-to-camera
+    extrinsics (T, 4, 4)."""
+    s, n = data["smpl"], data["n_frames"]
+    seq = SmplSequence(s["poses_root"], s["poses_body"], s["trans"], np.repeat(s["betas"][None], n, axis=0),
+                       data["gender"], "world")
+    return seq, data["camera"]["extrinsics"]

@@ -1,0 +1,200 @@
+"""Evaluation and release assets on the simulated capture: the accuracy report against an
+independent recomputation, the release read back with the public EMDB code's loading logic,
+baseline/global evaluation of external predictions with known answers, splits, statistics and
+the phone-pose accuracy."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import cv2
+import dagster as dg
+import numpy as np
+import pytest
+from conftest import MOVING, STUDIO
+
+from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+                                           sequence_evaluation)
+from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation import metrics as M
+from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
+from emdb_core.evaluation.results_table import read_results
+from emdb_core.evaluation.smpl_sequence import SmplSequence, world_to_camera
+from emdb_core.fitting.result import BodyFit
+from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
+from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.record3d import R3DReader
+
+ASSETS = [sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+          emdb_splits, release_sequence, emdb_release, dataset_statistics]
+KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
+SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
+
+
+@pytest.fixture(scope="module")
+def pipeline(sim, fitted, tmp_path_factory):
+    """Per-sequence evaluation, splits and release, and the aggregates; (roots, instance, events)."""
+    out, _ = fitted
+    roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
+                         predictions_root=str(tmp_path_factory.mktemp("predictions")))
+    resources = {"roots": roots, "body_model": BodyModelResource(torch_threads=2)}
+    instance = dg.DagsterInstance.ephemeral()
+    register(instance, sim.out)
+    events = {}
+
+    def run(selection, partition_key=None, run_config=None):
+        result = dg.materialize(ASSETS, selection=selection, partition_key=partition_key, resources=resources,
+                                instance=instance, run_config=run_config)
+        assert result.success
+        for e in result.get_asset_materialization_events():
+            events[e.asset_key.to_user_string(), partition_key] = e.event_specific_data.materialization.metadata
+        return result
+
+    for key in KEYS:
+        run([sequence_evaluation], key)
+    run([accuracy_report, emdb_splits], run_config=SPLITS_CONFIG)
+    for key in KEYS:
+        run([release_sequence], key)
+    run([emdb_release, dataset_statistics])
+    return roots, run, events
+
+
+def _gt(sim, seq):
+    return read_emdb_pickle(sim.gt_out / "P0" / seq / f"P0_{seq}_data.pkl")
+
+
+def test_accuracy_report_matches_an_independent_recomputation(sim, fitted, pipeline):
+    roots, _, events = pipeline
+    out, _ = fitted
+    model = BodyModel("male")
+    pools = {name: {"pa": [], "ae": []} for name in ("stage1_fit", "stage2_fit")}
+    gt = _gt(sim, STUDIO)  # the only studio sequence
+    g = numpy_forward(model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"], gt["smpl"]["betas"])
+    for name in pools:
+        fit = BodyFit.load(out / "P0" / STUDIO / f"{name}.npz")
+        p = numpy_forward(model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
+        pools[name]["pa"] = M.mpjpe_pa_mm(p["joints"], g["joints"])
+        pools[name]["ae"] = M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"])
+    results = read_results(out / "P0" / STUDIO / "sequence_evaluation.parquet")
+    for name, pool in pools.items():
+        r = results["accuracy", name][0]
+        np.testing.assert_allclose(r.per_frame["mpjpe_pa_mm"], pool["pa"], atol=1e-6)
+        np.testing.assert_allclose(r.per_frame["mpjae_pa_deg"], pool["ae"], atol=1e-6)
+    report = (roots.reports / "accuracy_report.md").read_text()
+    s2 = next(line for line in report.splitlines() if line.startswith("| Stage 2 |"))
+    assert f"{pools['stage2_fit']['pa'].mean():.1f} ± {pools['stage2_fit']['pa'].std():.1f}" in s2
+    assert "23.7 ± 7.5" in s2 and "1 studio sequences, 150 frames" in report
+    assert events["accuracy_report", None]["report"].value == report
+    meta = events["sequence_evaluation", KEYS[1]]
+    assert meta["root_trajectory_top_down"].value.startswith("![trajectories](data:image/png;base64,")
+
+
+def test_splits_and_statistics(pipeline):
+    roots, _, events = pipeline
+    assert events["emdb1_split", None]["members"].value == KEYS[1]  # the only in-the-wild sequence
+    assert events["emdb2_split", None]["members"].value == KEYS[1]
+    stats = json.loads((roots.reports / "dataset_statistics.json").read_text())
+    assert (stats["subjects"], stats["sequences"], stats["frames"]) == (1, 2, 300)
+    assert stats["minutes"] == pytest.approx(10 / 60)
+    assert stats["per_location"]["MVS"]["percent_frames"] == pytest.approx(50.0)
+    assert stats["per_gender"] == {"male": {"frames": 300, "sequences": 2, "percent_frames": 100.0}}
+
+
+def test_release_loads_with_the_public_reader_logic(sim, pipeline):
+    """What the public EMDB code does: glob */*/*_data.pkl, plain pickle.load, emdb1 flag, SMPL with
+    betas repeated, world->camera with the extrinsics; the kp2d are the reprojected joints."""
+    roots, _, events = pipeline
+    files = sorted(roots.release.glob("*/*/*_data.pkl"))
+    assert [f.parent.name for f in files] == [STUDIO, MOVING]
+    model = BodyModel("male")
+    for f in files:
+        with open(f, "rb") as fh:
+            data = pickle.load(fh)
+        n = data["n_frames"]
+        assert data["name"] == f"P0_{f.parent.name}" and data["emdb1"] == (f.parent.name == MOVING)
+        assert data["smpl"]["poses_body"].shape == (n, 69) and data["smpl"]["betas"].shape == (10,)
+        assert data["good_frames_mask"].dtype == bool and data["camera"]["extrinsics"].shape == (n, 4, 4)
+        s = data["smpl"]
+        out = numpy_forward(model, s["poses_root"], s["poses_body"], s["trans"], np.repeat(s["betas"][None], n, 0))
+        w2c = data["camera"]["extrinsics"]
+        j = np.matmul(w2c[:, None], np.concatenate([out["joints"], np.ones((n, 24, 1))], -1)[..., None])[..., :3, 0]
+        uv = j[..., :2] / j[..., 2:] @ np.diag(data["camera"]["intrinsics"][[0, 1], [0, 1]]) + data["camera"]["intrinsics"][:2, 2]
+        good = data["good_frames_mask"]
+        assert np.abs(uv[good] - data["kp2d"][good]).max() < 1e-3
+        r3d = R3DReader(sim.out / "P0" / f.parent.name / "phone.r3d")
+        images = sorted((f.parent / "images").glob("*.jpg"))
+        assert len(images) == n and images[7].read_bytes() == r3d.rgb_jpeg(7)
+        video = cv2.VideoCapture(str(f.parent / f"P0_{f.parent.name}_video.mp4"))
+        assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == n and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * r3d.meta.width
+    assert events["emdb_release", None]["emdb1_sequences"].value == 1
+
+
+def _camera_prediction(roots, seq, model_for, root_offset_deg=0.0):
+    """The release reference of ``seq`` in camera coordinates, its root turned by a known angle."""
+    data = read_emdb_pickle(roots.release / "P0" / seq / f"P0_{seq}_data.pkl")
+    s = data["smpl"]
+    world = SmplSequence(s["poses_root"], s["poses_body"], s["trans"], s["betas"], data["gender"])
+    cam = world_to_camera(world, data["camera"]["extrinsics"], model_for)
+    if root_offset_deg:
+        cam.poses_root = matrix_to_aa(aa_to_matrix(np.array([0.0, np.radians(root_offset_deg), 0.0])) @ aa_to_matrix(cam.poses_root))
+    return cam, world
+
+
+def test_baseline_evaluation_of_external_predictions(pipeline):
+    roots, run, events = pipeline
+    models = {}
+    model_for = lambda g: models.setdefault(g, BodyModel(g))  # noqa: E731
+    exact, _ = _camera_prediction(roots, MOVING, model_for)
+    write_prediction(prediction_path(roots.predictions, "exact", "P0", MOVING), exact)
+    turned, _ = _camera_prediction(roots, MOVING, model_for, root_offset_deg=7.0)
+    write_prediction(prediction_path(roots.predictions, "turned", "P0", MOVING), turned)
+    # HybrIK's layout: per-frame pickles of rotation matrices, shape and a translation (neutral model)
+    folder = roots.predictions / "P0" / MOVING / HYBRIK_FOLDER
+    folder.mkdir(parents=True)
+    rots = aa_to_matrix(np.concatenate([exact.poses_root, exact.poses_body], 1).reshape(-1, 24, 3))
+    for i in range(exact.n_frames):
+        with open(folder / f"{i:06d}.pkl", "wb") as fh:
+            pickle.dump({"pred_theta_mats": rots[i].reshape(1, 216), "pred_shape": exact.betas[None],
+                         "transl": exact.trans[i][None]}, fh)
+    run([baseline_evaluation])
+    results = read_results(roots.reports / "baseline_evaluation.parquet")
+    e = {m: {k: v.mean() for k, v in results["emdb1", m][0].per_frame.items()} for m in ("exact", "turned", "HybrIK")}
+    assert max(e["exact"][k] for k in ("mpjpe_mm", "mpjpe_pa_mm", "mve_mm", "mve_pa_mm")) < 1e-2
+    assert e["exact"]["mpjae_deg"] < 0.05  # float32 body model: arccos near 0 resolves ~0.02°
+    assert e["turned"]["mpjae_deg"] == pytest.approx(7.0, abs=0.01)  # every global rotation turned by 7°
+    assert e["turned"]["mpjae_pa_deg"] < 0.05 and e["turned"]["mpjpe_pa_mm"] < 1e-2
+    assert e["HybrIK"]["mpjae_deg"] < 0.05  # same rotations; only the neutral body differs
+    assert 0 < e["HybrIK"]["mpjpe_mm"] < 60
+    report = events["baseline_evaluation", None]["report"].value
+    assert "| exact |" in report and "| HybrIK |" in report and "103.0 ± 44.3" in report
+
+
+def test_global_evaluation_against_ground_truth(sim, pipeline):
+    roots, run, _ = pipeline
+    gt = _gt(sim, MOVING)
+    s = gt["smpl"]
+    write_prediction(prediction_path(roots.predictions, "truth", "P0", MOVING),
+                     SmplSequence(s["poses_root"], s["poses_body"], s["trans"], s["betas"], "male", "world"))
+    run([global_evaluation], run_config={"ops": {"global_evaluation": {"config": {"reference": "ground_truth"}}}})
+    results = read_results(roots.reports / "global_evaluation.parquet")
+    truth = results["emdb2", "truth"][0].per_frame
+    for k in ("g_mpjpe_mm", "g_mve_mm", "w_mpjpe100_mm", "wa_mpjpe100_mm", "rte_percent", "root_error_mm"):
+        assert truth[k].max() < 1e-3, k
+    s2 = results["emdb2", "stage2_fit"][0].per_frame
+    assert 0 < s2["root_error_mm"].mean() < 100 and 0 < s2["w_mpjpe100_mm"].mean() < 200
+
+
+def test_phone_pose_accuracy_on_the_simulated_recording(sim, pipeline):
+    roots, run, events = pipeline
+    run([phone_pose_accuracy], "P0")
+    meta = events["phone_pose_accuracy", "P0"]
+    truth = json.loads((sim.gt_out / "P0" / "phone_tag_truth.json").read_text())
+    with np.load(roots.outputs / "P0" / "phone_pose_accuracy.npz") as z:
+        T_world_arkit = z["T_world_arkit"]
+    expected = np.linalg.inv(np.array(truth["T_arkit_studio"]))
+    assert np.abs(T_world_arkit[:3, 3] - expected[:3, 3]).max() < 0.05  # ARKit noise is 2 cm
+    assert 0.005 < meta["position_error_mean_m"].value < 0.04 and meta["rotation_error_mean_deg"].value < 1.5
