@@ -1,9 +1,11 @@
 """Where each partition's artefacts and inputs live, and small readers shared by the asset modules."""
 
 import base64
+import hashlib
 from pathlib import Path
 
 import dagster as dg
+from dagster._core.definitions.data_version import DATA_VERSION_TAG
 import numpy as np
 
 from emdb_assets.partitions import sequence_partitions, split_sequence_key
@@ -55,3 +57,23 @@ def sequence_keys(context: dg.AssetExecutionContext) -> list[str]:
 def location(roots: CaptureRoots, key: str) -> str:
     subject, sequence = split_sequence_key(key)
     return sequence_meta(roots.raw / subject / sequence)["location"]
+
+
+def input_aware_version(context: dg.AssetExecutionContext, *raw_fingerprints: str) -> dg.DataVersion:
+    """The data version of an asset that reads partitioned raw sources: its code version, the
+    current data versions of its materialised inputs (same partition, or unpartitioned) and the
+    raw inputs' fingerprints. Dagster 1.13 leaves observations of partitioned sources out of its
+    own input versions, so without this a raw change would not reach anything downstream."""
+    key = context.asset_key
+    parts = [context.assets_def.code_versions_by_key.get(key) or ""]
+    graph = context.job_def.asset_layer.asset_graph
+    for dep in sorted(context.assets_def.asset_deps[key]):
+        node = graph.get(dep)
+        if node.is_external:
+            continue
+        partitions = [context.partition_key] if node.partitions_def is not None else None
+        records = context.instance.fetch_materializations(dg.AssetRecordsFilter(asset_key=dep, asset_partitions=partitions),
+                                                          limit=1).records
+        parts.append(records[0].asset_materialization.tags.get(DATA_VERSION_TAG, "") if records else "missing")
+    parts += raw_fingerprints
+    return dg.DataVersion(hashlib.sha256("|".join(parts).encode()).hexdigest())

@@ -1,6 +1,25 @@
-"""Partitions: subjects (``P0``) and sequences (``P0_seq00_arm_rotations``, the EMDB name), both
-dynamic and registered from the raw root (by the sensor or ``emdb-register-partitions``), so new
-data needs no code change. Each sequence key names its subject."""
+"""Partitions, and how lineage crosses the levels of the capture.
+
+- ``sequence`` (``P0_seq00_arm_rotations``, the EMDB name, which names its subject) and ``subject``
+  (``P0``): dynamic, registered from the raw root by ``raw_data_sensor`` or
+  ``emdb-register-partitions``, so new data needs no code change and the UI offers only keys
+  that exist.
+- Rig level (``em_source_offsets``): unpartitioned, so it feeds every partition.
+- Subject level (``subject_shape``, ``skin_to_sensor_offsets``): partitioned by **sequence**, and
+  computed once per subject. The first partition of a subject computes the artefact
+  ``P{k}/….npz``, keyed by a fingerprint of its inputs; the subject's other sequences find the
+  key and reuse it. A lock file serialises concurrent partitions. ``raw_subject_studio`` gives
+  every sequence its subject's raw fingerprint, so changing one subject's files marks exactly that
+  subject's sequences stale, through Dagster's own data versions.
+  - Why not partition them by ``subject``: Dagster (1.13) maps between two dynamic partition sets
+    only with built-in mappings. None of them is "sequence → its subject"; custom PartitionMappings
+    are deprecated, invisible to the UI and ignored by automation.
+  - Why not a ``subject × sequence`` MultiPartitionsDefinition: it would offer every combination,
+    nearly all of them nonexistent (10 subjects × 81 sequences = 810 keys for 81 recordings), and
+    backfills over them would fail.
+- Per-subject evaluations that feed nothing per sequence (``phone_pose_accuracy``): ``subject``.
+- Dataset level (reports, splits, release): unpartitioned, depending on all sequence partitions.
+"""
 
 from __future__ import annotations
 

@@ -3,6 +3,7 @@ so a crash or kill never leaves a half-written artefact."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -74,3 +75,36 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
+
+
+@contextmanager
+def file_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive advisory lock on ``path`` (created if needed) for the block."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def cached_arrays(path: str | os.PathLike, key: str,
+                  compute: Callable[[], dict[str, np.ndarray]]) -> tuple[dict[str, np.ndarray], bool]:
+    """The arrays of the ``.npz`` at ``path`` if it was written for ``key`` (a fingerprint of
+    everything it is computed from, stored as ``cache_key``); else ``compute()``'s, written
+    atomically. Callers sharing ``path`` are serialised by a lock file beside it, so the first
+    computes and the others reuse. Returns (arrays, reused)."""
+    path = Path(path)
+    with file_lock(path.with_name(f".{path.name}.lock")):
+        if path.is_file():
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    if "cache_key" in z.files and str(z["cache_key"]) == key:
+                        return {k: z[k] for k in z.files if k != "cache_key"}, True
+            except (OSError, ValueError):
+                pass  # unreadable: recompute and replace
+        arrays = compute()
+        atomic_savez(path, cache_key=np.asarray(key), **arrays)
+        return arrays, False

@@ -16,12 +16,12 @@ subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
 sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
 "${dagster[@]}" --select 'raw_capture_inventory,demo_frame_preview,em_source_offsets'
 for subject in $subjects; do
-  "${dagster[@]}" --select 'subject_shape,skin_to_sensor_offsets,phone_pose_accuracy' --partition "$subject"
+  "${dagster[@]}" --select 'phone_pose_accuracy' --partition "$subject"
 done
+per_sequence='subject_shape,skin_to_sensor_offsets,synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec'
+per_sequence+=',stage2_fit_no_prior,stage2_smoothed,sequence_evaluation'
 for sequence in $sequences; do
-  "${dagster[@]}" --select \
-    'synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec,stage2_fit_no_prior,stage2_smoothed,sequence_evaluation' \
-    --partition "$sequence"
+  "${dagster[@]}" --select "$per_sequence" --partition "$sequence"
 done
 "${dagster[@]}" --select 'accuracy_report,emdb1_split,emdb2_split'
 for sequence in $sequences; do

@@ -44,11 +44,10 @@ def fitted(sim, tmp_path_factory):
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, *stage2_fits,
               stage2_smoothed]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
-    assert dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key="P0",
-                          resources=resources, instance=instance).success
     events = {}
     for seq in (STUDIO, MOVING):
-        result = dg.materialize(assets, selection=[synced_streams, stage1_fit, *stage2_fits, stage2_smoothed],
+        result = dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit,
+                                                   *stage2_fits, stage2_smoothed],
                                 partition_key=f"P0_{seq}", resources=resources, instance=instance)
         assert result.success
         events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata

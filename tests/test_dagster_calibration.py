@@ -15,11 +15,18 @@ def test_calibration_and_sync_assets(sim, tmp_path):
                  "body_model": BodyModelResource()}
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
-    result = dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key="P0",
-                            resources=resources, instance=instance)
-    assert result.success
-    checks = {e.asset_check_key.name: e.passed for e in result.get_asset_check_evaluations()}
-    assert checks == {"fits_scan": True, "residuals_plausible": True}
+    reused, files = {}, {}
+    for key in sequences:  # the subject-level artefacts are computed for the first sequence, reused by the next
+        result = dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets], partition_key=key,
+                                resources=resources, instance=instance)
+        assert result.success
+        checks = {e.asset_check_key.name: e.passed for e in result.get_asset_check_evaluations()}
+        assert checks == {"fits_scan": True, "residuals_plausible": True}
+        reused[key] = [e.event_specific_data.materialization.metadata["reused"].value
+                       for e in result.get_asset_materialization_events()]
+        files[key] = [(tmp_path / "P0" / f).read_bytes() for f in ("subject_shape.npz", "skin_to_sensor_offsets.npz")]
+    assert reused == {sequences[0]: [False, False], sequences[1]: [True, True]}
+    assert files[sequences[0]] == files[sequences[1]]
     skin = np.load(tmp_path / "P0" / "skin_to_sensor_offsets.npz")
     assert skin["v"].shape == (12, 3) and np.all(np.linalg.norm(skin["v"], axis=1) < 0.06)
     result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_seq01_jog_circle",

@@ -18,3 +18,24 @@ def test_raw_assets_materialise_on_simulated_root(sim, tmp_path):
     assert [r["n_frames"] for r in rows] == [150, 150] and rows[0]["em_sensors"] == 12
     assert mats["demo_frame_preview"].metadata["body_model"].value == "procedural"
     assert list((tmp_path / "out" / "previews").glob("*.png"))
+
+
+def test_code_location_levels_versions_and_schedule():
+    from emdb_assets.definitions import defs
+    from emdb_assets.partitions import sequence_partitions, subject_partitions
+
+    graph = defs.resolve_asset_graph()
+    nodes = {k.to_user_string(): graph.get(k) for k in graph.get_all_asset_keys()}
+    materialisable = {n: a for n, a in nodes.items() if a.is_materializable}
+    assert all(a.code_version for a in materialisable.values())  # code changes mark outputs unsynced
+    level = {n: a.partitions_def for n, a in materialisable.items()}
+    assert level["em_source_offsets"] is None and level["accuracy_report"] is None and level["emdb_release"] is None
+    assert level["subject_shape"] == sequence_partitions == level["stage2_fit"] == level["release_sequence"]
+    assert level["phone_pose_accuracy"] == subject_partitions
+    job = defs.resolve_job_def("nightly_reevaluation")
+    assert {k.to_user_string() for k in job.asset_layer.selected_asset_keys} == {
+        "accuracy_report", "baseline_evaluation", "global_evaluation", "dataset_statistics"}
+    schedule = defs.resolve_schedule_def("nightly_reevaluation")
+    assert schedule.cron_schedule == "0 3 * * *" and schedule.default_status == dg.DefaultScheduleStatus.STOPPED
+    with dg.build_schedule_context() as context:
+        assert len(schedule.evaluate_tick(context).run_requests) == 1

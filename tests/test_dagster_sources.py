@@ -34,4 +34,5 @@ def test_raw_data_versions_are_content_hashes(sim, tmp_path):
     after = _versions(instance, "raw_sequence")
     assert after["P0_seq01_jog_circle"] != before["P0_seq01_jog_circle"]
     assert after["P0_seq00_arm_rotations"] == before["P0_seq00_arm_rotations"]
-    assert len(_versions(instance, "raw_subject_studio")["P0"]) == 65
+    studio = _versions(instance, "raw_subject_studio")  # keyed by sequence, each with its subject's fingerprint
+    assert set(studio) == set(before) and len(set(studio.values())) == 1 and len(studio["P0_seq00_arm_rotations"]) == 82

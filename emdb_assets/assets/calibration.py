@@ -1,21 +1,24 @@
-"""Calibration assets: the rig's source offset (once), each subject's shape and skin-to-sensor
-offsets, and each sequence's synced streams. Artefacts are ``.npz`` files under the output root."""
+"""Calibration assets: the rig's source offset (once), the shape and skin-to-sensor offsets of each
+sequence's subject (computed once per subject, see :mod:`emdb_assets.partitions`), and each
+sequence's synced streams. Artefacts are ``.npz`` files under the output root."""
 
+import hashlib
 import json
 
 import dagster as dg
 import numpy as np
 
-from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
-from emdb_assets.artefacts import png_md
+from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio, subject_fingerprint
+from emdb_assets.artefacts import input_aware_version, png_md
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
+from emdb_assets.partitions import sequence_partitions, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_savez
+from emdb_core.atomic import atomic_savez, cached_arrays
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import register_shape, triangulate_keypoints
 from emdb_core.calibration.source_offsets import SourceOffsets
+from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
@@ -49,55 +52,90 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) ->
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-@dg.asset(group_name="calibration", code_version="1", partitions_def=subject_partitions, deps=[raw_subject_studio],
+SHAPE_VERSION = "1"
+OFFSETS_VERSION = "1"
+
+
+def cache_key(*parts: str) -> str:
+    """One fingerprint of everything a subject-level artefact is computed from."""
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()
+
+
+@dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
+          deps=[raw_subject_studio],
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   body_model: BodyModelResource) -> dg.MaterializeResult:
-    """β registered to the subject's A-pose scan (3D keypoints, then the two-sided surface term)."""
-    subject = context.partition_key
+    """β of the sequence's subject, registered to the A-pose scan (3D keypoints, then the two-sided
+    surface term). Computed once per subject (``P{k}/subject_shape.npz``, keyed by the subject's
+    raw fingerprint, the code version and the body model); the subject's other sequences reuse it."""
+    subject, _ = split_sequence_key(context.partition_key)
     studio = roots.raw / subject / "studio"
     gender = json.loads((roots.raw / subject / "subject.json").read_text())["gender"]
-    cams = read_studio_cameras(studio / "cameras.json")
-    kp3d = triangulate_keypoints(cams, [read_openpose_frame(studio / "scan_keypoints" / c.name / frame_name(0))[0]
-                                        for c in cams])
-    scan = read_mesh(studio / "scan.ply")
-    fit = register_shape(body_model.load(gender), np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d)
+    model = body_model.load(gender)
+
+    def compute() -> dict[str, np.ndarray]:
+        context.log.info(f"registering the shape of {subject}")
+        cams = read_studio_cameras(studio / "cameras.json")
+        kp3d = triangulate_keypoints(cams, [read_openpose_frame(studio / "scan_keypoints" / c.name / frame_name(0))[0]
+                                            for c in cams])
+        scan = read_mesh(studio / "scan.ply")
+        fit = register_shape(model, np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d)
+        return {"betas": fit.betas, "gender": np.asarray(gender), "poses_root": fit.poses_root,
+                "poses_body": fit.poses_body, "trans": fit.trans,
+                "residuals_m": np.array([fit.keypoint_rms_m, fit.scan_to_model_m, fit.model_to_scan_m]),
+                "keypoints_used": np.asarray(fit.n_keypoints)}
+
     out = roots.outputs / subject / "subject_shape.npz"
-    atomic_savez(out, betas=fit.betas, gender=np.asarray(gender), poses_root=fit.poses_root, poses_body=fit.poses_body,
-                 trans=fit.trans)
-    ok = fit.model_to_scan_m < 0.01 and fit.keypoint_rms_m < 0.03
+    raw = subject_fingerprint(roots, subject)
+    key = cache_key("subject_shape", SHAPE_VERSION, raw, file_sha256(model.path))
+    a, reused = cached_arrays(out, key, compute)
+    kp_rms, scan_to_model, model_to_scan = (float(x) for x in a["residuals_m"])
+    ok = model_to_scan < 0.01 and kp_rms < 0.03
     return dg.MaterializeResult(
-        metadata={"path": dg.MetadataValue.path(str(out)), "gender": gender,
-                  "betas": markdown_table([f"b{i}" for i in range(10)], [list(fit.betas)]),
-                  "keypoint_rms_mm": 1000 * fit.keypoint_rms_m, "scan_to_model_mm": 1000 * fit.scan_to_model_m,
-                  "model_to_scan_mm": 1000 * fit.model_to_scan_m, "keypoints_used": fit.n_keypoints},
+        data_version=input_aware_version(context, raw),
+        metadata={"path": dg.MetadataValue.path(str(out)), "subject": subject, "reused": reused, "gender": gender,
+                  "betas": markdown_table([f"b{i}" for i in range(10)], [list(a["betas"])]),
+                  "keypoint_rms_mm": 1000 * kp_rms, "scan_to_model_mm": 1000 * scan_to_model,
+                  "model_to_scan_mm": 1000 * model_to_scan, "keypoints_used": int(a["keypoints_used"])},
         check_results=[dg.AssetCheckResult(check_name="fits_scan", passed=bool(ok),
-                                           metadata={"model_to_scan_mm": 1000 * fit.model_to_scan_m})])
+                                           metadata={"model_to_scan_mm": 1000 * model_to_scan})])
 
 
-@dg.asset(group_name="calibration", code_version="1", partitions_def=subject_partitions,
+@dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
           deps=[em_source_offsets, subject_shape, raw_subject_studio],
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots,
                            body_model: BodyModelResource) -> dg.MaterializeResult:
-    """(v_s, Q_s) of the 12 sensors from the 3 s calibration sequence."""
-    subject = context.partition_key
-    shape = _load(roots.outputs / subject / "subject_shape.npz")
-    rig = SourceOffsets.from_arrays(_load(roots.outputs / "rig" / "em_source_offsets.npz"))
-    sensors = BodySensors(body_model.load(str(shape["gender"])))
-    skin = calibrate_skin_offsets(roots.raw / subject / "calibration", roots.raw / subject / "studio" / "cameras.json",
-                                  sensors, shape["betas"], rig)
+    """(v_s, Q_s) of the 12 sensors of the sequence's subject from the 3 s calibration sequence;
+    computed once per subject (``P{k}/skin_to_sensor_offsets.npz``), like :func:`subject_shape`."""
+    subject, _ = split_sequence_key(context.partition_key)
+    shape_path, rig_path = roots.outputs / subject / "subject_shape.npz", roots.outputs / "rig" / "em_source_offsets.npz"
+    shape = _load(shape_path)
+    model = body_model.load(str(shape["gender"]))
+
+    def compute() -> dict[str, np.ndarray]:
+        context.log.info(f"calibrating the skin-to-sensor offsets of {subject}")
+        rig = SourceOffsets.from_arrays(_load(rig_path))
+        skin = calibrate_skin_offsets(roots.raw / subject / "calibration", roots.raw / subject / "studio" / "cameras.json",
+                                      BodySensors(model), shape["betas"], rig)
+        return {"v": skin.v, "Q": skin.Q, "sensor_names": np.asarray(skin.sensor_names), "pos_rms_m": skin.pos_rms_m,
+                "rot_rms_deg": skin.rot_rms_deg, "n_frames": np.asarray(skin.n_frames)}
+
     out = roots.outputs / subject / "skin_to_sensor_offsets.npz"
-    atomic_savez(out, v=skin.v, Q=skin.Q, sensor_names=np.asarray(skin.sensor_names), pos_rms_m=skin.pos_rms_m,
-                 rot_rms_deg=skin.rot_rms_deg)
-    ok = float(np.median(skin.pos_rms_m)) < 0.03 and bool(np.all(skin.n_frames >= 3))
-    rows = [[n, 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(a), int(k)]
-            for n, v, r, a, k in zip(skin.sensor_names, skin.v, skin.pos_rms_m, skin.rot_rms_deg, skin.n_frames)]
+    raw = subject_fingerprint(roots, subject)
+    key = cache_key("skin_to_sensor_offsets", OFFSETS_VERSION, raw,
+                    file_sha256(shape_path), file_sha256(rig_path), file_sha256(model.path))
+    a, reused = cached_arrays(out, key, compute)
+    ok = float(np.median(a["pos_rms_m"])) < 0.03 and bool(np.all(a["n_frames"] >= 3))
+    rows = [[str(n), 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(d), int(k)]
+            for n, v, r, d, k in zip(a["sensor_names"], a["v"], a["pos_rms_m"], a["rot_rms_deg"], a["n_frames"])]
     return dg.MaterializeResult(
-        metadata={"path": dg.MetadataValue.path(str(out)),
+        data_version=input_aware_version(context, raw),
+        metadata={"path": dg.MetadataValue.path(str(out)), "subject": subject, "reused": reused,
                   "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=ok, metadata={
-            "median_position_residual_mm": 1000 * float(np.median(skin.pos_rms_m))})])
+            "median_position_residual_mm": 1000 * float(np.median(a["pos_rms_m"]))})])
 
 
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
@@ -105,12 +143,14 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
 def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """EM->phone clock offset from the clap and the EM resampled to the video frames."""
     subject, sequence = split_sequence_key(context.partition_key)
-    streams = sync_sequence(roots.raw / subject / sequence)
+    raw = roots.raw / subject / sequence
+    streams = sync_sequence(raw)
     out = roots.outputs / subject / sequence / "synced_streams.npz"
     atomic_savez(out, **streams.arrays())
     missing = streams.em.missing_fraction
     ok = streams.sync.confidence >= 15 and missing < 0.2
     return dg.MaterializeResult(
+        data_version=input_aware_version(context, folder_fingerprint(raw)),
         metadata={"path": dg.MetadataValue.path(str(out)), "clock_offset_s": streams.sync.offset_s,
                   "clap_audio_s": streams.sync.audio.time_s, "clap_em_s": streams.sync.em.time_s,
                   "clap_confidence": streams.sync.confidence, "missing_fraction": missing,

@@ -8,10 +8,11 @@ from collections.abc import Callable
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import fit_sequence, location, png_md, sequence_keys, sequence_paths
+from emdb_assets.artefacts import (fit_sequence, input_aware_version, location, png_md, sequence_keys,
+                                   sequence_paths)
 from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
 from emdb_assets.assets.release import RELEASED_FIT, read_split_members
-from emdb_assets.assets.sources import raw_subject_studio
+from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -26,6 +27,7 @@ from emdb_core.evaluation.report import (TABLE1_METRICS, TABLE1_PAPER, TABLE3_ME
                                          global_table, paper_table)
 from emdb_core.evaluation.results_table import Results, merge, read_results, write_results
 from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
+from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.record3d import R3DReader
@@ -53,7 +55,8 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
                   "W-MPJPE100 [mm]", "root error [mm]"]
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions, deps=FIT_ASSETS)
+@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions,
+          deps=[*FIT_ASSETS, raw_ground_truth])
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
                         body_model: BodyModelResource) -> dg.MaterializeResult:
     """Every fit of the sequence against its studio ground truth: accuracy (Table 1),
@@ -62,10 +65,12 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     key = context.partition_key
     p = sequence_paths(roots, key)
     results: Results = {}
+    truth = p["ground_truth"].parent
+    version = input_aware_version(context, folder_fingerprint(truth) if truth.is_dir() else "none")
     if not p["ground_truth"].is_file():
         write_results(p["evaluation"], results)
-        return dg.MaterializeResult(metadata={"ground_truth": f"none at {p['ground_truth']}",
-                                              "path": dg.MetadataValue.path(str(p["evaluation"]))})
+        return dg.MaterializeResult(data_version=version, metadata={
+            "ground_truth": f"none at {p['ground_truth']}", "path": dg.MetadataValue.path(str(p["evaluation"]))})
     ref = load_sequence(p["ground_truth"].parent)
     model_for = body_model.loader()
     T_cam_world = R3DReader(p["raw"] / "phone.r3d").T_cam_world()
@@ -86,7 +91,7 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     ground_xz = lambda seq: pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]  # noqa: E731
     paths = [(ground_xz(reference_sequence(ref)[0]), GT_COLOUR, "ground truth")]
     paths += [(ground_xz(fits[name]), COLOURS[k + 1], name) for k, name in enumerate(("stage2_fit", "stage2_smoothed"))]
-    return dg.MaterializeResult(metadata={
+    return dg.MaterializeResult(data_version=version, metadata={
         "path": dg.MetadataValue.path(str(p["evaluation"])), "good_frames": int(good.sum()),
         "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
         "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame [mm]", "frame", shared_y=True),
@@ -206,7 +211,7 @@ def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluation
     return _split_report(context, roots, "global_evaluation", results, md, config)
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_subject_studio])
+@dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_phone_tag])
 def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """ARKit's phone poses against an Apriltag on the phone tracked by the studio cameras, after
     solving the ARKit-to-studio transform and the phone-to-tag offset (paper: 1.8 ± 0.9 cm,
@@ -229,7 +234,7 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
                  rot_err_deg=a.rot_err_deg, frames=a.frames)
     phone_world = (a.T_world_arkit @ T_arkit_phone[a.frames])[:, :3, 3]
     tag_world = track.T_world_tag[a.frames, 0, :3, 3]
-    return dg.MaterializeResult(metadata={
+    return dg.MaterializeResult(data_version=input_aware_version(context, folder_fingerprint(folder)), metadata={
         "path": dg.MetadataValue.path(str(out)), "frames_tracked": len(a.frames),
         "position_error_cm": f"{100 * a.pos_err_m.mean():.2f} ± {100 * a.pos_err_m.std():.2f} (paper 1.8 ± 0.9)",
         "rotation_error_deg": f"{a.rot_err_deg.mean():.2f} ± {a.rot_err_deg.std():.2f} (paper 0.4 ± 0.2)",

@@ -1,16 +1,14 @@
 """Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations,
-and the smoothed stage 2. Artefacts are ``.npz`` files beside the sequence's synced streams.
-
-The subject's shape and skin-to-sensor offsets are read from their artefacts; their lineage into
-these per-sequence assets awaits the subject-to-sequence partition mapping (issue 6), so the
-files' content hashes are recorded in the metadata instead.
+and the smoothed stage 2. Artefacts are ``.npz`` files beside the sequence's synced streams; the
+subject's shape and skin-to-sensor offsets come in through lineage (their content hashes are also
+recorded in the metadata).
 """
 
 import dagster as dg
 import numpy as np
 
 from emdb_assets.artefacts import png_md, sequence_paths
-from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.assets.calibration import skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -48,7 +46,8 @@ def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
     return meta
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[synced_streams])
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions,
+          deps=[synced_streams, subject_shape, skin_to_sensor_offsets])
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                body_model: BodyModelResource) -> dg.MaterializeResult:
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
@@ -69,7 +68,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
     @dg.asset(name=name, group_name="fitting", code_version="1", partitions_def=sequence_partitions,
-              deps=[stage1_fit, synced_streams],
+              deps=[stage1_fit, synced_streams, subject_shape, skin_to_sensor_offsets],
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                 body_model: BodyModelResource) -> dg.MaterializeResult:

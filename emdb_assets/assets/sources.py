@@ -1,13 +1,23 @@
 """Raw inputs as observable source assets: their data version is the content hash of their files,
-so changing one subject's raw files marks exactly that subject's downstream partitions stale."""
+so changing one subject's raw files marks exactly that subject's downstream partitions stale.
+
+``raw_subject_studio`` is keyed by sequence (see :mod:`emdb_assets.partitions`): every sequence
+of a subject carries that subject's fingerprint, so the subject-level calibration feeds exactly
+the subject's own sequences."""
 
 import dagster as dg
 
 from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import CaptureRoots
-from emdb_core.ingest.fingerprint import folder_fingerprint
+from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
 
 SUBJECT_FOLDERS = ("studio", "calibration")
+
+
+def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
+    """Content hash of a subject's studio scan, body-calibration recording and ``subject.json``."""
+    parts = [folder_fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
+    return "-".join(parts + [file_sha256(roots.raw / subject / "subject.json")[:16]])
 
 
 @dg.observable_source_asset(group_name="raw")
@@ -16,12 +26,24 @@ def raw_rig_recording(roots: CaptureRoots) -> dg.DataVersion:
     return dg.DataVersion(folder_fingerprint(roots.raw / "rig" / "apriltag_recording"))
 
 
-@dg.observable_source_asset(group_name="raw", partitions_def=subject_partitions)
+@dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
 def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
-    """Each subject's studio scan and body-calibration recording."""
-    return dg.DataVersionsByPartition({
-        s: "-".join(folder_fingerprint(roots.raw / s / f)[:32] for f in SUBJECT_FOLDERS)
-        for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
+    """The studio scan and body-calibration recording of each sequence's subject."""
+    by_subject: dict[str, str] = {}
+    versions = {}
+    for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
+        subject, _ = split_sequence_key(key)
+        if subject not in by_subject:
+            by_subject[subject] = subject_fingerprint(roots, subject)
+        versions[key] = by_subject[subject]
+    return dg.DataVersionsByPartition(versions)
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=subject_partitions)
+def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
+    return dg.DataVersionsByPartition({s: folder_fingerprint(roots.raw / s / "phone_tag")
+                                       for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
 
 
 @dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
@@ -31,4 +53,15 @@ def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.Data
     for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
         subject, sequence = split_sequence_key(key)
         versions[key] = folder_fingerprint(roots.raw / subject / sequence)
+    return dg.DataVersionsByPartition(versions)
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
+def raw_ground_truth(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """Each sequence's studio ground truth (EMDB pickle), "none" where the sequence has none."""
+    versions = {}
+    for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
+        subject, sequence = split_sequence_key(key)
+        folder = roots.ground_truth / subject / sequence
+        versions[key] = folder_fingerprint(folder) if folder.is_dir() else "none"
     return dg.DataVersionsByPartition(versions)

@@ -1,0 +1,109 @@
+"""Reprocessing one subject recomputes only what depends on it, by Dagster's own data versions and
+stale status. Dagster calls an asset stale when a direct input's data version (or its own code
+version) changed; materialising stale assets wave after wave, as eager automation does, must rerun
+exactly the changed subject's downstream partitions and the aggregate, and a code-version change
+exactly the asset's partitions and everything downstream."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import dagster as dg
+import pytest
+from conftest import run_sim
+from dagster._core.definitions.data_version import StaleStatus
+from dagster._core.definitions.observe import observe
+from dagster._utils.test.data_versions import get_stale_status_resolver
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
+from emdb_assets.assets.fitting import FIT_ASSETS, stage2_smoothed
+from emdb_assets.assets.sources import raw_ground_truth, raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+
+pytestmark = pytest.mark.filterwarnings("ignore:Property `OpDefinition.version` is deprecated:DeprecationWarning")
+
+SOURCES = [raw_rig_recording, raw_subject_studio, raw_sequence, raw_ground_truth]
+PER_SEQUENCE = [subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation]
+
+
+def _name(a) -> str:
+    return a.key.to_user_string()
+
+
+@pytest.fixture(scope="module")
+def lineage(tmp_path_factory):
+    """Two subjects with one short sequence each, the whole chain materialised once."""
+    warnings.filterwarnings("ignore", category=dg.BetaWarning)
+    root = tmp_path_factory.mktemp("lineage")
+    sim = run_sim(root, subjects=2, sequences=1, seconds=2.0)
+    instance = dg.DagsterInstance.ephemeral()
+    _, keys = register(instance, sim.out)
+    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(root / "out"),
+                                       ground_truth_root=str(sim.gt_out)),
+                 "body_model": BodyModelResource(torch_threads=2)}
+    assets = [*SOURCES, em_source_offsets, *PER_SEQUENCE, accuracy_report]
+    assert observe(SOURCES, instance=instance, resources=resources).success
+    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
+    for key in keys:
+        assert dg.materialize(assets, selection=PER_SEQUENCE, partition_key=key, resources=resources,
+                              instance=instance).success
+    assert dg.materialize(assets, selection=[accuracy_report], resources=resources, instance=instance).success
+    return sim, instance, resources, assets, keys
+
+
+def _stale(instance, assets, keys) -> set[tuple[str, str | None]]:
+    resolver = get_stale_status_resolver(instance, assets)
+    out = set()
+    for a in assets:
+        if a in SOURCES:
+            continue
+        for part in (keys if a.partitions_def else [None]):
+            status = resolver.get_status(a.key, part)
+            assert status != StaleStatus.MISSING, (a.key, part)
+            if status == StaleStatus.STALE:
+                out.add((_name(a), part))
+    return out
+
+
+def _rerun_until_fresh(instance, resources, assets, keys) -> tuple[list[set], set]:
+    """Materialise what Dagster calls stale, wave after wave, until nothing is; the waves of stale
+    (asset, partition) pairs and every pair materialised."""
+    waves, rerun = [], set()
+    while stale := _stale(instance, assets, keys):
+        waves.append(stale)
+        for part in sorted({p for _, p in stale}, key=str):
+            selection = [a for a in assets if (_name(a), part) in stale]
+            result = dg.materialize(assets, selection=selection, partition_key=part, resources=resources,
+                                    instance=instance)
+            assert result.success
+            rerun |= {(e.asset_key.to_user_string(), e.partition) for e in result.get_asset_materialization_events()}
+        assert len(waves) < 12
+    return waves, rerun
+
+
+def test_one_subjects_change_stales_exactly_its_partitions_and_reruns_only_them(lineage):
+    sim, instance, resources, assets, keys = lineage
+    assert keys == ["P0_seq00_arm_rotations", "P1_seq00_leg_raises"]
+    assert _stale(instance, assets, keys) == set()
+    subject_json = sim.out / "P0" / "subject.json"
+    doc = json.loads(subject_json.read_text())
+    subject_json.write_text(json.dumps({**doc, "note": "re-registered"}))  # one subject's raw files change
+    assert observe(SOURCES, instance=instance, resources=resources).success
+    p0 = keys[0]
+    waves, rerun = _rerun_until_fresh(instance, resources, assets, keys)
+    assert waves[0] == {("subject_shape", p0), ("skin_to_sensor_offsets", p0)}  # what reads the changed files
+    expected = {(_name(a), p0) for a in PER_SEQUENCE if a is not synced_streams} | {("accuracy_report", None)}
+    assert rerun == expected  # P0's chain and the aggregate; nothing of P1, nor the rig, nor P0's sync
+
+
+def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineage):
+    _, instance, resources, assets, keys = lineage
+    bumped = stage2_smoothed.map_asset_specs(lambda spec: spec.replace_attributes(code_version="2"))
+    changed = [bumped if a is stage2_smoothed else a for a in assets]
+    waves, rerun = _rerun_until_fresh(instance, resources, changed, keys)
+    assert waves[0] == {("stage2_smoothed", k) for k in keys}
+    assert rerun == ({(n, k) for n in ("stage2_smoothed", "sequence_evaluation") for k in keys}
+                     | {("accuracy_report", None)})
