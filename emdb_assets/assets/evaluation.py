@@ -26,7 +26,7 @@ from emdb_core.evaluation.protocols import SequenceMetrics, pooled
 from emdb_core.evaluation.report import (TABLE1_METRICS, TABLE1_PAPER, TABLE3_METRICS, TABLE3_PAPER,
                                          global_table, paper_table)
 from emdb_core.evaluation.results_table import Results, merge, read_results, write_results
-from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
+from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.errors import InputFileError
@@ -138,7 +138,7 @@ class SplitEvaluationConfig(dg.Config):
     ignore_trans: bool = True
 
 
-def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, model_for: ModelFor,
                    config: SplitEvaluationConfig, split: str, frame: str,
                    evaluate: Callable[[dict, SmplSequence], SequenceMetrics]) -> Results:
     """Our world fits (moved into the phone's cameras for ``frame`` "camera") and every external
@@ -146,7 +146,6 @@ def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, body_
     if config.reference not in ("release", "ground_truth"):
         raise ValueError(f"reference must be 'release' or 'ground_truth', got {config.reference!r}")
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
-    model_for = body_model.loader()
     ours = [n for n in FIT_NAMES if n != "stage1_fit" and not (config.reference == "release" and n == RELEASED_FIT)]
     external = available_methods(roots.predictions)
     results: Results = {}
@@ -184,7 +183,7 @@ def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluati
     """Paper Table 3: camera-relative MPJPE, MVE, MPJAE (each also PA) and jitter on EMDB1 for our
     fits and any external method's camera-frame predictions (project ``.npz`` or HybrIK layout)."""
     model_for = body_model.loader()
-    results = evaluate_split(context, roots, body_model, config, "emdb1", "camera",
+    results = evaluate_split(context, roots, model_for, config, "emdb1", "camera",
                              lambda ref, pred: evaluate_camera_relative(ref, pred, model_for, config.ignore_trans))
     ours = {m: pooled(r) for (_, m), r in results.items()}
     n_seq = max((len(r) for r in results.values()), default=0)
@@ -201,7 +200,7 @@ def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluation
     """Global trajectories on EMDB2, both protocols (GLAMR 10 s windows; WHAM-style 100-frame
     chunks with RTE and foot sliding), root-trajectory error and loop drift."""
     model_for = body_model.loader()
-    results = evaluate_split(context, roots, body_model, config, "emdb2", "world",
+    results = evaluate_split(context, roots, model_for, config, "emdb2", "world",
                              lambda ref, pred: evaluate_global(ref, pred, model_for))
     ours = {m: pooled(r) for (_, m), r in results.items()}
     n_seq = max((len(r) for r in results.values()), default=0)
