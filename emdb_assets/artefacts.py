@@ -15,6 +15,12 @@ from emdb_core.fitting.result import BodyFit
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.io.errors import InputFileError
 
+# Calibration, sync, the fits, their evaluation and the accuracy report follow their inputs on
+# their own whenever Dagster's automation sensor runs: new partitions (registered by
+# ``raw_data_sensor``) and updated inputs are materialised. The release, the splits and the split
+# evaluations are published by hand (or the nightly schedule).
+EAGER = dg.AutomationCondition.eager()
+
 
 def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
     """Paths of one sequence partition: its raw folder, its output folder and artefacts, its

@@ -88,14 +88,23 @@ def test_one_subjects_change_stales_exactly_its_partitions_and_reruns_only_them(
     sim, instance, resources, assets, keys = lineage
     assert keys == ["P0_seq00_arm_rotations", "P1_seq00_leg_raises"]
     assert _stale(instance, assets, keys) == set()
+    defs = dg.Definitions(assets=assets, resources=resources)
+    before = dg.evaluate_automation_conditions(defs=defs, instance=instance)
+    assert before.total_requested == 0  # everything is up to date
     subject_json = sim.out / "P0" / "subject.json"
     doc = json.loads(subject_json.read_text())
     subject_json.write_text(json.dumps({**doc, "note": "re-registered"}))  # one subject's raw files change
     assert observe(SOURCES, instance=instance, resources=resources).success
     p0 = keys[0]
+    tick = dg.evaluate_automation_conditions(defs=defs, instance=instance, cursor=before.cursor)
+    requested = {(_name(a), p) for a in assets if a not in SOURCES
+                 for p in tick.get_requested_partitions(a.key)}
+    expected = {(_name(a), p0) for a in PER_SEQUENCE if a is not synced_streams} | {("accuracy_report", None)}
+    # eager automation asks for P0's whole chain in one tick; the aggregate, which cannot share a run
+    # with one partition, follows on a later tick once P0's evaluation has landed
+    assert requested == expected - {("accuracy_report", None)}
     waves, rerun = _rerun_until_fresh(instance, resources, assets, keys)
     assert waves[0] == {("subject_shape", p0), ("skin_to_sensor_offsets", p0)}  # what reads the changed files
-    expected = {(_name(a), p0) for a in PER_SEQUENCE if a is not synced_streams} | {("accuracy_report", None)}
     assert rerun == expected  # P0's chain and the aggregate; nothing of P1, nor the rig, nor P0's sync
 
 

@@ -9,7 +9,7 @@ import dagster as dg
 import numpy as np
 
 from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio, subject_fingerprint
-from emdb_assets.artefacts import input_aware_version, png_md
+from emdb_assets.artefacts import EAGER, input_aware_version, png_md
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -30,7 +30,7 @@ def _load(path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
-@dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording],
+@dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="em_source_offsets", blocking=True)])
 def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """O_0 (source tag -> EM origin) and the tag offsets O_s from the rig's Apriltag recording."""
@@ -62,7 +62,7 @@ def cache_key(*parts: str) -> str:
 
 
 @dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
-          deps=[raw_subject_studio],
+          deps=[raw_subject_studio], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   body_model: BodyModelResource) -> dg.MaterializeResult:
@@ -103,7 +103,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
-          deps=[em_source_offsets, subject_shape, raw_subject_studio],
+          deps=[em_source_offsets, subject_shape, raw_subject_studio], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots,
                            body_model: BodyModelResource) -> dg.MaterializeResult:
@@ -139,6 +139,7 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
 
 
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
+          automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True)])
 def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """EM->phone clock offset from the clap and the EM resampled to the video frames."""

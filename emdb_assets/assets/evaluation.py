@@ -8,7 +8,7 @@ from collections.abc import Callable
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import (fit_sequence, input_aware_version, location, png_md, sequence_keys,
+from emdb_assets.artefacts import (EAGER, fit_sequence, input_aware_version, location, png_md, sequence_keys,
                                    sequence_paths)
 from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
 from emdb_assets.assets.release import RELEASED_FIT, read_split_members
@@ -56,7 +56,7 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
 
 
 @dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions,
-          deps=[*FIT_ASSETS, raw_ground_truth])
+          deps=[*FIT_ASSETS, raw_ground_truth], automation_condition=EAGER)
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
                         body_model: BodyModelResource) -> dg.MaterializeResult:
     """Every fit of the sequence against its studio ground truth: accuracy (Table 1),
@@ -109,7 +109,7 @@ def read_sequence_results(roots: CaptureRoots, keys: list[str]) -> Results:
     return merge(parts)
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=[sequence_evaluation])
+@dg.asset(group_name="evaluation", code_version="1", deps=[sequence_evaluation], automation_condition=EAGER)
 def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """Paper Table 1: MPJPE-PA, MPJAE-PA and jitter of every stage on all studio (MVS) sequences
     with ground truth, pooled over their good frames, with the paper's figures beside."""

@@ -7,7 +7,7 @@ recorded in the metadata).
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import png_md, sequence_paths
+from emdb_assets.artefacts import EAGER, png_md, sequence_paths
 from emdb_assets.assets.calibration import skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
@@ -47,7 +47,7 @@ def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
 
 
 @dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions,
-          deps=[synced_streams, subject_shape, skin_to_sensor_offsets])
+          deps=[synced_streams, subject_shape, skin_to_sensor_offsets], automation_condition=EAGER)
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                body_model: BodyModelResource) -> dg.MaterializeResult:
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
@@ -68,6 +68,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
     @dg.asset(name=name, group_name="fitting", code_version="1", partitions_def=sequence_partitions,
+              automation_condition=EAGER,
               deps=[stage1_fit, synced_streams, subject_shape, skin_to_sensor_offsets],
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
@@ -89,7 +90,8 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
 stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[stage2_fits[0]])
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[stage2_fits[0]],
+          automation_condition=EAGER)
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
     p = sequence_paths(roots, context.partition_key)
