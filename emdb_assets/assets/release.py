@@ -102,11 +102,12 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots,
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
     seq = fit_sequence(roots, key, RELEASED_FIT)
-    model = body_model.load(seq.gender)
+    model_for = body_model.loader()
+    model = model_for(seq.gender)
     r3d = R3DReader(p["raw"] / "phone.r3d")
     good, bboxes, _ = mask_visibility(p["raw"] / "masks", r3d.n_frames, (r3d.meta.height, r3d.meta.width))
     flags = {split: key in read_split_members(roots, split) for split in ("emdb1", "emdb2")}
-    record = release_record(key, seq, pose(seq, body_model.loader()).joints, r3d.meta.K, r3d.T_cam_world(),
+    record = release_record(key, seq, pose(seq, model_for).joints, r3d.meta.K, r3d.T_cam_world(),
                             (r3d.meta.width, r3d.meta.height), good, bboxes, flags["emdb1"], flags["emdb2"])
 
     def progress(i: int, n: int) -> None:

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emdb_core.evaluation.metrics import acceleration_m_s2
 from emdb_core.geometry.alignment import apply_similarity, umeyama
 
 GLAMR_WINDOW_FRAMES = 300  # 10 s at 30 fps
@@ -22,10 +23,6 @@ LOOP_MIN_PATH_M = 1.0  # is a loop
 
 def _starts(n: int, size: int) -> range:
     return range(0, n, size)
-
-
-def _second_difference(x: np.ndarray, fps: float) -> np.ndarray:
-    return (x[2:] - 2 * x[1:-1] + x[:-2]) * fps ** 2
 
 
 def glamr_window_errors(pred_joints: np.ndarray, gt_joints: np.ndarray, pred_verts: np.ndarray, gt_verts: np.ndarray,
@@ -41,7 +38,7 @@ def glamr_window_errors(pred_joints: np.ndarray, gt_joints: np.ndarray, pred_ver
         out["g_mpjpe_mm"].append(1000 * np.linalg.norm(pj - gt_joints[w], axis=-1).mean(-1))
         out["g_mve_mm"].append(1000 * np.linalg.norm(pv - gt_verts[w], axis=-1).mean(-1))
         if len(pj) >= 3:
-            out["g_accel_m_s2"].append(np.linalg.norm(_second_difference(pj, fps) - _second_difference(gt_joints[w], fps),
+            out["g_accel_m_s2"].append(np.linalg.norm(acceleration_m_s2(pj, fps) - acceleration_m_s2(gt_joints[w], fps),
                                                       axis=-1).mean(-1))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in out.items()}
 

@@ -50,12 +50,16 @@ def mve_pa_mm(pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndar
     return 1000 * np.linalg.norm(apply_similarity(s, R, t, pred_verts) - gt_verts, axis=-1).mean(-1)
 
 
+def acceleration_m_s2(x: np.ndarray, fps: float = 30.0) -> np.ndarray:
+    """Second difference × fps² of positions (T, ..., 3) [m] -> (T-2, ..., 3) [m/s²]; entry k is
+    centred on frame k+1."""
+    return (x[2:] - 2 * x[1:-1] + x[:-2]) * fps ** 2
+
+
 def accel_error_m_s2(pred_joints: np.ndarray, gt_joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
-    """Per-frame mean over joints of ||a_pred - a_gt|| with a the second difference × fps² of the
-    pelvis-aligned joints (T-2,) [m/s²]; frame k is centred on input frame k+1."""
+    """Per-frame mean over joints of ||a_pred - a_gt|| of the pelvis-aligned joints (T-2,) [m/s²]."""
     p, g = pelvis_align(pred_joints, pred_joints), pelvis_align(gt_joints, gt_joints)
-    acc = lambda x: (x[2:] - 2 * x[1:-1] + x[:-2]) * fps ** 2  # noqa: E731
-    return np.linalg.norm(acc(p) - acc(g), axis=-1).mean(-1)
+    return np.linalg.norm(acceleration_m_s2(p, fps) - acceleration_m_s2(g, fps), axis=-1).mean(-1)
 
 
 def mpjae_deg(pred_rot: np.ndarray, gt_rot: np.ndarray, align_R: np.ndarray | None = None) -> np.ndarray:
