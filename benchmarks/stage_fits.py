@@ -23,7 +23,8 @@ import torch
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.resources import CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation import metrics as M
 from emdb_core.fitting.inputs import load_sequence_inputs
@@ -47,10 +48,10 @@ def prepare(data: Path, seconds: float) -> Path:
             print(f"simulated {step}", flush=True)
         instance = dg.DagsterInstance.ephemeral()
         register(instance, raw)
-        res = {"roots": CaptureRoots(raw_root=str(raw), output_root=str(outputs)), "body_model": BodyModelResource()}
+        res = pipeline_resources(CaptureRoots(raw_root=str(raw), output_root=str(outputs)))
         assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
-        for selection, key in (([em_source_offsets], None), ([subject_shape, skin_to_sensor_offsets], "P0"),
-                               ([synced_streams], f"P0_{SEQ}")):
+        for selection, key in (([em_source_offsets], None),
+                               ([subject_shape, skin_to_sensor_offsets, synced_streams], f"P0_{SEQ}")):
             assert dg.materialize(assets, selection=selection, partition_key=key, resources=res, instance=instance).success
         (data / ".complete").touch()
     return outputs
@@ -60,8 +61,8 @@ def run_mode(args: tuple) -> dict:
     """One (stage, mode) in a fresh process: fit, evaluate, report its time and peak memory."""
     data, stage, mode, threads = args
     torch.set_num_threads(threads)
-    out = data / "outputs" / "P0"
-    inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / SEQ / "synced_streams.npz", out / "subject_shape.npz",
+    out = data / "outputs" / "P0" / SEQ
+    inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / "synced_streams.npz", out / "subject_shape.npz",
                                   out / "skin_to_sensor_offsets.npz")
     gt = read_emdb_pickle(data / "ground_truth" / "P0" / SEQ / f"P0_{SEQ}_data.pkl")
     sensors = BodySensors(BodyModel(inputs.gender))

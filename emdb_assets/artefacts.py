@@ -8,12 +8,13 @@ import dagster as dg
 from dagster._core.definitions.data_version import DATA_VERSION_TAG
 import numpy as np
 
+from emdb_assets.io_managers import artefact_path
 from emdb_assets.partitions import sequence_partitions, split_sequence_key
 from emdb_assets.resources import CaptureRoots
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.fitting.result import BodyFit
 from emdb_core.ingest.inventory import sequence_meta
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.artefacts import read_arrays
 
 # Calibration, sync, the fits, their evaluation and the accuracy report follow their inputs on
 # their own whenever Dagster's automation sensor runs: new partitions (registered by
@@ -23,37 +24,32 @@ EAGER = dg.AutomationCondition.eager()
 
 
 def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
-    """Paths of one sequence partition: its raw folder, its output folder and artefacts, its
-    subject's calibration artefacts, its ground-truth pickle and its release folder."""
+    """Paths of one sequence partition outside the IO managers' artefacts: its raw folder, its
+    ground-truth pickle and its release folder."""
     subject, sequence = split_sequence_key(key)
-    out = roots.outputs / subject / sequence
-    return {"raw": roots.raw / subject / sequence, "out": out, "synced": out / "synced_streams.npz",
-            "shape": roots.outputs / subject / "subject_shape.npz",
-            "offsets": roots.outputs / subject / "skin_to_sensor_offsets.npz",
+    return {"raw": roots.raw / subject / sequence,
             "ground_truth": roots.ground_truth / subject / sequence / f"{subject}_{sequence}_data.pkl",
-            "evaluation": out / "sequence_evaluation.parquet", "release": roots.release / subject / sequence}
+            "release": roots.release / subject / sequence}
 
 
 def png_md(png: bytes, alt: str) -> dg.MetadataValue:
     return dg.MetadataValue.md(f"![{alt}](data:image/png;base64,{base64.b64encode(png).decode()})")
 
 
-def subject_gender(roots: CaptureRoots, key: str) -> str:
-    path = sequence_paths(roots, key)["shape"]
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return str(z["gender"])
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found: materialise subject_shape first") from None
+def as_sequence(fit: BodyFit, gender: str) -> SmplSequence:
+    return SmplSequence(fit.poses_root, fit.poses_body, fit.trans, fit.betas, gender, fit.frame)
+
+
+def read_sequence_artefact(roots: CaptureRoots, name: str, key: str) -> dict[str, np.ndarray]:
+    """The arrays of the array artefact ``name`` of sequence ``key``, read as the IO manager
+    does, for dataset-level assets that need only some partitions."""
+    return read_arrays(artefact_path(roots.outputs, name, key, "sequence", "npz"))
 
 
 def fit_sequence(roots: CaptureRoots, key: str, fit_name: str) -> SmplSequence:
     """A fit artefact of one sequence as an :class:`SmplSequence` with the subject's gender."""
-    path = sequence_paths(roots, key)["out"] / f"{fit_name}.npz"
-    if not path.is_file():
-        raise InputFileError(path, f"file not found: materialise {fit_name} for {key} first")
-    fit = BodyFit.load(path)
-    return SmplSequence(fit.poses_root, fit.poses_body, fit.trans, fit.betas, subject_gender(roots, key), fit.frame)
+    gender = str(read_sequence_artefact(roots, "subject_shape", key)["gender"])
+    return as_sequence(BodyFit.from_arrays(read_sequence_artefact(roots, fit_name, key)), gender)
 
 
 def sequence_keys(context: dg.AssetExecutionContext) -> list[str]:

@@ -1,18 +1,30 @@
-"""The Dagster code location of emdb-pipeline."""
+"""The Dagster code location of emdb-pipeline.
 
-from __future__ import annotations
+Every process that loads it (a run, each step process, each Dask worker's step) computes with
+``EMDB_BLAS_THREADS`` BLAS/OpenMP threads (default 1) and the ``body_model`` resource's
+``torch_threads`` (default 1), whatever threads the machine or the executor would give: steps run
+side by side without oversubscribing the cores, and equal inputs give equal bytes on every
+executor (numerical libraries reduce in a different order with a different thread count).
+"""
+
+import os
 
 import dagster as dg
+from threadpoolctl import threadpool_limits
 
 from emdb_assets.assets import calibration, evaluation, fitting, raw, release, sources
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.executors import pipeline_executor
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.schedules import nightly_reevaluation, nightly_reevaluation_job
 from emdb_assets.sensors import raw_data_sensor
+
+threadpool_limits(int(os.environ.get("EMDB_BLAS_THREADS", "1")))
 
 defs = dg.Definitions(
     assets=dg.load_assets_from_modules([sources, raw, calibration, fitting, evaluation, release]),
     sensors=[raw_data_sensor],
     schedules=[nightly_reevaluation],
     jobs=[nightly_reevaluation_job],
-    resources={"roots": CaptureRoots(), "body_model": BodyModelResource()},
+    resources=pipeline_resources(),
+    executor=pipeline_executor(),
 )

@@ -21,7 +21,8 @@ os.umask(_UMASK)
 
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it is renamed onto ``path``."""
+    """Yield a temporary path beside ``path``; on success it is flushed to disk and renamed onto
+    ``path``, so readers see the old file or the complete new one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -29,6 +30,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; published files get the usual mode
     try:
         yield Path(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
@@ -88,23 +94,3 @@ def file_lock(path: str | os.PathLike) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
-
-
-def cached_arrays(path: str | os.PathLike, key: str,
-                  compute: Callable[[], dict[str, np.ndarray]]) -> tuple[dict[str, np.ndarray], bool]:
-    """The arrays of the ``.npz`` at ``path`` if it was written for ``key`` (a fingerprint of
-    everything it is computed from, stored as ``cache_key``); else ``compute()``'s, written
-    atomically. Callers sharing ``path`` are serialised by a lock file beside it, so the first
-    computes and the others reuse. Returns (arrays, reused)."""
-    path = Path(path)
-    with file_lock(path.with_name(f".{path.name}.lock")):
-        if path.is_file():
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    if "cache_key" in z.files and str(z["cache_key"]) == key:
-                        return {k: z[k] for k in z.files if k != "cache_key"}, True
-            except (OSError, ValueError):
-                pass  # unreadable: recompute and replace
-        arrays = compute()
-        atomic_savez(path, cache_key=np.asarray(key), **arrays)
-        return arrays, False

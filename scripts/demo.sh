@@ -10,24 +10,7 @@ if [ ! -f data/raw/.complete ]; then
     --resolution 320x240 --seed 0 --profile paper
   touch data/raw/.complete
 fi
-dagster=(.venv/bin/dagster asset materialize -m emdb_assets.definitions)
-partitions=$(.venv/bin/emdb-register-partitions)
-subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
-sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
-"${dagster[@]}" --select 'raw_capture_inventory,demo_frame_preview,em_source_offsets'
-for subject in $subjects; do
-  "${dagster[@]}" --select 'phone_pose_accuracy' --partition "$subject"
-done
-per_sequence='subject_shape,skin_to_sensor_offsets,synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec'
-per_sequence+=',stage2_fit_no_prior,stage2_smoothed,sequence_evaluation'
-for sequence in $sequences; do
-  "${dagster[@]}" --select "$per_sequence" --partition "$sequence"
-done
-"${dagster[@]}" --select 'accuracy_report,emdb1_split,emdb2_split'
-for sequence in $sequences; do
-  "${dagster[@]}" --select 'release_sequence' --partition "$sequence"
-done
-"${dagster[@]}" --select 'emdb_release,dataset_statistics,baseline_evaluation,global_evaluation'
+bash scripts/materialise.sh
 .venv/bin/emdb-render-frame data/raw/P0/seq01_jog_circle \
   --gt data/ground_truth/P0/seq01_jog_circle/P0_seq01_jog_circle_data.pkl --frame 90 --out docs/demo_frame.png
 cat data/outputs/reports/accuracy_report.md

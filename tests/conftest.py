@@ -10,6 +10,7 @@ import pytest
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.synthetic.simulate import SimConfig, simulate
@@ -39,8 +40,8 @@ def fitted(sim, tmp_path_factory):
     out = tmp_path_factory.mktemp("fit_outputs")
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
-    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(out)),
-                 "body_model": BodyModelResource(torch_threads=2)}
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out)),
+                                   BodyModelResource(torch_threads=2))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, *stage2_fits,
               stage2_smoothed]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success

@@ -2,8 +2,10 @@ import dagster as dg
 import numpy as np
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import CaptureRoots
+from emdb_core.io.artefacts import read_arrays
 
 
 def test_calibration_and_sync_assets(sim, tmp_path):
@@ -11,8 +13,7 @@ def test_calibration_and_sync_assets(sim, tmp_path):
     subjects, sequences = register(instance, sim.out)
     assert subjects == ["P0"] and sequences == ["P0_seq00_arm_rotations", "P0_seq01_jog_circle"]
     assert register(instance, sim.out) == ([], [])  # idempotent
-    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)),
-                 "body_model": BodyModelResource()}
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
     reused, files = {}, {}
@@ -24,10 +25,11 @@ def test_calibration_and_sync_assets(sim, tmp_path):
         assert checks == {"fits_scan": True, "residuals_plausible": True}
         reused[key] = [e.event_specific_data.materialization.metadata["reused"].value
                        for e in result.get_asset_materialization_events()]
-        files[key] = [(tmp_path / "P0" / f).read_bytes() for f in ("subject_shape.npz", "skin_to_sensor_offsets.npz")]
+        files[key] = [(tmp_path / "P0" / key[3:] / f).read_bytes() for f in ("subject_shape.npz",
+                                                                              "skin_to_sensor_offsets.npz")]
     assert reused == {sequences[0]: [False, False], sequences[1]: [True, True]}
     assert files[sequences[0]] == files[sequences[1]]
-    skin = np.load(tmp_path / "P0" / "skin_to_sensor_offsets.npz")
+    skin = read_arrays(tmp_path / "P0" / "seq00_arm_rotations" / "skin_to_sensor_offsets.npz")
     assert skin["v"].shape == (12, 3) and np.all(np.linalg.norm(skin["v"], axis=1) < 0.06)
     result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_seq01_jog_circle",
                             resources=resources, instance=instance)
@@ -35,5 +37,5 @@ def test_calibration_and_sync_assets(sim, tmp_path):
     meta = result.get_asset_materialization_events()[0].event_specific_data.materialization.metadata
     assert meta["clap_alignment"].value.startswith("![clap](data:image/png;base64,")
     assert meta["keypoint_frames_with_several_people"].value > 0
-    streams = np.load(tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz")
+    streams = read_arrays(tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz")
     assert streams["p_em"].shape == (150, 12, 3) and 5.0 < float(streams["clock_offset_s"]) < 50.0

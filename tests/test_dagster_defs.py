@@ -2,14 +2,15 @@ import json
 
 import dagster as dg
 
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.raw import demo_frame_preview, raw_capture_inventory
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import CaptureRoots
 
 
 def test_raw_assets_materialise_on_simulated_root(sim, tmp_path):
     roots = CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path / "out"))
     result = dg.materialize([raw_capture_inventory, demo_frame_preview],
-                            resources={"roots": roots, "body_model": BodyModelResource()})
+                            resources=pipeline_resources(roots))
     assert result.success
     mats = {m.asset_key.path[-1]: m for m in (e.event_specific_data.materialization
                                                for e in result.get_asset_materialization_events())}

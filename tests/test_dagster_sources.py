@@ -4,6 +4,7 @@ import warnings
 import dagster as dg
 from dagster._core.definitions.observe import observe
 
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots
@@ -23,7 +24,7 @@ def test_raw_data_versions_are_content_hashes(sim, tmp_path):
     shutil.copytree(sim.out, raw)
     instance = dg.DagsterInstance.ephemeral()
     register(instance, raw)
-    resources = {"roots": CaptureRoots(raw_root=str(raw), output_root=str(tmp_path / "out"))}
+    resources = pipeline_resources(CaptureRoots(raw_root=str(raw), output_root=str(tmp_path / "out")))
     for asset in (raw_sequence, raw_subject_studio, raw_rig_recording):
         assert observe([asset], instance=instance, resources=resources).success
     before = _versions(instance, "raw_sequence")

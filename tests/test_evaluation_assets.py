@@ -14,9 +14,12 @@ import numpy as np
 import pytest
 from conftest import MOVING, STUDIO
 
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
                                            sequence_evaluation)
+from emdb_assets.assets.fitting import FIT_ASSETS
 from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
@@ -29,7 +32,8 @@ from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 
-ASSETS = [sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
+          sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
           emdb_splits, release_sequence, emdb_release, dataset_statistics]
 KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
 SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
@@ -41,7 +45,7 @@ def pipeline(sim, fitted, tmp_path_factory):
     out, _ = fitted
     roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
                          predictions_root=str(tmp_path_factory.mktemp("predictions")))
-    resources = {"roots": roots, "body_model": BodyModelResource(torch_threads=2)}
+    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2))
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
     events = {}

@@ -11,6 +11,7 @@ from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
 from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.io.artefacts import read_arrays, write_arrays
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
@@ -82,16 +83,15 @@ def test_fit_metadata(fitted):
 
 def test_offsets_of_other_sensors_are_rejected(sim, fitted, tmp_path):
     out, _ = fitted
-    with np.load(out / "P0" / "skin_to_sensor_offsets.npz") as z:
-        offsets = {k: z[k] for k in z.files}
+    art = out / "P0" / STUDIO
+    offsets = read_arrays(art / "skin_to_sensor_offsets.npz")
     offsets["sensor_names"] = offsets["sensor_names"][::-1]
     bad = tmp_path / "offsets.npz"
-    np.savez(bad, **offsets)
+    write_arrays(bad, offsets)
     with pytest.raises(InputFileError, match="offsets.npz.*differ"):
-        load_sequence_inputs(sim.out / "P0" / STUDIO, out / "P0" / STUDIO / "synced_streams.npz",
-                             out / "P0" / "subject_shape.npz", bad)
-    with pytest.raises(InputFileError, match="file not found"):
-        load_sequence_inputs(sim.out / "P0" / STUDIO, tmp_path / "missing.npz", out / "P0" / "subject_shape.npz", bad)
+        load_sequence_inputs(sim.out / "P0" / STUDIO, art / "synced_streams.npz", art / "subject_shape.npz", bad)
+    with pytest.raises(InputFileError, match="missing.npz: artefact not found"):
+        load_sequence_inputs(sim.out / "P0" / STUDIO, tmp_path / "missing.npz", art / "subject_shape.npz", bad)
 
 
 def test_fast_mode_matches_the_paper_recipe(sim, fitted):
@@ -100,8 +100,9 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
     torch.set_num_threads(2)
     n = 12
     seq_dir = sim.out / "P0" / STUDIO
-    whole = load_sequence_inputs(seq_dir, out / "P0" / STUDIO / "synced_streams.npz", out / "P0" / "subject_shape.npz",
-                                 out / "P0" / "skin_to_sensor_offsets.npz")
+    art = out / "P0" / STUDIO
+    whole = load_sequence_inputs(seq_dir, art / "synced_streams.npz", art / "subject_shape.npz",
+                                 art / "skin_to_sensor_offsets.npz")
     sensors = BodySensors(BodyModel("male"))
     s1 = {m: fit_stage1(sensors, whole, Stage1Config(mode=m)) for m in ("paper", "fast")}
     assert s1["fast"].objective <= s1["paper"].objective

@@ -16,6 +16,7 @@ from dagster._core.definitions.data_version import StaleStatus
 from dagster._core.definitions.observe import observe
 from dagster._utils.test.data_versions import get_stale_status_resolver
 
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import FIT_ASSETS, stage2_smoothed
@@ -41,9 +42,8 @@ def lineage(tmp_path_factory):
     sim = run_sim(root, subjects=2, sequences=1, seconds=2.0)
     instance = dg.DagsterInstance.ephemeral()
     _, keys = register(instance, sim.out)
-    resources = {"roots": CaptureRoots(raw_root=str(sim.out), output_root=str(root / "out"),
-                                       ground_truth_root=str(sim.gt_out)),
-                 "body_model": BodyModelResource(torch_threads=2)}
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(root / "out"),
+                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2))
     assets = [*SOURCES, em_source_offsets, *PER_SEQUENCE, accuracy_report]
     assert observe(SOURCES, instance=instance, resources=resources).success
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success

@@ -1,6 +1,8 @@
 """Calibration assets: the rig's source offset (once), the shape and skin-to-sensor offsets of each
 sequence's subject (computed once per subject, see :mod:`emdb_assets.partitions`), and each
-sequence's synced streams. Artefacts are ``.npz`` files under the output root."""
+sequence's synced streams. Artefacts are ``.npz`` files stored by the array IO manager
+(:mod:`emdb_assets.io_managers`); the subject-level results are computed once per subject into a
+content-addressed cache (``P{k}/cache/``) and stored for each of the subject's sequences."""
 
 import hashlib
 import json
@@ -10,40 +12,36 @@ import numpy as np
 
 from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio, subject_fingerprint
 from emdb_assets.artefacts import EAGER, input_aware_version, png_md
+from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_savez, cached_arrays
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import register_shape, triangulate_keypoints
 from emdb_core.calibration.source_offsets import SourceOffsets
 from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.io.artefacts import arrays_digest, cached_arrays
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sync.streams import clap_plot_png, sync_sequence
 
 
-def _load(path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
-
-
 @dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording], automation_condition=EAGER,
+          metadata={FOLDER_KEY: "rig"},
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="em_source_offsets", blocking=True)])
-def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
     """O_0 (source tag -> EM origin) and the tag offsets O_s from the rig's Apriltag recording."""
     def progress(i: int, n: int) -> None:
         if i % 25 == 0 or i == n:
             context.log.info(f"tracking tags: frame {i}/{n}")
 
     offsets, track = calibrate_rig(roots.raw / "rig" / "apriltag_recording", progress)
-    out = roots.outputs / "rig" / "em_source_offsets.npz"
-    atomic_savez(out, **offsets.arrays())
     ok = offsets.pos_median_m < 0.03 and offsets.rot_median_deg < 10 and offsets.n_obs >= 100
     return dg.MaterializeResult(
-        metadata={"path": dg.MetadataValue.path(str(out)), "observations": offsets.n_obs,
+        value=offsets,
+        metadata={"observations": offsets.n_obs,
                   "median_position_residual_mm": 1000 * offsets.pos_median_m,
                   "median_rotation_residual_deg": offsets.rot_median_deg,
                   "tags_seen_fraction": float(track.seen().mean()),
@@ -64,11 +62,10 @@ def cache_key(*parts: str) -> str:
 @dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
           deps=[raw_subject_studio], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
-def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
-                  body_model: BodyModelResource) -> dg.MaterializeResult:
+def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource):
     """β of the sequence's subject, registered to the A-pose scan (3D keypoints, then the two-sided
-    surface term). Computed once per subject (``P{k}/subject_shape.npz``, keyed by the subject's
-    raw fingerprint, the code version and the body model); the subject's other sequences reuse it."""
+    surface term). Computed once per subject (``P{k}/cache/subject_shape.npz``, keyed by the
+    subject's raw fingerprint, the code version and the body model); its other sequences reuse it."""
     subject, _ = split_sequence_key(context.partition_key)
     studio = roots.raw / subject / "studio"
     gender = json.loads((roots.raw / subject / "subject.json").read_text())["gender"]
@@ -86,15 +83,14 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
                 "residuals_m": np.array([fit.keypoint_rms_m, fit.scan_to_model_m, fit.model_to_scan_m]),
                 "keypoints_used": np.asarray(fit.n_keypoints)}
 
-    out = roots.outputs / subject / "subject_shape.npz"
     raw = subject_fingerprint(roots, subject)
     key = cache_key("subject_shape", SHAPE_VERSION, raw, file_sha256(model.path))
-    a, reused = cached_arrays(out, key, compute)
+    a, reused = cached_arrays(roots.outputs / subject / "cache" / "subject_shape.npz", key, compute)
     kp_rms, scan_to_model, model_to_scan = (float(x) for x in a["residuals_m"])
     ok = model_to_scan < 0.01 and kp_rms < 0.03
     return dg.MaterializeResult(
-        data_version=input_aware_version(context, raw),
-        metadata={"path": dg.MetadataValue.path(str(out)), "subject": subject, "reused": reused, "gender": gender,
+        value=a, data_version=input_aware_version(context, raw),
+        metadata={"subject": subject, "reused": reused, "gender": gender,
                   "betas": markdown_table([f"b{i}" for i in range(10)], [list(a["betas"])]),
                   "keypoint_rms_mm": 1000 * kp_rms, "scan_to_model_mm": 1000 * scan_to_model,
                   "model_to_scan_mm": 1000 * model_to_scan, "keypoints_used": int(a["keypoints_used"])},
@@ -103,37 +99,33 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots,
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
-          deps=[em_source_offsets, subject_shape, raw_subject_studio], automation_condition=EAGER,
+          deps=[raw_subject_studio], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
-def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots,
-                           body_model: BodyModelResource) -> dg.MaterializeResult:
+def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                           subject_shape: dict, em_source_offsets: SourceOffsets):
     """(v_s, Q_s) of the 12 sensors of the sequence's subject from the 3 s calibration sequence;
-    computed once per subject (``P{k}/skin_to_sensor_offsets.npz``), like :func:`subject_shape`."""
+    computed once per subject (``P{k}/cache/skin_to_sensor_offsets.npz``), like :func:`subject_shape`."""
     subject, _ = split_sequence_key(context.partition_key)
-    shape_path, rig_path = roots.outputs / subject / "subject_shape.npz", roots.outputs / "rig" / "em_source_offsets.npz"
-    shape = _load(shape_path)
+    shape, rig = subject_shape, em_source_offsets
     model = body_model.load(str(shape["gender"]))
 
     def compute() -> dict[str, np.ndarray]:
         context.log.info(f"calibrating the skin-to-sensor offsets of {subject}")
-        rig = SourceOffsets.from_arrays(_load(rig_path))
         skin = calibrate_skin_offsets(roots.raw / subject / "calibration", roots.raw / subject / "studio" / "cameras.json",
                                       BodySensors(model), shape["betas"], rig)
         return {"v": skin.v, "Q": skin.Q, "sensor_names": np.asarray(skin.sensor_names), "pos_rms_m": skin.pos_rms_m,
                 "rot_rms_deg": skin.rot_rms_deg, "n_frames": np.asarray(skin.n_frames)}
 
-    out = roots.outputs / subject / "skin_to_sensor_offsets.npz"
     raw = subject_fingerprint(roots, subject)
-    key = cache_key("skin_to_sensor_offsets", OFFSETS_VERSION, raw,
-                    file_sha256(shape_path), file_sha256(rig_path), file_sha256(model.path))
-    a, reused = cached_arrays(out, key, compute)
+    key = cache_key("skin_to_sensor_offsets", OFFSETS_VERSION, raw, arrays_digest(shape), arrays_digest(rig.arrays()),
+                    file_sha256(model.path))
+    a, reused = cached_arrays(roots.outputs / subject / "cache" / "skin_to_sensor_offsets.npz", key, compute)
     ok = float(np.median(a["pos_rms_m"])) < 0.03 and bool(np.all(a["n_frames"] >= 3))
     rows = [[str(n), 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(d), int(k)]
             for n, v, r, d, k in zip(a["sensor_names"], a["v"], a["pos_rms_m"], a["rot_rms_deg"], a["n_frames"])]
     return dg.MaterializeResult(
-        data_version=input_aware_version(context, raw),
-        metadata={"path": dg.MetadataValue.path(str(out)), "subject": subject, "reused": reused,
-                  "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
+        value=a, data_version=input_aware_version(context, raw),
+        metadata={"subject": subject, "reused": reused, "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=ok, metadata={
             "median_position_residual_mm": 1000 * float(np.median(a["pos_rms_m"]))})])
 
@@ -141,18 +133,16 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
           automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True)])
-def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
     """EM->phone clock offset from the clap and the EM resampled to the video frames."""
     subject, sequence = split_sequence_key(context.partition_key)
     raw = roots.raw / subject / sequence
     streams = sync_sequence(raw)
-    out = roots.outputs / subject / sequence / "synced_streams.npz"
-    atomic_savez(out, **streams.arrays())
     missing = streams.em.missing_fraction
     ok = streams.sync.confidence >= 15 and missing < 0.2
     return dg.MaterializeResult(
-        data_version=input_aware_version(context, folder_fingerprint(raw)),
-        metadata={"path": dg.MetadataValue.path(str(out)), "clock_offset_s": streams.sync.offset_s,
+        value=streams, data_version=input_aware_version(context, folder_fingerprint(raw)),
+        metadata={"clock_offset_s": streams.sync.offset_s,
                   "clap_audio_s": streams.sync.audio.time_s, "clap_em_s": streams.sync.em.time_s,
                   "clap_confidence": streams.sync.confidence, "missing_fraction": missing,
                   "keypoint_frames_with_several_people": streams.keypoints.choices,

@@ -1,22 +1,24 @@
 """Evaluation assets: each sequence's fits against the studio ground truth (all three protocols),
 the accuracy report (paper Table 1), the baseline table on EMDB1 (Table 3), the global table on
-EMDB2 and each subject's phone-pose accuracy. Results are long Parquet tables; reports are
+EMDB2 and each subject's phone-pose accuracy. Results are long Parquet tables
+(:mod:`emdb_core.evaluation.results_table`) stored by the table IO manager; the reports are also
 Markdown files under ``outputs/reports`` and in the materialisation metadata."""
 
 from collections.abc import Callable
 
 import dagster as dg
 import numpy as np
+import pyarrow as pa
 
-from emdb_assets.artefacts import (EAGER, fit_sequence, input_aware_version, location, png_md, sequence_keys,
-                                   sequence_paths)
+from emdb_assets.artefacts import EAGER, as_sequence, fit_sequence, input_aware_version, location, png_md, sequence_paths
 from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
-from emdb_assets.assets.release import RELEASED_FIT, read_split_members
+from emdb_assets.assets.release import RELEASED_FIT, split_members
+from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_savez, atomic_write_bytes
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.calibration.rig import read_recording_meta
 from emdb_core.calibration.tag_tracking import track_tags
 from emdb_core.evaluation.against_reference import evaluate_accuracy, evaluate_camera_relative, evaluate_global
@@ -25,11 +27,11 @@ from emdb_core.evaluation.predictions import available_methods, load_method
 from emdb_core.evaluation.protocols import SequenceMetrics, pooled
 from emdb_core.evaluation.report import (TABLE1_METRICS, TABLE1_PAPER, TABLE3_METRICS, TABLE3_PAPER,
                                          global_table, paper_table)
-from emdb_core.evaluation.results_table import Results, merge, read_results, write_results
+from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
+from emdb_core.fitting.result import BodyFit
 from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.arkit_poses import read_arkit_poses
-from emdb_core.io.errors import InputFileError
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_studio_cameras
 from emdb_core.release.reader import load_sequence, reference_sequence
@@ -55,10 +57,11 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
                   "W-MPJPE100 [mm]", "root error [mm]"]
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions,
-          deps=[*FIT_ASSETS, raw_ground_truth], automation_condition=EAGER)
-def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
-                        body_model: BodyModelResource) -> dg.MaterializeResult:
+@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions, deps=[raw_ground_truth],
+          ins={name: dg.AssetIn(name, dagster_type=BodyFit) for name in FIT_NAMES}, automation_condition=EAGER,
+          io_manager_key="table_io_manager")
+def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                        subject_shape: dict, **fit_values: BodyFit) -> dg.MaterializeResult:
     """Every fit of the sequence against its studio ground truth: accuracy (Table 1),
     camera-relative (Table 3; world fits moved into the phone's estimated cameras) and global
     (EMDB2) protocols. A sequence without ground truth gets an empty table."""
@@ -68,20 +71,18 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     truth = p["ground_truth"].parent
     version = input_aware_version(context, folder_fingerprint(truth) if truth.is_dir() else "none")
     if not p["ground_truth"].is_file():
-        write_results(p["evaluation"], results)
-        return dg.MaterializeResult(data_version=version, metadata={
-            "ground_truth": f"none at {p['ground_truth']}", "path": dg.MetadataValue.path(str(p["evaluation"]))})
+        return dg.MaterializeResult(value=to_table(results), data_version=version,
+                                    metadata={"ground_truth": f"none at {p['ground_truth']}"})
     ref = load_sequence(p["ground_truth"].parent)
     model_for = body_model.loader()
     T_cam_world = R3DReader(p["raw"] / "phone.r3d").T_cam_world()
-    fits = {name: fit_sequence(roots, key, name) for name in FIT_NAMES}
+    fits = {name: as_sequence(fit_values[name], str(subject_shape["gender"])) for name in FIT_NAMES}
     for name, seq in fits.items():
         results["accuracy", name] = [evaluate_accuracy(ref, seq, model_for)]
         if seq.frame == "world":
             results["camera", name] = [evaluate_camera_relative(ref, world_to_camera(seq, T_cam_world, model_for),
                                                                 model_for)]
             results["global", name] = [evaluate_global(ref, seq, model_for)]
-    write_results(p["evaluation"], results)
     context.log.info(f"{key}: evaluated {len(fits)} fits on {int(ref['good_frames_mask'].sum())} good frames")
     good = ref["good_frames_mask"]
     curves = []
@@ -91,30 +92,25 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     ground_xz = lambda seq: pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]  # noqa: E731
     paths = [(ground_xz(reference_sequence(ref)[0]), GT_COLOUR, "ground truth")]
     paths += [(ground_xz(fits[name]), COLOURS[k + 1], name) for k, name in enumerate(("stage2_fit", "stage2_smoothed"))]
-    return dg.MaterializeResult(data_version=version, metadata={
-        "path": dg.MetadataValue.path(str(p["evaluation"])), "good_frames": int(good.sum()),
+    return dg.MaterializeResult(value=to_table(results), data_version=version, metadata={
+        "good_frames": int(good.sum()),
         "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
         "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame [mm]", "frame", shared_y=True),
                                      "MPJPE-PA per frame"),
         "root_trajectory_top_down": png_md(top_down_png(paths, "root, world x-z"), "trajectories")})
 
 
-def read_sequence_results(roots: CaptureRoots, keys: list[str]) -> Results:
-    parts = []
-    for key in keys:
-        path = sequence_paths(roots, key)["evaluation"]
-        if not path.is_file():
-            raise InputFileError(path, f"sequence_evaluation of {key} is missing: materialise it first")
-        parts.append(read_results(path))
-    return merge(parts)
+REPORTS = {FOLDER_KEY: "reports"}
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=[sequence_evaluation], automation_condition=EAGER)
-def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+@dg.asset(group_name="evaluation", code_version="1", automation_condition=EAGER, io_manager_key="table_io_manager",
+          metadata=REPORTS)
+def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots,
+                    sequence_evaluation: dict[str, pa.Table]) -> dg.MaterializeResult:
     """Paper Table 1: MPJPE-PA, MPJAE-PA and jitter of every stage on all studio (MVS) sequences
-    with ground truth, pooled over their good frames, with the paper's figures beside."""
-    keys = [k for k in sequence_keys(context) if location(roots, k) == "MVS"]
-    results = read_sequence_results(roots, keys)
+    with ground truth, pooled over their good frames, with the paper's figures beside. The table
+    holds the studio sequences' results."""
+    results = merge([from_table(t) for k, t in sequence_evaluation.items() if location(roots, k) == "MVS"])
     ours = {m: pooled(results["accuracy", m]) for m in FIT_NAMES if ("accuracy", m) in results}
     n_seq = len(results.get(("accuracy", FIT_NAMES[0]), []))
     frames = sum(len(r.per_frame["mpjpe_pa_mm"]) for r in results.get(("accuracy", FIT_NAMES[0]), []))
@@ -125,8 +121,9 @@ def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots) -> d
     out = roots.reports / "accuracy_report.md"
     atomic_write_bytes(out, md.encode())
     context.log.info("\n" + md)
-    return dg.MaterializeResult(metadata={"report": dg.MetadataValue.md(md), "sequences": n_seq, "frames": frames,
-                                          "path": dg.MetadataValue.path(str(out))})
+    return dg.MaterializeResult(value=to_table(results), metadata={
+        "report": dg.MetadataValue.md(md), "sequences": n_seq, "frames": frames,
+        "markdown": dg.MetadataValue.path(str(out))})
 
 
 class SplitEvaluationConfig(dg.Config):
@@ -139,24 +136,24 @@ class SplitEvaluationConfig(dg.Config):
 
 
 def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, model_for: ModelFor,
-                   config: SplitEvaluationConfig, split: str, frame: str,
+                   config: SplitEvaluationConfig, split: str, members: list[str], frame: str,
                    evaluate: Callable[[dict, SmplSequence], SequenceMetrics]) -> Results:
     """Our world fits (moved into the phone's cameras for ``frame`` "camera") and every external
-    method under ``roots.predictions`` with predictions in ``frame``, on the sequences of ``split``."""
+    method under ``roots.predictions`` with predictions in ``frame``, on the ``members`` of ``split``."""
     if config.reference not in ("release", "ground_truth"):
         raise ValueError(f"reference must be 'release' or 'ground_truth', got {config.reference!r}")
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
     ours = [n for n in FIT_NAMES if n != "stage1_fit" and not (config.reference == "release" and n == RELEASED_FIT)]
     external = available_methods(roots.predictions)
     results: Results = {}
-    for key in read_split_members(roots, split):
+    for key in members:
         subject, sequence = split_sequence_key(key)
         ref = load_sequence(ref_root / subject / sequence)
         T_cam_world = R3DReader(roots.raw / subject / sequence / "phone.r3d").T_cam_world()
-        for name in ours:
-            seq = fit_sequence(roots, key, name)
+        for fit in ours:
+            seq = fit_sequence(roots, key, fit)
             pred = world_to_camera(seq, T_cam_world, model_for) if frame == "camera" else seq
-            results.setdefault((split, name), []).append(evaluate(ref, pred))
+            results.setdefault((split, fit), []).append(evaluate(ref, pred))
         for method in external:
             pred = load_method(roots.predictions, method, subject, sequence, ref["n_frames"])
             if pred is None or pred.frame != frame:
@@ -168,22 +165,22 @@ def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, model
 
 def _split_report(context: dg.AssetExecutionContext, roots: CaptureRoots, name: str, results: Results, md: str,
                   config: SplitEvaluationConfig) -> dg.MaterializeResult:
-    table, report = roots.reports / f"{name}.parquet", roots.reports / f"{name}.md"
-    write_results(table, results)
+    report = roots.reports / f"{name}.md"
     atomic_write_bytes(report, md.encode())
     context.log.info("\n" + md)
-    return dg.MaterializeResult(metadata={"report": dg.MetadataValue.md(md), "reference": config.reference,
-                                          "methods": sorted({m for _, m in results}),
-                                          "path": dg.MetadataValue.path(str(table))})
+    return dg.MaterializeResult(value=to_table(results), metadata={
+        "report": dg.MetadataValue.md(md), "reference": config.reference, "methods": sorted({m for _, m in results}),
+        "markdown": dg.MetadataValue.path(str(report))})
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb1_split", "emdb_release", *FIT_ASSETS])
+@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *FIT_ASSETS],
+          io_manager_key="table_io_manager", metadata=REPORTS)
 def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
-                        body_model: BodyModelResource) -> dg.MaterializeResult:
+                        body_model: BodyModelResource, emdb1_split: pa.Table) -> dg.MaterializeResult:
     """Paper Table 3: camera-relative MPJPE, MVE, MPJAE (each also PA) and jitter on EMDB1 for our
     fits and any external method's camera-frame predictions (project ``.npz`` or HybrIK layout)."""
     model_for = body_model.loader()
-    results = evaluate_split(context, roots, model_for, config, "emdb1", "camera",
+    results = evaluate_split(context, roots, model_for, config, "emdb1", split_members(emdb1_split), "camera",
                              lambda ref, pred: evaluate_camera_relative(ref, pred, model_for, config.ignore_trans))
     ours = {m: pooled(r) for (_, m), r in results.items()}
     n_seq = max((len(r) for r in results.values()), default=0)
@@ -194,13 +191,14 @@ def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluati
     return _split_report(context, roots, "baseline_evaluation", results, md, config)
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb2_split", "emdb_release", *FIT_ASSETS])
+@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *FIT_ASSETS],
+          io_manager_key="table_io_manager", metadata=REPORTS)
 def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
-                      body_model: BodyModelResource) -> dg.MaterializeResult:
+                      body_model: BodyModelResource, emdb2_split: pa.Table) -> dg.MaterializeResult:
     """Global trajectories on EMDB2, both protocols (GLAMR 10 s windows; WHAM-style 100-frame
     chunks with RTE and foot sliding), root-trajectory error and loop drift."""
     model_for = body_model.loader()
-    results = evaluate_split(context, roots, model_for, config, "emdb2", "world",
+    results = evaluate_split(context, roots, model_for, config, "emdb2", split_members(emdb2_split), "world",
                              lambda ref, pred: evaluate_global(ref, pred, model_for))
     ours = {m: pooled(r) for (_, m), r in results.items()}
     n_seq = max((len(r) for r in results.values()), default=0)
@@ -228,13 +226,12 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
     track = track_tags(folder / "images", cams, n, [int(meta["phone_tag_id"])], float(meta["tag_size_m"]), progress)
     T_arkit_phone = read_arkit_poses(folder / "arkit_poses.json", n)
     a = align_phone_to_tag(T_arkit_phone, track.T_world_tag[:, 0])
-    out = roots.outputs / subject / "phone_pose_accuracy.npz"
-    atomic_savez(out, T_world_arkit=a.T_world_arkit, R_offset=a.R_offset, t_offset=a.t_offset, pos_err_m=a.pos_err_m,
-                 rot_err_deg=a.rot_err_deg, frames=a.frames)
+    arrays = {"T_world_arkit": a.T_world_arkit, "R_offset": a.R_offset, "t_offset": a.t_offset,
+              "pos_err_m": a.pos_err_m, "rot_err_deg": a.rot_err_deg, "frames": a.frames}
     phone_world = (a.T_world_arkit @ T_arkit_phone[a.frames])[:, :3, 3]
     tag_world = track.T_world_tag[a.frames, 0, :3, 3]
-    return dg.MaterializeResult(data_version=input_aware_version(context, folder_fingerprint(folder)), metadata={
-        "path": dg.MetadataValue.path(str(out)), "frames_tracked": len(a.frames),
+    return dg.MaterializeResult(value=arrays, data_version=input_aware_version(context, folder_fingerprint(folder)),
+                                metadata={"frames_tracked": len(a.frames),
         "position_error_cm": f"{100 * a.pos_err_m.mean():.2f} ± {100 * a.pos_err_m.std():.2f} (paper 1.8 ± 0.9)",
         "rotation_error_deg": f"{a.rot_err_deg.mean():.2f} ± {a.rot_err_deg.std():.2f} (paper 0.4 ± 0.2)",
         "position_error_mean_m": float(a.pos_err_m.mean()), "rotation_error_mean_deg": float(a.rot_err_deg.mean()),

@@ -1,24 +1,21 @@
 """Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations,
-and the smoothed stage 2. Artefacts are ``.npz`` files beside the sequence's synced streams; the
-subject's shape and skin-to-sensor offsets come in through lineage (their content hashes are also
-recorded in the metadata).
+and the smoothed stage 2. Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as
+``.npz`` by the array IO manager; the synced streams, the subject's shape and skin-to-sensor offsets
+and stage 1 come in as inputs.
 """
 
 import dagster as dg
 import numpy as np
 
 from emdb_assets.artefacts import EAGER, png_md, sequence_paths
-from emdb_assets.assets.calibration import skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_savez
-from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.fitting.inputs import sequence_inputs
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, ablation, fit_stage2
-from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.render.plots import line_plot_png
 from emdb_core.sensors.body_sensors import BodySensors
 
@@ -32,12 +29,12 @@ class FitConfig(dg.Config):
     max_points: int = 400
 
 
-def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
+def _fit_metadata(fit: BodyFit, title: str) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
     frames = np.arange(fit.n_frames)
     series = [(frames, v, TERM_COLOURS[k], k) for k, v in fit.energies.items() if np.ptp(v) > 0]
-    meta = {"path": dg.MetadataValue.path(str(path)), "frames": fit.n_frames, "objective": fit.objective,
+    meta = {"frames": fit.n_frames, "objective": fit.objective,
             "energies": markdown_table(["term", "sum", "mean per frame", "max"], rows),
             **{k: float(v) for k, v in fit.stats.items()}}
     if series:
@@ -46,21 +43,15 @@ def _fit_metadata(fit: BodyFit, path, title: str) -> dict:
     return meta
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions,
-          deps=[synced_streams, subject_shape, skin_to_sensor_offsets], automation_condition=EAGER)
-def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
-               body_model: BodyModelResource) -> dg.MaterializeResult:
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
+def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
+               synced_streams: dict, subject_shape: dict, skin_to_sensor_offsets: dict) -> dg.MaterializeResult:
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
-    p = sequence_paths(roots, context.partition_key)
-    inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], max_points=0)  # no depth
+    raw = sequence_paths(roots, context.partition_key)["raw"]
+    inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, max_points=0)  # no depth
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
     fit = fit_stage1(BodySensors(body_model.load(inputs.gender)), inputs, Stage1Config(mode=config.mode))
-    out = p["out"] / "stage1_fit.npz"
-    atomic_savez(out, **fit.arrays())
-    meta = _fit_metadata(fit, out, "stage 1")
-    meta.update({"mode": config.mode, "subject_shape_sha256": file_sha256(p["shape"]),
-                 "skin_to_sensor_offsets_sha256": file_sha256(p["offsets"])})
-    return dg.MaterializeResult(metadata=meta)
+    return dg.MaterializeResult(value=fit, metadata={**_fit_metadata(fit, "stage 1"), "mode": config.mode})
 
 
 def stage2_asset(variant: str) -> dg.AssetsDefinition:
@@ -69,20 +60,17 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
 
     @dg.asset(name=name, group_name="fitting", code_version="1", partitions_def=sequence_partitions,
               automation_condition=EAGER,
-              deps=[stage1_fit, synced_streams, subject_shape, skin_to_sensor_offsets],
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
-                body_model: BodyModelResource) -> dg.MaterializeResult:
-        p = sequence_paths(roots, context.partition_key)
-        inputs = load_sequence_inputs(p["raw"], p["synced"], p["shape"], p["offsets"], config.max_points)
-        s1 = BodyFit.load(p["out"] / "stage1_fit.npz")
+                body_model: BodyModelResource, stage1_fit: BodyFit, synced_streams: dict, subject_shape: dict,
+                skin_to_sensor_offsets: dict) -> dg.MaterializeResult:
+        raw = sequence_paths(roots, context.partition_key)["raw"]
+        inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, config.max_points)
         cfg = ablation(Stage2Config(mode=config.mode), variant)
         context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")
-        fit = fit_stage2(BodySensors(body_model.load(inputs.gender)), inputs, s1, cfg)
+        fit = fit_stage2(BodySensors(body_model.load(inputs.gender)), inputs, stage1_fit, cfg)
         context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
-        out = p["out"] / f"{name}.npz"
-        atomic_savez(out, **fit.arrays())
-        return dg.MaterializeResult(metadata={**_fit_metadata(fit, out, name), "mode": config.mode})
+        return dg.MaterializeResult(value=fit, metadata={**_fit_metadata(fit, name), "mode": config.mode})
 
     return _stage2
 
@@ -90,19 +78,15 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
 stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[stage2_fits[0]],
-          automation_condition=EAGER)
-def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
+def stage2_smoothed(stage2_fit: BodyFit) -> dg.MaterializeResult:
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    p = sequence_paths(roots, context.partition_key)
-    fit = BodyFit.load(p["out"] / "stage2_fit.npz")
+    fit = stage2_fit
     smoothed = smooth_fit(fit)
-    out = p["out"] / "stage2_smoothed.npz"
-    atomic_savez(out, **smoothed.arrays())
     step = np.linalg.norm(np.diff(smoothed.trans, axis=0), axis=1)
     raw_step = np.linalg.norm(np.diff(fit.trans, axis=0), axis=1)
-    return dg.MaterializeResult(metadata={
-        "path": dg.MetadataValue.path(str(out)), "frames": smoothed.n_frames,
+    return dg.MaterializeResult(value=smoothed, metadata={
+        "frames": smoothed.n_frames,
         "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - fit.trans).mean()),
         "frame_to_frame_step_mm_before": 1000 * float(raw_step.mean()),
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})

@@ -12,16 +12,16 @@ import cv2
 import dagster as dg
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from emdb_assets.artefacts import fit_sequence, location, png_md, sequence_keys, sequence_paths
-from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.artefacts import as_sequence, location, png_md, sequence_keys, sequence_paths
 from emdb_assets.assets.fitting import stage2_smoothed
+from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_key, sequence_partitions, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_path, atomic_write_bytes, atomic_write_json
+from emdb_core.atomic import atomic_write_bytes, atomic_write_json
 from emdb_core.evaluation.smpl_sequence import pose
+from emdb_core.fitting.result import BodyFit
 from emdb_core.geometry.camera import project
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
@@ -36,7 +36,7 @@ from emdb_core.release.visibility import mask_visibility
 from emdb_core.render.plots import histogram_png
 
 RELEASED_FIT = stage2_smoothed.key.to_user_string()
-SPLITS_FILE = "emdb_splits.parquet"
+SPLITS = ("emdb1", "emdb2")
 
 
 class SplitsConfig(dg.Config):
@@ -47,66 +47,60 @@ class SplitsConfig(dg.Config):
     min_camera_path_m: float = SplitConfig.min_camera_path_m
 
 
-def read_split_members(roots: CaptureRoots, split: str) -> list[str]:
-    """Sequence keys in ``split`` ("emdb1" or "emdb2") from the splits table."""
-    path = roots.reports / SPLITS_FILE
-    try:
-        t = pq.read_table(path).to_pydict()
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found: materialise emdb1_split/emdb2_split first") from None
-    return [name for name, member in zip(t["name"], t[split]) if member]
+def split_members(split: pa.Table) -> list[str]:
+    """Sequence keys of a split table (its rows are the members)."""
+    return [str(n) for n in split.column("name").to_pylist()]
 
 
-@dg.multi_asset(group_name="release", specs=[
-    dg.AssetSpec("emdb1_split", deps=[stage2_smoothed, synced_streams], code_version="1",
-                 description="EMDB1: the most challenging in-the-wild sequences by a computed difficulty score."),
-    dg.AssetSpec("emdb2_split", deps=[stage2_smoothed, synced_streams], code_version="1",
-                 description="EMDB2: in-the-wild sequences with meaningful global trajectories.")])
+SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequences by a computed difficulty score.",
+                      "emdb2": "EMDB2: in-the-wild sequences with meaningful global trajectories."}
+
+
+@dg.multi_asset(group_name="release", outs={
+    f"{split}_split": dg.AssetOut(code_version="1", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
+                                  description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS})
 def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
-                body_model: BodyModelResource):
-    """Both splits from one table of per-sequence criteria (``reports/emdb_splits.parquet``)."""
+                body_model: BodyModelResource, stage2_smoothed: dict[str, BodyFit], subject_shape: dict[str, dict],
+                synced_streams: dict[str, dict]):
+    """Both splits from one table of per-sequence criteria; each split's table holds the criteria
+    rows of its members (``reports/emdb{1,2}_split.parquet``)."""
     cfg = SplitConfig(config.emdb1_fraction, config.min_root_path_m, config.min_camera_path_m)
     model_for = body_model.loader()
     features = []
-    for key in sequence_keys(context):
-        p = sequence_paths(roots, key)
-        seq = fit_sequence(roots, key, RELEASED_FIT)
-        r3d = R3DReader(p["raw"] / "phone.r3d")
-        with np.load(p["synced"], allow_pickle=False) as z:
-            keypoints = z["keypoints_2d"]
+    for key, fit in stage2_smoothed.items():
+        seq = as_sequence(fit, str(subject_shape[key]["gender"]))
+        r3d = R3DReader(sequence_paths(roots, key)["raw"] / "phone.r3d")
         features.append(sequence_features(key, location(roots, key), seq.poses_body, pose(seq, model_for).joints,
-                                          r3d.T_cam_world(), keypoints, r3d.meta.fps, cfg))
+                                          r3d.T_cam_world(), synced_streams[key]["keypoints_2d"], r3d.meta.fps, cfg))
     rows = choose_splits(features, cfg)
-    out = roots.reports / SPLITS_FILE
-    with atomic_path(out) as tmp:
-        pq.write_table(pa.Table.from_pylist(rows), tmp)
     header = ["name", "location", "difficulty", "pose_spread_rad", "occlusion", "local_speed_m_s", "root_path_m",
               "camera_path_m", "emdb1", "emdb2"]
     table = markdown_table(header, [[r[h] for h in header] for r in rows])
-    for split in ("emdb1", "emdb2"):
+    schema = pa.Table.from_pylist(rows).schema if rows else pa.schema([("name", pa.string())])
+    for split in SPLITS:
         members = [r for r in rows if r[split]]
-        yield dg.MaterializeResult(asset_key=f"{split}_split", metadata={
+        yield dg.Output(pa.Table.from_pylist(members, schema=schema), output_name=f"{split}_split", metadata={
             "sequences": len(members), "frames": sum(r["n_frames"] for r in members),
-            "members": ", ".join(r["name"] for r in members) or "none", "criteria": table,
-            "path": dg.MetadataValue.path(str(out))})
+            "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
 
 
 @dg.asset(group_name="release", code_version="1", partitions_def=sequence_partitions,
-          deps=[stage2_smoothed, "emdb1_split", "emdb2_split"])
-def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots,
-                     body_model: BodyModelResource) -> dg.MaterializeResult:
+          ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
+def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                     released_fit: BodyFit, subject_shape: dict, emdb1_split: pa.Table,
+                     emdb2_split: pa.Table) -> dg.MaterializeResult:
     """The sequence's EMDB release folder: ``images/%05d.jpg``, ``{name}_data.pkl`` (the released
     fit in the phone's world, ARKit cameras, kp2d from its joints, visibility from the masks, the
     split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it)."""
     key = context.partition_key
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
-    seq = fit_sequence(roots, key, RELEASED_FIT)
+    seq = as_sequence(released_fit, str(subject_shape["gender"]))
     model_for = body_model.loader()
     model = model_for(seq.gender)
     r3d = R3DReader(p["raw"] / "phone.r3d")
     good, bboxes, _ = mask_visibility(p["raw"] / "masks", r3d.n_frames, (r3d.meta.height, r3d.meta.width))
-    flags = {split: key in read_split_members(roots, split) for split in ("emdb1", "emdb2")}
+    flags = {split: key in split_members(table) for split, table in zip(SPLITS, (emdb1_split, emdb2_split))}
     record = release_record(key, seq, pose(seq, model_for).joints, r3d.meta.K, r3d.T_cam_world(),
                             (r3d.meta.width, r3d.meta.height), good, bboxes, flags["emdb1"], flags["emdb2"])
 
@@ -158,7 +152,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
     if missing:
         raise InputFileError(roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence")
     atomic_write_json(roots.release / "index.json", index)
-    splits = {s: [r for r in index if r[s]] for s in ("emdb1", "emdb2")}
+    splits = {s: [r for r in index if r[s]] for s in SPLITS}
     return dg.MaterializeResult(
         metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),
                   **{f"{s}_sequences": len(v) for s, v in splits.items()},

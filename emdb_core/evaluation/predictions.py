@@ -22,6 +22,7 @@ from emdb_core.atomic import atomic_savez
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.geometry.rotations import matrix_to_aa
 from emdb_core.io.emdb_pickle import read_restricted_pickle
+from emdb_core.io.artefacts import load_npz
 from emdb_core.io.errors import InputFileError
 
 HYBRIK = "HybrIK"
@@ -42,16 +43,7 @@ def write_prediction(path: str | os.PathLike, seq: SmplSequence) -> None:
 def read_prediction(path: str | os.PathLike, n_frames: int | None = None) -> SmplSequence:
     """Read and check one project-format prediction file."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            a = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except Exception as exc:  # noqa: BLE001
-        raise InputFileError(path, f"not a readable .npz ({type(exc).__name__}: {exc})") from None
-    missing = {"poses_root", "poses_body", "trans", "betas", "frame"} - set(a)
-    if missing:
-        raise InputFileError(path, f"missing arrays {sorted(missing)}")
+    a = load_npz(path, ("betas", "frame", "poses_body", "poses_root", "trans"))
     frame = str(a["frame"])
     if frame not in FRAMES:
         raise InputFileError(path, f"frame must be one of {FRAMES}, got {frame!r}", "frame")

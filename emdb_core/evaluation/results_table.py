@@ -4,15 +4,12 @@ index) with ``kind`` "frame" (pooled over frames) or "sequence" (one value per s
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
-from emdb_core.atomic import atomic_path
 from emdb_core.evaluation.protocols import SequenceMetrics
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.artefacts import read_table
 
 COLUMNS = ("protocol", "method", "sequence", "metric", "kind", "index", "value")
 Results = dict[tuple[str, str], list[SequenceMetrics]]  # (protocol, method) -> per-sequence results
@@ -55,22 +52,9 @@ def from_table(table: pa.Table) -> Results:
     return {key: list(v.values()) for key, v in out.items()}
 
 
-def write_results(path: str | os.PathLike, results: Results) -> None:
-    with atomic_path(path) as tmp:
-        pq.write_table(to_table(results), tmp)
-
-
 def read_results(path: str | os.PathLike) -> Results:
-    path = Path(path)
-    try:
-        table = pq.read_table(path)
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except Exception as exc:  # noqa: BLE001
-        raise InputFileError(path, f"not a readable Parquet table ({type(exc).__name__}: {exc})") from None
-    if table.column_names != list(COLUMNS):
-        raise InputFileError(path, f"columns {table.column_names}, expected {list(COLUMNS)}")
-    return from_table(table)
+    """The results of a table artefact (see :func:`emdb_core.io.artefacts.read_table`)."""
+    return from_table(read_table(path, SCHEMA))
 
 
 def merge(parts: list[Results]) -> Results:

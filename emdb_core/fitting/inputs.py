@@ -7,6 +7,7 @@ World = the phone's ARKit frame (y up); cameras are OpenCV (x right, y down, z f
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import cv2
 import numpy as np
 
 from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid
+from emdb_core.io.artefacts import read_arrays
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import read_mask
 from emdb_core.io.record3d import R3DReader
@@ -92,25 +94,24 @@ def phone_point_clouds(seq_dir: Path, max_points: int, seed: int = 0) -> tuple[n
     return pts, counts, T_world_cam, r3d
 
 
-def _npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in keys}
-    except FileNotFoundError:
-        raise InputFileError(path, "file not found") from None
-    except KeyError as exc:
-        raise InputFileError(path, "missing array", str(exc)) from None
+def _require(arrays: Mapping[str, np.ndarray], keys: tuple[str, ...], source: str) -> None:
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise InputFileError(source, f"missing arrays {missing}")
 
 
-def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offsets_npz: Path,
-                         max_points: int = 400) -> SequenceInputs:
-    """Assemble the inputs from the raw sequence folder and the calibration/sync artefacts."""
-    synced = _npz(synced_npz, ("p_em", "R_em", "valid", "keypoints_2d", "sensor_names"))
-    shape = _npz(shape_npz, ("betas", "gender"))
-    offsets = _npz(offsets_npz, ("v", "Q", "sensor_names"))
+def sequence_inputs(seq_dir: Path, synced: Mapping[str, np.ndarray], shape: Mapping[str, np.ndarray],
+                    offsets: Mapping[str, np.ndarray], max_points: int = 400,
+                    sources: tuple[str, str, str] = ("synced_streams", "subject_shape", "skin_to_sensor_offsets"),
+                    ) -> SequenceInputs:
+    """Assemble the inputs from the raw sequence folder and the arrays of the sync, shape and
+    offsets artefacts (``sources`` name them in errors)."""
+    _require(synced, ("p_em", "R_em", "valid", "keypoints_2d", "sensor_names"), sources[0])
+    _require(shape, ("betas", "gender"), sources[1])
+    _require(offsets, ("v", "Q", "sensor_names"), sources[2])
     if list(synced["sensor_names"]) != list(offsets["sensor_names"]):
-        raise InputFileError(offsets_npz, f"sensors {list(offsets['sensor_names'])} differ from the EM log's "
-                                          f"{list(synced['sensor_names'])}", "sensor_names")
+        raise InputFileError(sources[2], f"sensors {list(offsets['sensor_names'])} differ from the EM log's "
+                                         f"{list(synced['sensor_names'])}", "sensor_names")
     pts, counts, T_world_cam, r3d = phone_point_clouds(seq_dir, max_points)
     T = len(synced["p_em"])
     if r3d.n_frames != T:
@@ -122,3 +123,10 @@ def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offse
         valid=valid, v_offset=offsets["v"], Q_offset=offsets["Q"], keypoints=synced["keypoints_2d"].astype(np.float64),
         K=r3d.meta.K, T_cam_world=invert_rigid(T_world_cam), points_world=pts, n_points=counts,
         image_size=(r3d.meta.width, r3d.meta.height))
+
+
+def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offsets_npz: Path,
+                         max_points: int = 400) -> SequenceInputs:
+    """:func:`sequence_inputs` from the artefact files (for scripts outside Dagster)."""
+    return sequence_inputs(seq_dir, read_arrays(synced_npz), read_arrays(shape_npz), read_arrays(offsets_npz),
+                           max_points, (str(synced_npz), str(shape_npz), str(offsets_npz)))

@@ -8,12 +8,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+TIMINGS = ("seconds", "seconds_per_frame")
+
+
 @dataclass
 class BodyFit:
     """SMPL parameters of T frames in ``frame`` ("em": EM-local, "world": the phone's ARKit frame):
     ``poses_root`` (T, 3), ``poses_body`` (T, 69) axis-angle [rad], ``trans`` (T, 3) [m],
     ``betas`` (10,); ``energies`` name -> per-frame values (T,) of each weighted term at the end;
-    ``stats`` scalar facts (iterations, seconds, ...)."""
+    ``stats`` scalar facts (evaluations, seconds, ...); the wall-clock ones (:data:`TIMINGS`) are
+    not stored in the artefact, which holds only what the inputs determine."""
 
     poses_root: np.ndarray
     poses_body: np.ndarray
@@ -37,7 +41,7 @@ class BodyFit:
         out = {"poses_root": self.poses_root, "poses_body": self.poses_body, "trans": self.trans, "betas": self.betas,
                "frame": np.asarray(self.frame)}
         out.update({f"energy_{k}": v for k, v in self.energies.items()})
-        out.update({f"stat_{k}": np.float64(v) for k, v in self.stats.items()})
+        out.update({f"stat_{k}": np.float64(v) for k, v in self.stats.items() if k not in TIMINGS})
         return out
 
     @classmethod

@@ -1,0 +1,136 @@
+"""IO managers of the project's artefacts: one file per asset partition under the output root.
+
+Layout (``{outputs}`` is ``CaptureRoots.output_root``):
+
+- a ``sequence`` partition ``P0_seq01_jog`` -> ``{outputs}/P0/seq01_jog/{asset}.{ext}``
+- a ``subject`` partition ``P0`` -> ``{outputs}/P0/{asset}.{ext}``
+- unpartitioned -> ``{outputs}/{folder}/{asset}.{ext}``, ``folder`` from the asset's definition
+  metadata ``emdb/folder`` (default ``dataset``)
+
+``io_manager`` (the default) stores arrays as ``.npz``: a value with ``arrays()`` (the core's result
+types) or a ``dict`` of arrays; a consumer gets the type it annotates (through its
+``from_arrays``), else a ``dict``. ``table_io_manager`` stores ``pyarrow.Table`` as Parquet.
+Both write atomically and validate on read (:mod:`emdb_core.io.artefacts`); nothing is pickled.
+An unpartitioned consumer of a partitioned artefact annotates ``dict[str, T]`` and gets
+``{partition key: value}`` for every partition. The release's images, pickles and videos are
+written by their assets as files in the EMDB layout, not through an IO manager.
+"""
+
+import typing
+from pathlib import Path
+
+import dagster as dg
+import pyarrow as pa
+
+from emdb_assets.partitions import split_sequence_key, subject_partitions
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.ingest.fingerprint import file_sha256
+from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
+
+FOLDER_KEY = "emdb/folder"
+
+
+def artefact_path(outputs: Path, name: str, partition_key: str | None, level: str, ext: str,
+                  folder: str = "dataset") -> Path:
+    """Where the artefact ``name`` of one partition lives; ``level`` is "sequence", "subject" or
+    "dataset" (unpartitioned)."""
+    if level == "sequence":
+        subject, sequence = split_sequence_key(partition_key)
+        return outputs / subject / sequence / f"{name}.{ext}"
+    if level == "subject":
+        return outputs / partition_key / f"{name}.{ext}"
+    return outputs / folder / f"{name}.{ext}"
+
+
+def _level(context: dg.InputContext | dg.OutputContext) -> str:
+    """The partition level of the asset stored (an output) or loaded (an input's upstream asset)."""
+    try:
+        partitions_def = context.asset_partitions_def
+    except dg.DagsterInvariantViolationError:  # not partitioned
+        return "dataset"
+    return "subject" if partitions_def == subject_partitions else "sequence"
+
+
+def _value_type(context: dg.InputContext, several: bool) -> object:
+    """The annotated type of one partition's value (``T`` of ``dict[str, T]`` when ``several``)."""
+    t = context.dagster_type.typing_type
+    if several and typing.get_origin(t) is dict:
+        return typing.get_args(t)[1]
+    return t
+
+
+class _ArtefactIOManager(dg.ConfigurableIOManager):
+    """File layout, metadata and multi-partition loading shared by the two formats."""
+
+    roots: dg.ResourceDependency[CaptureRoots]
+    extension: typing.ClassVar[str]
+
+    def _path(self, output: dg.OutputContext, level: str, partition_key: str | None) -> Path:
+        folder = (output.definition_metadata or {}).get(FOLDER_KEY, "dataset")
+        return artefact_path(self.roots.outputs, output.asset_key.path[-1], partition_key, level, self.extension,
+                             folder)
+
+    def handle_output(self, context: dg.OutputContext, obj: object) -> None:
+        if obj is None:
+            return
+        level = _level(context)
+        path = self._path(context, level, context.asset_partition_key if level != "dataset" else None)
+        self.write(path, obj)
+        context.add_output_metadata({"path": dg.MetadataValue.path(str(path)), "bytes": path.stat().st_size,
+                                     "sha256": file_sha256(path)})
+
+    def load_input(self, context: dg.InputContext) -> object:
+        upstream, level = context.upstream_output, _level(context)
+        several = level != "dataset" and not context.has_partition_key
+        typ = _value_type(context, several)
+        if several:
+            return {key: self.read(self._path(upstream, level, key), typ)
+                    for key in sorted(context.asset_partition_keys)}
+        key = context.asset_partition_key if level != "dataset" else None
+        return self.read(self._path(upstream, level, key), typ)
+
+    def write(self, path: Path, obj: object) -> None:
+        raise NotImplementedError
+
+    def read(self, path: Path, typ: object) -> object:
+        raise NotImplementedError
+
+
+class ArrayIOManager(_ArtefactIOManager):
+    """Arrays as ``.npz`` with a content checksum (see the module docstring)."""
+
+    extension: typing.ClassVar[str] = "npz"
+
+    def write(self, path: Path, obj: object) -> None:
+        arrays = obj.arrays() if hasattr(obj, "arrays") else obj
+        if not isinstance(arrays, dict):
+            raise TypeError(f"{path.name}: an array artefact is a dict of arrays or has arrays(), got {type(obj)}")
+        write_arrays(path, arrays)
+
+    def read(self, path: Path, typ: object) -> object:
+        arrays = read_arrays(path)
+        from_arrays = getattr(typ, "from_arrays", None)
+        return from_arrays(arrays) if from_arrays is not None else arrays
+
+
+class TableIOManager(_ArtefactIOManager):
+    """``pyarrow.Table`` as Parquet with page checksums."""
+
+    extension: typing.ClassVar[str] = "parquet"
+
+    def write(self, path: Path, obj: object) -> None:
+        if not isinstance(obj, pa.Table):
+            raise TypeError(f"{path.name}: a table artefact is a pyarrow.Table, got {type(obj)}")
+        write_table(path, obj)
+
+    def read(self, path: Path, typ: object) -> object:
+        return read_table(path)
+
+
+def pipeline_resources(roots: CaptureRoots | None = None,
+                       body_model: BodyModelResource | None = None) -> dict[str, dg.ConfigurableResource]:
+    """Every resource the assets use: the roots, the body model and both IO managers on those roots."""
+    roots = roots or CaptureRoots()
+    return {"roots": roots, "body_model": body_model or BodyModelResource(),
+            "io_manager": ArrayIOManager(roots=roots), "table_io_manager": TableIOManager(roots=roots)}
+
