@@ -22,7 +22,7 @@ from pathlib import Path
 import dagster as dg
 import pyarrow as pa
 
-from emdb_assets.partitions import split_sequence_key, subject_partitions
+from emdb_assets.partitions import check_subject, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
@@ -38,7 +38,7 @@ def artefact_path(outputs: Path, name: str, partition_key: str | None, level: st
         subject, sequence = split_sequence_key(partition_key)
         return outputs / subject / sequence / f"{name}.{ext}"
     if level == "subject":
-        return outputs / partition_key / f"{name}.{ext}"
+        return outputs / check_subject(partition_key) / f"{name}.{ext}"
     return outputs / folder / f"{name}.{ext}"
 
 

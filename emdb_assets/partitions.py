@@ -19,12 +19,18 @@
     backfills over them would fail.
 - Per-subject evaluations that feed nothing per sequence (``phone_pose_accuracy``): ``subject``.
 - Dataset level (reports, splits, release): unpartitioned, depending on all sequence partitions.
+
+Keys are checked against strict patterns wherever they become paths (subjects ``[A-Za-z0-9-]``,
+sequence folders ``[A-Za-z0-9_-]``, starting alphanumeric): no key, registered or typed into the
+UI, can name a folder outside the raw or output root. Raw folders with other names are not
+registered; the sensor reports them.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 from pathlib import Path
 
 import dagster as dg
@@ -35,27 +41,51 @@ subject_partitions = dg.DynamicPartitionsDefinition(name="subject")
 sequence_partitions = dg.DynamicPartitionsDefinition(name="sequence")
 
 
+SUBJECT_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]{0,63}")
+SEQUENCE_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,127}")
+
+
+class PartitionKeyError(ValueError):
+    """A partition key (or raw folder name) outside the allowed patterns."""
+
+
+def check_subject(subject: str) -> str:
+    """``subject`` if it is a valid subject key (a folder name under the roots), else raise."""
+    if not isinstance(subject, str) or not SUBJECT_PATTERN.fullmatch(subject):
+        raise PartitionKeyError(f"subject key {subject!r} must match {SUBJECT_PATTERN.pattern}")
+    return subject
+
+
 def sequence_key(subject: str, sequence: str) -> str:
-    return f"{subject}_{sequence}"
+    if not SEQUENCE_PATTERN.fullmatch(sequence):
+        raise PartitionKeyError(f"sequence folder {sequence!r} must match {SEQUENCE_PATTERN.pattern}")
+    return f"{check_subject(subject)}_{sequence}"
 
 
 def split_sequence_key(key: str) -> tuple[str, str]:
-    """(subject, sequence folder) of a sequence partition key."""
-    subject, _, sequence = key.partition("_")
+    """(subject, sequence folder) of a sequence partition key ``<subject>_<sequence>``."""
+    subject, _, sequence = key.partition("_") if isinstance(key, str) else ("", "", "")
     if not subject or not sequence:
-        raise ValueError(f"sequence partition key {key!r} is not '<subject>_<sequence>'")
+        raise PartitionKeyError(f"sequence partition key {key!r} is not '<subject>_<sequence>'")
+    sequence_key(subject, sequence)
     return subject, sequence
 
 
-def discovered(raw_root: Path) -> tuple[list[str], list[str]]:
-    """Subject and sequence partition keys present under ``raw_root``."""
-    pairs = discover_sequences(raw_root)
-    return sorted({s for s, _ in pairs}), [sequence_key(s, q) for s, q in pairs]
+def discovered(raw_root: Path) -> tuple[list[str], list[str], list[str]]:
+    """Subject and sequence partition keys present under ``raw_root``, and the raw
+    ``subject/sequence`` folders rejected for their names."""
+    keys, rejected = [], []
+    for subject, sequence in discover_sequences(raw_root):
+        try:
+            keys.append((subject, sequence_key(subject, sequence)))
+        except PartitionKeyError:
+            rejected.append(f"{subject}/{sequence}")
+    return sorted({s for s, _ in keys}), [k for _, k in keys], rejected
 
 
 def register(instance: dg.DagsterInstance, raw_root: Path) -> tuple[list[str], list[str]]:
     """Add the partitions found under ``raw_root`` that the instance lacks; returns the new keys."""
-    subjects, sequences = discovered(raw_root)
+    subjects, sequences, _ = discovered(raw_root)
     new = []
     for definition, keys in ((subject_partitions, subjects), (sequence_partitions, sequences)):
         have = set(instance.get_dynamic_partitions(definition.name))
@@ -72,9 +102,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--raw-root", type=Path, default=Path(os.environ.get("EMDB_RAW_ROOT", "data/raw")))
     a = ap.parse_args(argv)
     register(dg.DagsterInstance.get(), a.raw_root)
-    subjects, sequences = discovered(a.raw_root)
+    subjects, sequences, rejected = discovered(a.raw_root)
     print("subjects:", " ".join(subjects))
     print("sequences:", " ".join(sequences))
+    if rejected:
+        print("rejected folder names:", " ".join(rejected))
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ from emdb_assets.assets.release import RELEASED_FIT, split_members
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
+from emdb_assets.partitions import check_subject, sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.calibration.rig import read_recording_meta
@@ -213,7 +213,7 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
     """ARKit's phone poses against an Apriltag on the phone tracked by the studio cameras, after
     solving the ARKit-to-studio transform and the phone-to-tag offset (paper: 1.8 ± 0.9 cm,
     0.4 ± 0.2 deg on a 15 s sequence)."""
-    subject = context.partition_key
+    subject = check_subject(context.partition_key)
     folder = roots.raw / subject / "phone_tag"
     meta = read_recording_meta(folder)
     cams = read_studio_cameras(roots.raw / subject / "studio" / "cameras.json")

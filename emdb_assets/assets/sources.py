@@ -7,7 +7,7 @@ the subject's own sequences."""
 
 import dagster as dg
 
-from emdb_assets.partitions import sequence_partitions, split_sequence_key, subject_partitions
+from emdb_assets.partitions import check_subject, sequence_partitions, split_sequence_key, subject_partitions
 from emdb_assets.resources import CaptureRoots
 from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
 
@@ -42,7 +42,7 @@ def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> d
 @dg.observable_source_asset(group_name="raw", partitions_def=subject_partitions)
 def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
-    return dg.DataVersionsByPartition({s: folder_fingerprint(roots.raw / s / "phone_tag")
+    return dg.DataVersionsByPartition({s: folder_fingerprint(roots.raw / check_subject(s) / "phone_tag")
                                        for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
 
 

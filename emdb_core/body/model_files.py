@@ -17,6 +17,7 @@ import numpy as np
 import scipy.sparse
 
 from emdb_core.atomic import atomic_write
+from emdb_core.io.emdb_pickle import RestrictedUnpickler
 
 REQUIRED_KEYS = ("v_template", "f", "J_regressor", "weights", "posedirs", "shapedirs", "kintree_table")
 
@@ -51,8 +52,16 @@ def _plain(value: Any) -> Any:
     return value
 
 
-class ChumpyFreeUnpickler(pickle.Unpickler):
-    """Unpickler that never imports chumpy: its classes become :class:`_ChumpyStandIn`."""
+class ChumpyFreeUnpickler(RestrictedUnpickler):
+    """Restricted unpickler for SMPL files that never imports chumpy: chumpy's classes become
+    :class:`_ChumpyStandIn`; beyond numpy and builtins only SciPy's sparse matrices (the
+    ``J_regressor``) and Python 2's object reconstruction are admitted, so a model file cannot run
+    code."""
+
+    allowed = RestrictedUnpickler.allowed | {
+        ("scipy.sparse.csc", "csc_matrix"), ("scipy.sparse._csc", "csc_matrix"), ("scipy.sparse.csr", "csr_matrix"),
+        ("scipy.sparse._csr", "csr_matrix"), ("copyreg", "_reconstructor"), ("builtins", "object"),
+        ("builtins", "set"), ("builtins", "frozenset")}
 
     def find_class(self, module: str, name: str) -> Any:
         if module.split(".")[0] == "chumpy":

@@ -6,6 +6,7 @@ code. Keys, dtypes and shapes follow ``formats.md``.
 
 from __future__ import annotations
 
+import _compat_pickle
 import os
 import pickle
 from pathlib import Path
@@ -25,9 +26,17 @@ _ALLOWED = {
 }
 
 
-class _SafeUnpickler(pickle.Unpickler):
+class RestrictedUnpickler(pickle.Unpickler):
+    """Unpickler that resolves only the globals in :attr:`allowed` (numpy arrays and builtins):
+    any other class or function, ``os.system`` say, is refused before it can be called."""
+
+    allowed: frozenset[tuple[str, str]] = frozenset(_ALLOWED)
+
     def find_class(self, module: str, name: str) -> Any:
-        if (module, name) not in _ALLOWED:
+        # Python 2 pickles (SMPL's) name builtins and copyreg as Python 2 did: check their new names
+        module, name = _compat_pickle.NAME_MAPPING.get((module, name), (module, name))
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
+        if (module, name) not in self.allowed:
             raise pickle.UnpicklingError(f"global '{module}.{name}' is not allowed")
         return super().find_class(module, name)
 
@@ -43,7 +52,7 @@ def read_restricted_pickle(path: str | os.PathLike) -> Any:
         raise InputFileError(path, "file not found")
     try:
         with open(path, "rb") as fh:
-            return _SafeUnpickler(fh, encoding="latin1").load()
+            return RestrictedUnpickler(fh, encoding="latin1").load()
     except Exception as exc:  # noqa: BLE001
         raise InputFileError(path, f"cannot load pickle ({type(exc).__name__}: {exc})") from None
 

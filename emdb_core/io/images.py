@@ -28,7 +28,8 @@ def read_image(path: str | os.PathLike, gray: bool = False) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InputFileError(path, "file not found")
-    img = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+    data = np.fromfile(path, np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR) if data.size else None
     if img is None:
         raise InputFileError(path, "not a decodable image (corrupt or truncated)")
     return img if gray else img[..., ::-1]

@@ -1,0 +1,158 @@
+"""Fault injection: a process killed (SIGKILL) while writing an artefact, a write failing because
+the disk is full, and a run killed between and during steps. Afterwards no artefact is
+half-written or silently wrong (each is validated on read), and a re-run does only what is
+missing."""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+import pytest
+from conftest import run_sim
+
+from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.partitions import register
+from emdb_assets.pending import missing_assets
+from emdb_assets.resources import CaptureRoots
+from emdb_core.io import artefacts
+from emdb_core.io.artefacts import read_arrays, write_arrays
+
+REPO = Path(__file__).resolve().parents[1]
+OLD = {"x": np.arange(1000.0)}
+NEW = {"x": np.arange(2_000_000.0)}
+
+# Writes NEW to argv[1], killing itself with SIGKILL halfway through the file.
+DYING_WRITER = """
+import os, signal, sys
+import numpy as np
+from emdb_core.io import artefacts
+real = np.savez
+def dying(fh, **arrays):
+    real(fh, **arrays)
+    fh.flush()
+    fh.truncate(fh.tell() // 2)
+    os.kill(os.getpid(), signal.SIGKILL)
+artefacts.np.savez = dying
+artefacts.write_arrays(sys.argv[1], {"x": np.arange(2_000_000.0)})
+"""
+
+
+def _temporaries(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name.endswith(".tmp"))
+
+
+@pytest.mark.parametrize("existing", [True, False])
+def test_sigkill_during_an_artefact_write_leaves_the_old_file_or_none(tmp_path, existing):
+    path = tmp_path / "fit.npz"
+    if existing:
+        write_arrays(path, OLD)
+    done = subprocess.run([sys.executable, "-c", DYING_WRITER, str(path)], cwd=REPO, capture_output=True)
+    assert done.returncode == -signal.SIGKILL
+    if existing:
+        assert np.array_equal(read_arrays(path)["x"], OLD["x"])  # the old artefact, whole
+    else:
+        assert not path.exists()
+    assert len(_temporaries(tmp_path)) == 1  # the dead writer's hidden temporary, never read as an artefact
+    write_arrays(path, NEW)  # the re-run
+    assert np.array_equal(read_arrays(path)["x"], NEW["x"])
+
+
+def _disk_full_after(n_bytes: int):
+    real = artefacts.np.savez
+
+    def savez(fh, **arrays):
+        class Full:
+            def write(self, data):
+                if fh.tell() + len(data) > n_bytes:
+                    raise OSError(errno.ENOSPC, "No space left on device")
+                return fh.write(data)
+
+            def __getattr__(self, name):
+                return getattr(fh, name)
+
+        real(Full(), **arrays)
+
+    return savez
+
+
+def test_disk_full_during_a_write_keeps_the_old_artefact_and_no_temporary(tmp_path, monkeypatch):
+    path = tmp_path / "fit.npz"
+    write_arrays(path, OLD)
+    monkeypatch.setattr(artefacts.np, "savez", _disk_full_after(4096))
+    with pytest.raises(OSError, match="No space left"):
+        write_arrays(path, NEW)
+    monkeypatch.undo()
+    assert np.array_equal(read_arrays(path)["x"], OLD["x"]) and _temporaries(tmp_path) == []
+
+
+def test_disk_full_fails_the_step_and_the_rerun_materialises(sim, tmp_path, monkeypatch):
+    instance = dg.DagsterInstance.ephemeral()
+    register(instance, sim.out)
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)))
+    key, path = "P0_seq01_jog_circle", tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz"
+    monkeypatch.setattr(artefacts.np, "savez", _disk_full_after(10_000))
+    result = dg.materialize([synced_streams], partition_key=key, resources=resources, instance=instance,
+                            raise_on_error=False)
+    assert not result.success
+    failure = next(e for e in result.all_events if e.event_type == dg.DagsterEventType.STEP_FAILURE)
+    assert "No space left on device" in str(failure.step_failure_data.error)
+    assert not path.exists() and _temporaries(path.parent) == []
+    assert missing_assets(instance, ["synced_streams"], key) == ["synced_streams"]
+    monkeypatch.undo()
+    assert dg.materialize([synced_streams], partition_key=key, resources=resources, instance=instance).success
+    assert read_arrays(path)["p_em"].shape == (150, 12, 3) and missing_assets(instance, ["synced_streams"], key) == []
+
+
+CHAIN = ["subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit", "stage2_fit", "stage2_fit_no_rec",
+         "stage2_fit_no_prior", "stage2_smoothed", "sequence_evaluation"]
+
+
+@pytest.mark.slow
+def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
+    sim = run_sim(tmp_path, subjects=1, sequences=1, seconds=2.0)
+    home, out = tmp_path / "home", tmp_path / "out"
+    home.mkdir()
+    (home / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
+    env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
+           "EMDB_GT_ROOT": str(sim.gt_out)}
+    venv = REPO / ".venv" / "bin"
+    subprocess.run([venv / "emdb-register-partitions"], env=env, check=True, capture_output=True)
+    key = "P0_seq00_arm_rotations"
+    cli = [str(venv / "dagster"), "asset", "materialize", "-m", "emdb_assets.definitions"]
+    subprocess.run([*cli, "--select", "em_source_offsets"], env=env, cwd=REPO, check=True, capture_output=True)
+    run = subprocess.Popen([*cli, "--select", ",".join(CHAIN), "--partition", key], env=env, cwd=REPO,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        deadline = time.monotonic() + 600
+        while missing_assets(instance, ["stage1_fit"], key):  # kill once stage 1 is recorded, stage 2 running
+            assert run.poll() is None and time.monotonic() < deadline, "the run ended before stage 1"
+            time.sleep(0.5)
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait()
+        done = [a for a in CHAIN if a not in missing_assets(instance, CHAIN, key)]
+        pending = missing_assets(instance, CHAIN, key)
+    assert {"subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit"} <= set(done)
+    assert "sequence_evaluation" in pending
+    folder = out / "P0" / "seq00_arm_rotations"
+    kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
+    for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
+        read_arrays(artefact)
+    resumed = subprocess.run(["bash", "scripts/materialise.sh", "sequences"], env=env, cwd=REPO,
+                             capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        counts = {a: len(instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey(a), asset_partitions=[key]), limit=10).records) for a in CHAIN}
+    assert counts == {a: 1 for a in CHAIN}  # what was done is not run again; what was missing ran once
+    assert {a: (folder / f"{a}.npz").read_bytes() for a in done} == kept
+    for artefact in folder.glob("*.npz"):
+        read_arrays(artefact)
