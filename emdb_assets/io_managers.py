@@ -23,7 +23,7 @@ import dagster as dg
 import pyarrow as pa
 
 from emdb_assets.partitions import check_subject, split_sequence_key, subject_partitions
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
 
@@ -127,10 +127,36 @@ class TableIOManager(_ArtefactIOManager):
         return read_table(path)
 
 
-def pipeline_resources(roots: CaptureRoots | None = None,
-                       body_model: BodyModelResource | None = None) -> dict[str, dg.ConfigurableResource]:
-    """Every resource the assets use: the roots, the body model and both IO managers on those roots."""
+class StepIOManager(dg.ConfigurableIOManager):
+    """Outputs of the ops inside a graph-backed asset (stage 3's chunk plan and chunk fits), as
+    ``.npz`` like :class:`ArrayIOManager`: ``{outputs}/P0/seq01_jog/{asset}_steps/{op}[_{mapping key
+    of a mapped step}]_{output}[_{mapping key of a dynamic output}].npz`` of the run's sequence
+    partition. Values are dicts of arrays."""
+
+    roots: dg.ResourceDependency[CaptureRoots]
+    asset: str = "stage3_fit"
+
+    def _path(self, partition_key: str, output: dg.OutputContext) -> Path:
+        subject, sequence = split_sequence_key(partition_key)
+        step = output.step_key.split(".")[-1].replace("[", "_").replace("]", "")  # a mapped step names its key
+        name = f"{step}_{output.name}" + (f"_{output.mapping_key}" if output.mapping_key else "")
+        return self.roots.outputs / subject / sequence / f"{self.asset}_steps" / f"{name}.npz"
+
+    def handle_output(self, context: dg.OutputContext, obj: dict) -> None:
+        path = self._path(context.partition_key, context)
+        write_arrays(path, obj)
+        context.add_output_metadata({"path": dg.MetadataValue.path(str(path)), "sha256": file_sha256(path)})
+
+    def load_input(self, context: dg.InputContext) -> dict:
+        return read_arrays(self._path(context.partition_key, context.upstream_output))
+
+
+def pipeline_resources(roots: CaptureRoots | None = None, body_model: BodyModelResource | None = None,
+                       stage3: Stage3Resource | None = None) -> dict[str, dg.ConfigurableResource]:
+    """Every resource the assets use: the roots, the body model, stage 3's settings and the IO
+    managers on those roots."""
     roots = roots or CaptureRoots()
-    return {"roots": roots, "body_model": body_model or BodyModelResource(),
-            "io_manager": ArrayIOManager(roots=roots), "table_io_manager": TableIOManager(roots=roots)}
+    return {"roots": roots, "body_model": body_model or BodyModelResource(), "stage3": stage3 or Stage3Resource(),
+            "io_manager": ArrayIOManager(roots=roots), "table_io_manager": TableIOManager(roots=roots),
+            "step_io_manager": StepIOManager(roots=roots)}
 

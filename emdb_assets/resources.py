@@ -11,6 +11,7 @@ import dagster as dg
 import torch
 
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
+from emdb_core.fitting.stage3.config import Stage3Config, preset
 
 
 class CaptureRoots(dg.ConfigurableResource):
@@ -67,3 +68,22 @@ class BodyModelResource(dg.ConfigurableResource):
     def loader(self) -> Callable[[str], BodyModel]:
         """``gender -> BodyModel``, each model loaded once."""
         return functools.lru_cache(maxsize=None)(self.load)
+
+
+class Stage3Resource(dg.ConfigurableResource):
+    """Stage 3 settings: ``preset`` ("tiny" or "full"; empty: "full" on a GPU, "tiny" on the CPU)
+    and overrides of its ``epochs`` and ``chunk_frames`` (0: the preset's). Environment:
+    ``EMDB_STAGE3_PRESET``, ``EMDB_STAGE3_EPOCHS``, ``EMDB_STAGE3_CHUNK_FRAMES``."""
+
+    preset: str = os.environ.get("EMDB_STAGE3_PRESET", "")
+    epochs: int = int(os.environ.get("EMDB_STAGE3_EPOCHS", "0"))
+    chunk_frames: int = int(os.environ.get("EMDB_STAGE3_CHUNK_FRAMES", "0"))
+
+    def config(self, device: str) -> Stage3Config:
+        """The settings for ``device`` ("cpu" or "cuda")."""
+        overrides: dict[str, object] = {"device": device}
+        if self.epochs:
+            overrides["epochs"] = self.epochs
+        if self.chunk_frames:
+            overrides["chunk_frames"] = self.chunk_frames
+        return preset(self.preset or ("full" if device.startswith("cuda") else "tiny"), **overrides)

@@ -8,7 +8,6 @@ until stage 3 lands (then ``emp_fit``).
 
 import json
 
-import cv2
 import dagster as dg
 import numpy as np
 import pyarrow as pa
@@ -26,7 +25,7 @@ from emdb_core.geometry.camera import project
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.io.errors import InputFileError
-from emdb_core.io.images import read_image
+from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.record3d import R3DReader
 from emdb_core.release.export import export_sequence, release_record
 from emdb_core.release.reader import load_sequence, reference_sequence, sequence_roots
@@ -110,11 +109,10 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
 
     folder = export_sequence(roots.release, subject, sequence, record, r3d, model, progress)
     mid = record["n_frames"] // 2
-    ok, png = cv2.imencode(".png", read_image(folder / "images" / f"{mid:05d}.jpg")[..., ::-1])
     return dg.MaterializeResult(metadata={
         "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
         **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
-        "middle_frame": png_md(png.tobytes(), "release frame")})
+        "middle_frame": png_md(encode_image(read_image(folder / "images" / f"{mid:05d}.jpg")), "release frame")})
 
 
 def kp2d_reprojection_px(data: dict, model_for) -> float:

@@ -12,15 +12,20 @@ from emdb_core.atomic import atomic_write_bytes
 from emdb_core.io.errors import InputFileError
 
 
+def encode_image(image: np.ndarray, suffix: str = ".png", jpeg_quality: int = 92) -> bytes:
+    """The bytes of a grayscale (H, W) or RGB (H, W, 3) uint8 image as ``suffix`` (.png or .jpg)."""
+    img = image[..., ::-1] if image.ndim == 3 else image
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if suffix == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
+    ok, buf = cv2.imencode(suffix, np.ascontiguousarray(img), params)
+    if not ok:
+        raise ValueError(f"cannot encode a {image.shape} {image.dtype} image as {suffix}")
+    return buf.tobytes()
+
+
 def write_image(path: str | os.PathLike, image: np.ndarray, jpeg_quality: int = 92) -> None:
     """Write a grayscale (H, W) or RGB (H, W, 3) uint8 image (.png or .jpg), atomically."""
     path = Path(path)
-    img = image[..., ::-1] if image.ndim == 3 else image
-    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if path.suffix == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 3]
-    ok, buf = cv2.imencode(path.suffix, np.ascontiguousarray(img), params)
-    if not ok:
-        raise ValueError(f"{path}: cannot encode image")
-    atomic_write_bytes(path, buf.tobytes())
+    atomic_write_bytes(path, encode_image(image, path.suffix, jpeg_quality))
 
 
 def read_image(path: str | os.PathLike, gray: bool = False) -> np.ndarray:

@@ -1,0 +1,89 @@
+"""Stage 3 on one simulated studio sequence: seconds per frame, silhouette IoU, and accuracy and
+jitter of stage 2, stage 3 (after E_S3) and EMP (stage 3 smoothed) against the ground truth.
+
+Simulates (once, cached under ``--data``) one subject with one studio sequence, materialises the
+calibration, stages 1 and 2 and the stage 3 assets with the chosen preset on the chosen device,
+and prints a Markdown table, also written to ``benchmarks/results/stage3_{preset}_{device}.md``.
+On a GPU (the device machine): ``--preset full --device cuda``; on the CPU: ``--preset tiny``.
+
+    .venv/bin/python benchmarks/stage3.py [--preset tiny] [--device cpu] [--seconds 2] [--width 320] [--epochs N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.assets.refinement import REFINEMENT_ASSETS
+from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_core.evaluation.results_table import from_table
+from emdb_core.io.artefacts import read_arrays, read_table
+from emdb_core.synthetic.simulate import SimConfig, simulate
+
+HERE = Path(__file__).resolve().parent
+KEY = "P0_seq00_arm_rotations"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--width", type=int, default=320)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--epochs", type=int, default=0, help="0: the preset's")
+    ap.add_argument("--data", type=Path, default=HERE.parent / "data" / "bench_stage3")
+    a = ap.parse_args()
+    sim = SimConfig(out=a.data / "raw", gt_out=a.data / "ground_truth", subjects=1, sequences=1, seconds=a.seconds,
+                    width=a.width, height=a.width * 3 // 4, studio_cameras=4, apriltag_seconds=3.0, studio_fps=10.0,
+                    calibration_fps=10.0)
+    if not (sim.out / ".complete").is_file():
+        for step in simulate(sim):
+            print(f"simulated {step}", flush=True)
+        (sim.out / ".complete").touch()
+    out = a.data / f"out_{a.preset}_{a.device}"
+    instance = dg.DagsterInstance.ephemeral()
+    register(instance, sim.out)
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out)),
+                                   BodyModelResource(device=a.device, torch_threads=a.threads),
+                                   Stage3Resource(preset=a.preset, epochs=a.epochs))
+    upstream = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
+                stage2_smoothed]
+    assets = upstream + REFINEMENT_ASSETS
+    assert dg.materialize(assets, selection=upstream[:1], resources=resources, instance=instance).success
+    assert dg.materialize(assets, selection=upstream[1:], partition_key=KEY, resources=resources, instance=instance).success
+    start = time.perf_counter()
+    assert dg.materialize(assets, selection=REFINEMENT_ASSETS, partition_key=KEY, resources=resources,
+                          instance=instance).success
+    wall = time.perf_counter() - start
+    folder = out / "P0" / "seq00_arm_rotations"
+    s3 = read_arrays(folder / "stage3_fit.npz")
+    n = len(s3["trans"])
+    acc = {m: r[0] for (p, m), r in from_table(read_table(folder / "stage3_evaluation.parquet")).items() if p == "accuracy"}
+    lines = [f"Stage 3, preset `{a.preset}` on {a.device}: one simulated studio sequence, {n} frames at {a.width} px wide, "
+             f"{int(s3['stat_steps'])} Adam steps in all chunks; wall time of the stage 3 assets {wall:.0f} s "
+             f"({wall / n:.2f} s/frame, {wall / 60:.1f} min per sequence)", "",
+             "| silhouette vs person mask | mean IoU |", "|---|---|",
+             *(f"| {name} | {s3[k].mean():.3f} |" for k, name in (("iou_stage2", "stage 2 mesh"), ("iou_mesh", "stage 3 mesh"),
+                                                                  ("iou_render", "stage 3 rendered human"))), "",
+             "| fit | MPJPE-PA [mm] | MPJAE-PA [deg] | jitter [10 m/s³] |", "|---|---|---|---|"]
+    for name in ("stage2_fit", "stage2_smoothed", "stage3_fit", "emp_fit"):
+        r = acc[name]
+        lines.append(f"| {name} | {np.mean(r.per_frame['mpjpe_pa_mm']):.2f} | {np.mean(r.per_frame['mpjae_pa_deg']):.2f} "
+                     f"| {r.per_sequence['jitter']:.1f} |")
+    table = "\n".join(lines)
+    print(table)
+    (HERE / "results").mkdir(exist_ok=True)
+    (HERE / "results" / f"stage3_{a.preset}_{a.device}.md").write_text(table + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,227 @@
+"""E_S3 over one chunk of frames: the human and background fields and the SMPL parameters Ω of
+every frame optimised jointly with Adam (paper eq. E_S3):
+
+    E_S3 = λ_rgb E_rgb + λ_eik E_eik + E_dec + E_reg
+    E_rgb = mean |C(r) − Ĉ(r)|                    (L1 on pixel colour, per channel)
+    E_eik = mean (‖∇d(x)‖ − 1)²                   (at random human samples, world frame)
+    E_dec = λ_mask BCE(O(r), mask(r)) + λ_bce mean H(O(r))   (human opacity O vs the person mask;
+                                                  V2A's binary term, H the binary entropy)
+    E_reg = λ_reg ‖θ − θ^S2‖² + λ_trans ‖t − t^S2‖²  (per frame, mean over the frames of a step)
+
+The output is Ω^S3 of the chunk, the loss curves per epoch, the silhouette IoU of stage 2's mesh,
+stage 3's mesh and stage 3's rendered human against the mask on evenly spaced frames, and a
+rendered preview frame.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from emdb_core.body.model import BodyModel
+from emdb_core.fitting.result import BodyFit
+from emdb_core.fitting.stage3.config import Stage3Config
+from emdb_core.fitting.stage3.fields import BackgroundField, HumanField, SdfGrid
+from emdb_core.fitting.stage3.frames import Frames, load_frames
+from emdb_core.fitting.stage3.rendering import Rendered, render, sdf_gradients
+from emdb_core.fitting.stage3.silhouettes import iou, mesh_masks
+from emdb_core.fitting.stage3.skinning import PosedFrame, Skinning
+
+TERMS = ("rgb", "eik", "mask", "bce", "reg", "total")
+SCENE_MARGIN_M = 2.5
+
+
+@dataclass
+class ChunkResult:
+    """Stage 3 on frames [start, stop): ``fit`` (stop − start frames, world), ``curves`` term →
+    per-epoch mean (epochs,), ``eval_frames`` (E,) sequence indices with the IoU of stage 2's mesh,
+    stage 3's mesh and stage 3's rendered human there, and ``preview`` (H, 4 W, 3) uint8 of frame
+    ``preview_frame``: the input, the human, the background, the composite."""
+
+    start: int
+    stop: int
+    fit: BodyFit
+    curves: dict[str, np.ndarray]
+    eval_frames: np.ndarray
+    iou_stage2: np.ndarray
+    iou_mesh: np.ndarray
+    iou_render: np.ndarray
+    preview: np.ndarray
+    preview_frame: int
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = self.fit.arrays()
+        out.update({f"curve_{k}": v for k, v in self.curves.items()})
+        out.update(range=np.array([self.start, self.stop]), eval_frames=self.eval_frames, iou_stage2=self.iou_stage2,
+                   iou_mesh=self.iou_mesh, iou_render=self.iou_render, preview=self.preview,
+                   preview_frame=np.int64(self.preview_frame))
+        return out
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> "ChunkResult":
+        start, stop = (int(x) for x in a["range"])
+        return cls(start, stop, BodyFit.from_arrays(a), {k[6:]: a[k] for k in a if k.startswith("curve_")},
+                   a["eval_frames"], a["iou_stage2"], a["iou_mesh"], a["iou_render"], a["preview"], int(a["preview_frame"]))
+
+
+class _Scene(torch.nn.Module):
+    """Everything E_S3 optimises for one chunk."""
+
+    def __init__(self, model: BodyModel, stage2: BodyFit, frames: Frames, cfg: Stage3Config) -> None:
+        super().__init__()
+        self.skin = Skinning(model, stage2.betas)
+        self.human = HumanField(SdfGrid(self.skin.rest.cpu().numpy(), model.faces, cfg.sdf_grid), cfg.width, cfg.depth,
+                                cfg.frequencies, init_beta_m=cfg.init_beta_m, residual_m=cfg.residual_m)
+        ids = frames.frame_ids
+        anchors = np.concatenate([frames.T_world_cam[:, :3, 3], stage2.trans[ids]])
+        centre = anchors.mean(0)
+        radius = np.linalg.norm(anchors - centre, axis=1).max() + SCENE_MARGIN_M
+        self.background = BackgroundField(centre, radius, cfg.background_width, cfg.frequencies)
+        as_p = lambda x: torch.nn.Parameter(torch.as_tensor(x[ids], dtype=torch.float32))  # noqa: E731
+        self.poses_root, self.poses_body, self.trans = as_p(stage2.poses_root), as_p(stage2.poses_body), as_p(stage2.trans)
+        self.register_buffer("theta_s2", torch.as_tensor(np.concatenate([stage2.poses_root, stage2.poses_body], 1)[ids],
+                                                         dtype=torch.float32))
+        self.register_buffer("trans_s2", torch.as_tensor(stage2.trans[ids], dtype=torch.float32))
+
+    def transforms(self, idx: torch.Tensor) -> torch.Tensor:
+        return self.skin.transforms(self.poses_root[idx], self.poses_body[idx], self.trans[idx])
+
+    def regulariser(self, idx: torch.Tensor, cfg: Stage3Config) -> torch.Tensor:
+        """E_reg per frame (len(idx),)."""
+        theta = torch.cat([self.poses_root[idx], self.poses_body[idx]], 1)
+        return (cfg.lambda_reg * ((theta - self.theta_s2[idx]) ** 2).sum(1)
+                + cfg.lambda_trans * ((self.trans[idx] - self.trans_s2[idx]) ** 2).sum(1))
+
+
+def _render(scene: _Scene, frame: PosedFrame, o: torch.Tensor, d: torch.Tensor, cfg: Stage3Config,
+            generator: torch.Generator | None, background: bool = True) -> Rendered:
+    return render(scene.human, scene.background if background else None, frame, o, d, cfg.coarse_samples,
+                  cfg.fine_samples, cfg.inner_samples, cfg.outer_samples, generator)
+
+
+def render_frame(scene: _Scene, frames: Frames, i: int, cfg: Stage3Config, background: bool = True,
+                 block: int = 4096) -> Rendered:
+    """Every pixel of chunk frame ``i`` without gradients (deterministic samples), in blocks."""
+    device = scene.trans.device
+    with torch.no_grad():
+        frame = scene.skin.frame(scene.transforms(torch.tensor([i], device=device)))
+        o, d = frames.rays(i, device=device)
+        parts = [_render(scene, frame, o[s:s + block], d[s:s + block], cfg, None, background) for s in range(0, len(o), block)]
+    return Rendered(*(torch.cat([getattr(p, f) for p in parts]) for f in ("rgb", "opacity", "human_rgb",
+                                                                         "background_rgb", "samples")))
+
+
+def _step_losses(scene: _Scene, frames: Frames, idx: np.ndarray, cfg: Stage3Config, rng: np.random.Generator,
+                 generator: torch.Generator, rgb_t: torch.Tensor, mask_t: torch.Tensor) -> dict[str, torch.Tensor]:
+    device = scene.trans.device
+    A = scene.transforms(torch.as_tensor(idx, device=device))
+    rgb, target, opacity, mask, grads = [], [], [], [], []
+    for j, i in enumerate(idx):
+        pixels = frames.sample_pixels(i, cfg.rays_per_frame, cfg.person_ray_fraction, rng)
+        o, d = frames.rays(i, pixels, device)
+        frame = scene.skin.frame(A[j:j + 1])
+        out = _render(scene, frame, o, d, cfg, generator)
+        px = torch.as_tensor(pixels, device=device)
+        rgb.append(out.rgb)
+        target.append(rgb_t[i][px])
+        opacity.append(out.opacity)
+        mask.append(mask_t[i][px])
+        if len(out.samples):
+            pick = torch.randperm(len(out.samples), generator=generator, device=device)[:cfg.eikonal_points]
+            grads.append(sdf_gradients(scene.human, frame, out.samples[pick]))
+    opacity_all = torch.cat(opacity).clamp(1e-4, 1 - 1e-4)
+    g = torch.cat(grads) if grads else torch.zeros(0, 3, device=device)
+    terms = {"rgb": cfg.lambda_rgb * (torch.cat(rgb) - torch.cat(target)).abs().mean(),
+             "eik": cfg.lambda_eik * ((g.norm(dim=-1) - 1) ** 2).mean() if len(g) else torch.zeros((), device=device),
+             "mask": cfg.lambda_mask * F.binary_cross_entropy(opacity_all, torch.cat(mask)),
+             "bce": cfg.lambda_bce * -(opacity_all * opacity_all.log() + (1 - opacity_all) * (1 - opacity_all).log()).mean(),
+             "reg": scene.regulariser(torch.as_tensor(idx, device=device), cfg).mean()}
+    terms["total"] = sum(terms.values())
+    return terms
+
+
+def _preview(frames: Frames, i: int, out: Rendered) -> np.ndarray:
+    W, H = frames.size
+    human = out.human_rgb + (1 - out.opacity[:, None])  # over white
+    panels = [torch.as_tensor(frames.rgb[i]).reshape(-1, 3), human, out.background_rgb, out.rgb]
+    img = torch.cat([p.detach().cpu().reshape(H, W, 3).clamp(0, 1) for p in panels], 1)
+    return (img.numpy() * 255).round().astype(np.uint8)
+
+
+def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop: int, cfg: Stage3Config,
+              log: Callable[[str], None] = lambda _: None) -> ChunkResult:
+    """Minimise E_S3 on frames [start, stop) of the raw sequence ``seq_dir``, initialised with the
+    world-frame ``stage2`` fit of the whole sequence."""
+    if stage2.frame != "world":
+        raise ValueError(f"stage 3 refines a world-frame fit, got frame {stage2.frame!r}")
+    began = time.perf_counter()
+    torch.manual_seed(cfg.seed + start)
+    rng = np.random.default_rng(cfg.seed + start)
+    generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + start)
+    frames = load_frames(seq_dir, start, stop, cfg.max_width)
+    scene = _Scene(model, stage2, frames, cfg).to(cfg.device)
+    device = scene.trans.device
+    rgb_t = torch.as_tensor(frames.rgb, device=device).reshape(len(frames.frame_ids), -1, 3)
+    mask_t = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(len(frames.frame_ids), -1)
+    poses = [scene.poses_root, scene.poses_body, scene.trans]
+    networks = [p for n, p in scene.named_parameters() if not any(p is q for q in poses)]
+    optimiser = torch.optim.Adam([{"params": networks, "lr": cfg.lr}, {"params": poses, "lr": cfg.pose_lr}])
+    halvings = lambda epoch: 0.5 ** sum(epoch >= m for m in cfg.milestones)  # noqa: E731
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, [halvings, lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs)])
+    n = len(frames.frame_ids)
+    curves = {k: np.zeros(cfg.epochs) for k in TERMS}
+    steps = 0
+    for epoch in range(cfg.epochs):
+        order = rng.permutation(n)
+        sums = dict.fromkeys(TERMS, 0.0)
+        batches = [order[s:s + cfg.frames_per_batch] for s in range(0, n, cfg.frames_per_batch)]
+        for idx in batches:
+            optimiser.zero_grad(set_to_none=True)
+            terms = _step_losses(scene, frames, idx, cfg, rng, generator, rgb_t, mask_t)
+            terms["total"].backward()
+            optimiser.step()
+            steps += 1
+            for k in TERMS:
+                sums[k] += float(terms[k].detach()) / len(batches)
+        schedule.step()
+        for k in TERMS:
+            curves[k][epoch] = sums[k]
+        if epoch % max(cfg.epochs // 10, 1) == 0 or epoch == cfg.epochs - 1:
+            log(f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}/{cfg.epochs}: "
+                + ", ".join(f"{k} {sums[k]:.4f}" for k in TERMS))
+    scene.eval()
+    result = _evaluate(model, stage2, scene, frames, cfg, start, stop, curves)
+    result.fit.stats.update(epochs=cfg.epochs, steps=steps, beta_m=float(scene.human.beta.detach()), seconds=time.perf_counter() - began,
+                            seconds_per_frame=(time.perf_counter() - began) / n)
+    return result
+
+
+def _evaluate(model: BodyModel, stage2: BodyFit, scene: _Scene, frames: Frames, cfg: Stage3Config, start: int, stop: int,
+              curves: dict[str, np.ndarray]) -> ChunkResult:
+    n = stop - start
+    idx = torch.arange(n, device=scene.trans.device)
+    with torch.no_grad():
+        reg = scene.regulariser(idx, cfg).cpu().numpy().astype(np.float64)
+    as_np = lambda p: p.detach().cpu().numpy().astype(np.float64)  # noqa: E731
+    fit = BodyFit(as_np(scene.poses_root), as_np(scene.poses_body), as_np(scene.trans), stage2.betas, "world",
+                  {"reg": reg}, {f"final_{k}": float(v[-1]) for k, v in curves.items()})
+    local = np.unique(np.linspace(0, n - 1, min(cfg.eval_frames, n)).round().astype(int))
+    size = frames.size
+    m2 = mesh_masks(model, stage2, local + start, frames.K, frames.T_world_cam[local], size)
+    m3 = mesh_masks(model, fit, local, frames.K, frames.T_world_cam[local], size)
+    iou2, iou3, iou_r = [], [], []
+    for k, i in enumerate(local):
+        opacity = render_frame(scene, frames, int(i), cfg, background=False).opacity.cpu().numpy()
+        iou2.append(iou(m2[k], frames.mask[i]))
+        iou3.append(iou(m3[k], frames.mask[i]))
+        iou_r.append(iou(opacity.reshape(size[1], size[0]) > 0.5, frames.mask[i]))
+    mid = n // 2
+    preview = _preview(frames, mid, render_frame(scene, frames, mid, cfg))
+    return ChunkResult(start, stop, fit, curves, local + start, np.array(iou2), np.array(iou3), np.array(iou_r), preview,
+                       start + mid)
