@@ -10,14 +10,15 @@ from dataclasses import dataclass, replace
 class Stage3Config:
     """Scale, sampling, networks and optimisation of E_S3.
 
-    Images are shrunk to at most ``max_width`` pixels wide (0: as recorded); each step renders ``rays_per_frame`` rays of
-    ``frames_per_batch`` frames (``person_ray_fraction`` of them on the person's outline and box). Each human
-    ray takes ``coarse_samples`` stratified then ``fine_samples`` importance samples where it passes
-    near the posed body; the background takes ``inner_samples`` inside the scene sphere and
-    ``outer_samples`` in NeRF++'s inverted sphere; E_eik takes ``eikonal_points`` of the human
-    samples per frame. An epoch visits every frame of the chunk once;
-    Adam's learning rate ``lr`` (``pose_lr`` for the SMPL parameters, which stay at stage 2 for the
-    first ``pose_warmup_epochs`` while the fields form) halves at each of ``milestones`` [epochs]. Weights: ``lambda_rgb`` (E_rgb), ``lambda_eik`` (E_eik),
+    Images are shrunk to at most ``max_width`` pixels wide (0: as recorded). Each step renders
+    ``rays_per_frame`` rays of ``frames_per_batch`` frames, ``person_ray_fraction`` of them on the
+    person's outline and box. Each human ray takes ``coarse_samples`` stratified then
+    ``fine_samples`` importance samples where it passes near the posed body; the background takes
+    ``inner_samples`` inside the scene sphere and ``outer_samples`` in NeRF++'s inverted sphere;
+    E_eik takes ``eikonal_points`` of the human samples per frame. An epoch visits every frame of
+    the chunk once. Adam's learning rate ``lr`` (``pose_lr`` for the SMPL parameters, which stay at
+    stage 2 for the first ``pose_warmup_epochs`` while the fields form) halves at each of
+    ``milestones`` [epochs]. Weights: ``lambda_rgb`` (E_rgb), ``lambda_eik`` (E_eik),
     ``lambda_mask`` and ``lambda_bce`` (E_dec: the human's opacity against the person mask, and
     V2A's binary-opacity term), ``lambda_reg`` (E_reg, on θ; ``lambda_trans`` on the translation
     [per m²]). Sequences are cut into chunks of ``chunk_frames`` with ``chunk_overlap`` frames

@@ -1,8 +1,9 @@
 """Volume rendering of the human and the background along camera rays (world frame, metres).
 
 A ray is ``o + t d`` with ``d`` a unit vector. Human samples lie where the ray passes within
-``BODY_MARGIN_M`` of the posed body's vertices: ``coarse`` stratified samples, then ``fine`` ones drawn from the coarse
-weights (inverse CDF); their density is VolSDF's Laplace transform of the signed distance.
+``BODY_MARGIN_M`` of the posed body's vertices: ``coarse`` stratified samples, then ``fine`` ones
+drawn from the coarse weights (inverse CDF); their density is VolSDF's Laplace transform of the
+signed distance.
 Background samples lie inside the scene sphere (stratified in t) and beyond it on NeRF++'s
 inverted sphere (stratified in s = R/r). Human and inner background samples are merged in depth
 order for the transmittance; the inverted sphere closes every ray.
