@@ -170,7 +170,7 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
     rgb_t = torch.as_tensor(frames.rgb, device=device).reshape(len(frames.frame_ids), -1, 3)
     mask_t = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(len(frames.frame_ids), -1)
     poses = [scene.poses_root, scene.poses_body, scene.trans]
-    networks = [p for n, p in scene.named_parameters() if not any(p is q for q in poses)]
+    networks = [*scene.human.parameters(), *scene.background.parameters()]
     optimiser = torch.optim.Adam([{"params": networks, "lr": cfg.lr}, {"params": poses, "lr": cfg.pose_lr}])
     halvings = lambda epoch: 0.5 ** sum(epoch >= m for m in cfg.milestones)  # noqa: E731
     schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, [halvings, lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs)])
