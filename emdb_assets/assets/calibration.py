@@ -87,7 +87,9 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
     key = cache_key("subject_shape", SHAPE_VERSION, raw, file_sha256(model.path))
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "subject_shape.npz", key, compute)
     kp_rms, scan_to_model, model_to_scan = (float(x) for x in a["residuals_m"])
-    ok = model_to_scan < 0.01 and kp_rms < 0.03
+    # bounds from the capture bench: a detector's keypoints sit 3-5 cm off SMPL's joints, and 10 betas
+    # leave about 1 cm of a real person's surface unexplained
+    ok = model_to_scan < 0.02 and kp_rms < 0.06
     return dg.MaterializeResult(
         value=a, data_version=input_aware_version(context, raw),
         metadata={"subject": subject, "reused": reused, "gender": gender,

@@ -21,6 +21,7 @@ from skimage.measure import marching_cubes
 from smplx.vertex_ids import vertex_ids as SMPLX_VERTEX_IDS
 
 from emdb_core.body.skeleton import JOINT, NUM_JOINTS, PARENTS, children
+from emdb_core.geometry.mesh import vertex_normals
 
 GENERATOR_VERSION = 1
 NUM_VERTICES = 6890
@@ -337,18 +338,10 @@ def _shape_factors() -> list[tuple[np.ndarray, np.ndarray]]:
     return out
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
 def _pose_correctives(v: np.ndarray, f: np.ndarray, W: np.ndarray, bulge_m: float = 0.008) -> np.ndarray:
     """posedirs (V, 3, 207): a bulge along the normal of ``bulge_m * 4 w_j w_parent * (1 - cos angle)``
     at each bent joint, linear in the diagonal of (R_j - I) as SMPL's pose features require."""
-    n = _vertex_normals(v, f)
+    n = vertex_normals(v, f)
     P = np.zeros((len(v), 3, 9 * (NUM_JOINTS - 1)))
     for j in range(1, NUM_JOINTS):
         m = 4.0 * W[:, j] * W[:, PARENTS[j]]

@@ -37,7 +37,7 @@ MODES = ("fast", "paper")
 class Stage1Config:
     mode: str = "fast"
     fast_root_iterations: int = 10
-    fast_iterations: int = 120
+    fast_iterations: int = 400  # 120 stopped short: objective 10x above, jitter 8.9 vs 1.8 on clean data
     lr: float = 1.0
     max_iter: int = 20
     steps: int = 5

@@ -11,8 +11,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from emdb_core.body.skeleton import JOINT
+from emdb_core.geometry.mesh import vertex_normals
 from emdb_core.render.rasterizer import rasterize
 
+# body parts (SMPL joints of largest skinning weight) left bare and in shoes; the rest is clothed
+BARE_PARTS = [JOINT[n] for n in ("head", "neck", "left_wrist", "right_wrist", "left_hand", "right_hand", "left_elbow",
+                                 "right_elbow")]
+FEET_PARTS = [JOINT[n] for n in ("left_ankle", "right_ankle", "left_foot", "right_foot")]
 LIGHT_DIR = np.array([0.3, 0.8, 0.5]) / np.linalg.norm([0.3, 0.8, 0.5])
 
 
@@ -74,14 +79,7 @@ def render_view(vertices_world: np.ndarray, faces: np.ndarray, vertex_colour: np
     depth = t_bg.reshape(height, width)
     m = frags.mask
     if m.any():
-        fn = np.cross(vertices_world[faces[:, 1]] - vertices_world[faces[:, 0]],
-                      vertices_world[faces[:, 2]] - vertices_world[faces[:, 0]])
-        fn /= np.linalg.norm(fn, axis=1, keepdims=True) + 1e-12
-        vn = np.zeros_like(vertices_world)
-        for k in range(3):
-            np.add.at(vn, faces[:, k], fn)
-        vn /= np.linalg.norm(vn, axis=1, keepdims=True) + 1e-12
-        n_pix = frags.interpolate(vn, faces)[m]
+        n_pix = frags.interpolate(vertex_normals(vertices_world, faces), faces)[m]
         albedo = frags.interpolate(vertex_colour, faces)[m]
         shade = 0.35 + 0.65 * np.clip(n_pix @ LIGHT_DIR, 0, 1)
         rgb[m] = albedo * shade[:, None]
@@ -98,11 +96,8 @@ def body_colours(weights: np.ndarray, rest_vertices: np.ndarray, rng: np.random.
     col = np.tile(shirt, (len(part), 1))
     legs = [JOINT[n] for n in ("left_hip", "right_hip", "left_knee", "right_knee", "pelvis")]
     col[np.isin(part, legs)] = trousers
-    bare = [JOINT[n] for n in ("head", "neck", "left_wrist", "right_wrist", "left_hand", "right_hand", "left_elbow",
-                               "right_elbow")]
-    col[np.isin(part, bare)] = skin
-    feet = [JOINT[n] for n in ("left_ankle", "right_ankle", "left_foot", "right_foot")]
-    col[np.isin(part, feet)] = [0.12, 0.12, 0.14]
+    col[np.isin(part, BARE_PARTS)] = skin
+    col[np.isin(part, FEET_PARTS)] = [0.12, 0.12, 0.14]
     hair = (part == JOINT["head"]) & (rest_vertices[:, 1] > rest_vertices[:, 1].max() - 0.07)
     col[hair] = [0.2, 0.13, 0.08]
     stripes = np.isin(part, [JOINT[n] for n in ("spine1", "spine2", "spine3")]) & (np.sin(rest_vertices[:, 1] * 60) > 0.3)

@@ -23,6 +23,7 @@ from emdb_core.io.em_log import write_em_log
 from emdb_core.io.images import write_image
 from emdb_core.io.studio import StudioCamera, write_studio_cameras
 from emdb_core.render.apriltags import render_tags
+from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.em_stream import em_log_from_world
 from emdb_core.synthetic.phone import arkit_estimate
 from emdb_core.synthetic.profiles import NoiseProfile
@@ -97,7 +98,7 @@ class RigTruth:
 
 
 def write_rig_recording(root: Path, gt_root: Path, cams: list[StudioCamera], seconds: float, fps: float,
-                        noise: NoiseProfile, rng: np.random.Generator) -> RigTruth:
+                        noise: NoiseProfile, hardware: EMHardware, rng: np.random.Generator) -> RigTruth:
     """Source + 5 tagged sensors moved by hand; EM and studio share frame times (LTC timecode)."""
     n, n_obj = int(round(seconds * fps)), 6
     t = np.arange(n) / fps
@@ -108,7 +109,7 @@ def write_rig_recording(root: Path, gt_root: Path, cams: list[StudioCamera], sec
     T_sensor = T_tag[:, 1:] @ invert_rigid(sigma_offset(truth.R_o[1:], truth.t_o[1:]))[None]
     T_all = np.concatenate([T_sensor, T_source[:, None]], axis=1)
     log = em_log_from_world(T_all[..., :3, 3], T_all[..., :3, :3], t + RIG_EM_TIME_OF_FRAME0_S,
-                            [f"tagged_{i}" for i in range(1, n_obj)], noise.override(em_loss_enter=0.0), rng)
+                            [f"tagged_{i}" for i in range(1, n_obj)], noise.override(em_loss_enter=0.0), hardware, rng)
     write_em_log(root / "em.parquet", log)
     write_studio_cameras(root / "cameras.json", cams)
     images = TagImageWriter(root / "images", cams, rng)

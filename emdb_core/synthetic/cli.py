@@ -7,6 +7,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from emdb_core.io.errors import InputFileError
+from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
 
@@ -34,7 +36,14 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--resolution", type=_resolution, default=(320, 240))
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--profile", default="paper", choices=["paper", "clean"])
+    ap.add_argument("--profile", default="paper", choices=sorted(PROFILES),
+                    help="noise profile: paper (physical EM errors, model mismatch), white (the old white EM noise), clean")
+    ap.add_argument("--motion", type=Path, nargs="+", default=[], metavar="PATH",
+                    help="recorded motion files or folders (AMASS .npz, EMDB .pkl): one sequence per file, its full "
+                         "length after the 2.1 s preamble, instead of the procedural activities (--subjects, "
+                         "--sequences and --seconds then do not apply)")
+    ap.add_argument("--studio-sequences", type=int, default=1,
+                    help="the first this many sequences of each subject are studio (MVS) sequences with ground truth")
     ap.add_argument("--studio-cameras", type=int, default=8, help="calibrated studio cameras around the stage")
     ap.add_argument("--studio-fps", type=float, default=10.0, help="frame rate of the 15 s Apriltag recordings")
     ap.add_argument("--calibration-fps", type=float, default=30.0, help="frame rate of the 3 s body calibration")
@@ -47,10 +56,14 @@ def main(argv: list[str] | None = None) -> None:
     cfg = SimConfig(out=a.out, gt_out=a.gt_out or a.out.parent / "ground_truth", subjects=a.subjects,
                     sequences=a.sequences, seconds=a.seconds, width=a.resolution[0], height=a.resolution[1],
                     seed=a.seed, profile=a.profile, studio_cameras=a.studio_cameras, studio_fps=a.studio_fps, calibration_fps=a.calibration_fps,
-                    apriltag_seconds=a.apriltag_seconds,
+                    apriltag_seconds=a.apriltag_seconds, studio_sequences=a.studio_sequences, motions=a.motion,
                     overrides=dict(a.set))
-    cfg.noise  # validate profile and overrides before writing anything
-    total = 1 + a.subjects * (1 + a.sequences)
+    try:
+        cfg.noise  # validate profile, overrides and motion files before writing anything
+        plan = cfg.plan()
+    except (ValueError, InputFileError) as exc:
+        ap.exit(2, f"emdb-simulate: error: {exc}\n")
+    total = 1 + sum(1 + len(p.sequences) for p in plan)
     with tqdm(total=total, desc="simulating", unit="unit") as bar:
         for done in simulate(cfg):
             bar.set_postfix_str(done)

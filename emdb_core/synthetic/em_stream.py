@@ -1,5 +1,6 @@
-"""Simulated EM measurements: sensor poses relative to the source, with noise, skin slip and bursty
-wireless packet loss (a Gilbert-Elliott channel per sensor)."""
+"""Simulated EM measurements: sensor poses relative to the source, with the tracker's errors
+(:mod:`emdb_core.synthetic.em_errors`), skin slip and bursty wireless packet loss (a Gilbert-Elliott
+channel per sensor)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_quat_wxyz
 from emdb_core.io.em_log import EMLog
 from emdb_core.sensors.virtual import to_frame
+from emdb_core.synthetic.em_errors import EMHardware, corrupt
 from emdb_core.synthetic.profiles import NoiseProfile
 from emdb_core.synthetic.subject import BodyTrack, Subject
 
@@ -38,15 +40,14 @@ def sensor_poses(subject: Subject, track: BodyTrack, noise: NoiseProfile, rng: n
 
 
 def em_log_from_world(p_world: np.ndarray, R_world: np.ndarray, t_em: np.ndarray, names: list[str],
-                      noise: NoiseProfile, rng: np.random.Generator) -> EMLog:
-    """EM samples at EM-clock times ``t_em`` (T,) of sensors (T, S+1, ...) relative to the last
-    entry (the source), with measurement noise and burst packet loss."""
+                      noise: NoiseProfile, hardware: EMHardware, rng: np.random.Generator) -> EMLog:
+    """EM samples at EM-clock times ``t_em`` (T,) [s], evenly spaced, of sensors (T, S+1, ...)
+    relative to the last entry (the source), with the tracker's errors and burst packet loss."""
     p_loc, R_loc = to_frame(torch.as_tensor(p_world[:, :-1]), torch.as_tensor(R_world[:, :-1]),
                             torch.as_tensor(p_world[:, -1]), torch.as_tensor(R_world[:, -1]))
     p_loc, R_loc = p_loc.numpy(), R_loc.numpy()
     T, S = p_loc.shape[:2]
-    p_loc = p_loc + rng.normal(0, noise.em_pos_sigma_m, p_loc.shape)
-    R_loc = aa_to_matrix(rng.normal(0, np.radians(noise.em_rot_sigma_deg) / np.sqrt(3), (T, S, 3))) @ R_loc
+    p_loc, R_loc = corrupt(p_loc, R_loc, 1.0 / float(np.median(np.diff(t_em))), noise, hardware, rng)
     keep = np.ones((T, S), bool)
     bad = np.zeros(S, bool)
     for i in range(T):

@@ -1,9 +1,15 @@
-"""Procedural SMPL motion at arbitrary times: an activity library echoing EMDB's sequence tables.
+"""Procedural SMPL motion at arbitrary times: an activity library echoing EMDB's sequence tables,
+and the preamble every sequence starts with.
 
-Every sequence starts with a T-pose facing the camera (+z), claps near the start (hands meet with a
-velocity reversal, a wrist acceleration spike), then performs its activity. Joint angles are
-intrinsic XYZ Euler angles per joint, clamped to :data:`JOINT_LIMITS_DEG`, then axis-angle.
-Root translation is horizontal here; the simulator sets the height from foot contact.
+Every sequence starts with a T-pose facing the camera (+z) and claps at :data:`CLAP_S` (hands meet
+with a velocity reversal, a wrist acceleration spike: the sync signal). From
+:data:`BLEND_START_S` the motion plays, faded in over :data:`BLEND_S` by a quintic smootherstep
+weight on every joint rotation (SLERP) and on the root position, so the transition is twice
+continuously differentiable. Activities are written as intrinsic XYZ Euler angles per joint,
+clamped to :data:`JOINT_LIMITS_DEG`; their kinks (clamps, half-wave gaits, segment switches, the
+start from rest) are removed by a Gaussian low-pass of :data:`SMOOTHING_S` on a dense grid and a
+cubic spline through it, so every activity is C² in time. Root translation is horizontal here; the
+simulator sets the height from foot contact.
 """
 
 from __future__ import annotations
@@ -12,13 +18,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import CubicSpline
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial.transform import Rotation
 
+from emdb_core.body.openpose import BODY25_VERTEX_IDS
 from emdb_core.body.skeleton import JOINT, NUM_JOINTS
 from emdb_core.geometry.rotations import euler_xyz_to_aa
 
-T_POSE_S = 0.8
 CLAP_S = 1.6
-ACTIVITY_START_S = 2.6
+BLEND_START_S = 2.1  # the clap's rebound is over; the motion's first frame plays here
+BLEND_S = 2.0  # fade-in of the motion over the preamble
+SMOOTHING_S = 0.06  # Gaussian sigma of the activities' low-pass
+GRID_HZ = 240.0
 
 # (min, max) per Euler axis, degrees; joints not listed: +-40.
 JOINT_LIMITS_DEG = {
@@ -193,7 +205,8 @@ def stairs(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
     speed, step = 0.7, 0.3
     s = _along_path(m, t, _loop(1.6, 0.9), speed)
     _gait(m, 2 * np.pi * s / 0.9, 40, 70, 20, 15)
-    n_steps = np.floor(s / step)
+    u = s / step
+    n_steps = np.floor(u) + smootherstep(u - np.floor(u))  # each step rises smoothly over its stride
     up = np.minimum(n_steps, 5) - np.clip(n_steps - 8, 0, 5)
     m.ground[:] = 0.17 * up
     return m
@@ -205,33 +218,81 @@ ACTIVITIES: dict[str, Callable[[np.ndarray, np.random.Generator], MotionSample]]
 }
 
 
-def _smoothstep(x: np.ndarray) -> np.ndarray:
+def smootherstep(x: np.ndarray) -> np.ndarray:
+    """Quintic 0 → 1 on [0, 1] with zero first and second derivatives at both ends (C²)."""
     x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
+    return x ** 3 * (x * (6 * x - 15) + 10)
 
 
-def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> MotionSample:
-    """T-pose, clap at :data:`CLAP_S`, then ``activity`` from :data:`ACTIVITY_START_S` (times in s)."""
-    if activity not in ACTIVITIES:
-        raise ValueError(f"unknown activity {activity!r}; known: {sorted(ACTIVITIES)}")
-    act = ACTIVITIES[activity](np.maximum(t - ACTIVITY_START_S, 0.0), rng)
-    w_act = _smoothstep((t - (ACTIVITY_START_S - 0.5)) / 0.5)
+def blend_weight(t: np.ndarray) -> np.ndarray:
+    """Weight (T,) of the motion against the preamble at times ``t`` [s]."""
+    return smootherstep((np.asarray(t) - BLEND_START_S) / BLEND_S)
+
+
+def slerp_aa(aa_a: np.ndarray, aa_b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Per-element SLERP of axis-angle rotations (..., 3) from ``aa_a`` to ``aa_b`` by ``w`` (broadcast
+    over the leading axes)."""
+    shape = np.broadcast_shapes(aa_a.shape, aa_b.shape)
+    a = Rotation.from_rotvec(np.broadcast_to(aa_a, shape).reshape(-1, 3).copy())
+    b = Rotation.from_rotvec(np.broadcast_to(aa_b, shape).reshape(-1, 3).copy())
+    ww = np.broadcast_to(np.asarray(w, float).reshape(np.shape(w) + (1,) * (len(shape) - 1 - np.ndim(w))),
+                         shape[:-1]).reshape(-1, 1).copy()
+    return (a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * ww)).as_rotvec().reshape(shape)
+
+
+def preamble_euler(t: np.ndarray) -> np.ndarray:
+    """Euler angles (T, 24, 3) [deg] of the preamble: T-pose, the clap at :data:`CLAP_S` (arms swing
+    forward at constant speed, meet and rebound: a velocity reversal), T-pose again."""
     m = _zeros(t)
-    # clap: arms swing forward at constant speed, meet at CLAP_S and rebound (a velocity reversal)
     u = np.abs(t - CLAP_S) / 0.5
     reach = np.where(u < 1, np.where(t <= CLAP_S, 1 - u, (1 - u) ** 2), 0.0)
     _set(m, "left_shoulder", 1, -78 * reach - 10 * reach ** 3)
     _set(m, "right_shoulder", 1, 78 * reach + 10 * reach ** 3)
     _set(m, "left_elbow", 1, -20 * reach)
     _set(m, "right_elbow", 1, 20 * reach)
-    m.euler_deg = (1 - w_act)[:, None, None] * m.euler_deg + w_act[:, None, None] * act.euler_deg
-    m.yaw = w_act * act.yaw
-    m.xz = act.xz
-    m.lift = w_act * act.lift
-    m.ground = act.ground
-    # subject-specific variation: slight extra joint offsets
-    m.euler_deg += rng.normal(0, 2.0, size=(1, NUM_JOINTS, 3)) * (t > ACTIVITY_START_S)[:, None, None]
-    return clamp_limits(m)
+    return m.euler_deg
+
+
+def smooth_on_grid(fn: Callable[[np.ndarray], dict[str, np.ndarray]], t: np.ndarray, sigma_s: float,
+                   hz: float = GRID_HZ) -> dict[str, np.ndarray]:
+    """Low-passed, C² versions at times ``t`` [s] of the arrays (N, ...) that ``fn`` gives at N times:
+    ``fn`` is evaluated on a fixed grid (multiples of 1/hz, so every query of the same function sees
+    the same grid values), Gaussian-filtered along time with ``sigma_s`` [s] and interpolated by a
+    cubic spline."""
+    pad = 8 * sigma_s
+    grid = np.arange(np.floor((t.min() - pad) * hz), np.ceil((t.max() + pad) * hz) + 1) / hz
+    return {k: CubicSpline(grid, gaussian_filter1d(v, sigma_s * hz, axis=0, mode="nearest"), axis=0)(t)
+            for k, v in fn(grid).items()}
+
+
+def _smoothed(activity: Callable[[np.ndarray, np.random.Generator], MotionSample], tau: np.ndarray,
+              rng: np.random.Generator) -> MotionSample:
+    """``activity`` at times ``tau`` [s] (held at its start for tau < 0), clamped to the joint limits,
+    then low-passed by :data:`SMOOTHING_S` and C² (:func:`smooth_on_grid`)."""
+    def raw(grid: np.ndarray) -> dict[str, np.ndarray]:
+        return vars(clamp_limits(activity(np.maximum(grid, 0.0), rng)))
+
+    return MotionSample(**smooth_on_grid(raw, tau, SMOOTHING_S))
+
+
+def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> tuple[MotionSample, np.ndarray]:
+    """The motion sample of ``activity`` (its time 0 at :data:`BLEND_START_S`) and the preamble's
+    Euler angles (T, 24, 3) at times ``t`` [s]; the subject's own joint offsets (a few degrees) are
+    part of the activity."""
+    if activity not in ACTIVITIES:
+        raise ValueError(f"unknown activity {activity!r}; known: {sorted(ACTIVITIES)}")
+    personal = rng.normal(0, 2.0, size=(1, NUM_JOINTS, 3))
+
+    def with_offsets(tt: np.ndarray, r: np.random.Generator) -> MotionSample:
+        m = ACTIVITIES[activity](tt, r)
+        m.euler_deg = m.euler_deg + personal
+        return m
+
+    return _smoothed(with_offsets, np.asarray(t, float) - BLEND_START_S, rng), preamble_euler(np.asarray(t, float))
+def foot_height(joints: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+    """Lowest height (T,) [m] of the toes, heels, ankles and feet of posed bodies (joints (T, 24, 3),
+    vertices (T, V, 3), y up)."""
+    return np.concatenate([vertices[:, BODY25_VERTEX_IDS[-6:], 1], joints[:, [7, 8, 10, 11], 1]], axis=1).min(axis=1)
 
 
 def clamp_limits(m: MotionSample) -> MotionSample:
@@ -241,6 +302,42 @@ def clamp_limits(m: MotionSample) -> MotionSample:
     other = [j for n, j in JOINT.items() if n not in JOINT_LIMITS_DEG and j > 0]
     m.euler_deg[:, other] = np.clip(m.euler_deg[:, other], -40, 40)
     return m
+
+
+@dataclass
+class MotionFrames:
+    """What a motion source gives at times t, the preamble blended in: root orientation (T, 3) and body
+    pose (T, 69) axis-angle; horizontal root offset ``xz`` (T, 2), extra height ``lift`` (T,) and
+    ground height ``ground`` (T,) [m] for a body placed by foot contact; or, for a recorded motion,
+    its root translation ``trans`` (T, 3) [m] relative to the start on the floor, weighted by
+    ``w_trans`` (T,) against foot-contact placement (the preamble)."""
+
+    poses_root: np.ndarray
+    poses_body: np.ndarray
+    xz: np.ndarray
+    lift: np.ndarray
+    ground: np.ndarray
+    trans: np.ndarray | None = None
+    w_trans: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class ProceduralMotion:
+    """One of :data:`ACTIVITIES` after the preamble; ``seed`` draws the subject's joint offsets."""
+
+    activity: str
+    seed: int
+
+    def frames(self, t: np.ndarray) -> MotionFrames:
+        t = np.asarray(t, float)
+        act, pre = sequence_motion(self.activity, t, np.random.default_rng(self.seed))
+        w = blend_weight(t)
+        body_act, root_act = to_smpl(act)
+        n = len(t)
+        body_pre = euler_xyz_to_aa(np.radians(pre))[:, 1:]
+        body = slerp_aa(body_pre, body_act.reshape(n, 23, 3), w).reshape(n, 69)
+        root = slerp_aa(np.zeros((n, 3)), root_act, w)
+        return MotionFrames(root, body, w[:, None] * act.xz, w * act.lift, w * act.ground)
 
 
 def to_smpl(m: MotionSample) -> tuple[np.ndarray, np.ndarray]:

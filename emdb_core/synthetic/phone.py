@@ -69,16 +69,27 @@ def lidar_depth(depth_full: np.ndarray, mask: np.ndarray, dw: int, dh: int, nois
     return d.astype(np.float32), conf
 
 
+# BODY_25 left/right pairs a detector confuses when it swaps the arms or the legs
+SWAPS = ((2, 5), (3, 6), (4, 7)), ((9, 12), (10, 13), (11, 14), (19, 22), (20, 23), (21, 24))
+
+
 def write_keypoints(folder: Path, frame: int, kp3d_world: np.ndarray, T_cam_world: np.ndarray, K: np.ndarray,
                     width: int, height: int, noise: NoiseProfile, rng: np.random.Generator) -> None:
-    """OpenPose-like BODY_25 detections of one frame: pixel noise, confidences, outliers, misses
-    (and keypoints outside the image), sometimes a second person."""
+    """OpenPose-like BODY_25 detections of one frame from where a detector's keypoints lie in the
+    world (25, 3): pixel noise of ``kp_size_sigma`` × the person's height in the image, sometimes the
+    left and right arm or leg swapped (with full confidence), outliers, misses (and keypoints outside
+    the image), sometimes a second person."""
     p_cam = kp3d_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    uv = project(K, p_cam) + rng.normal(0, noise.kp_pixel_sigma, (25, 2))
+    uv = project(K, p_cam)
+    size_px = float(np.ptp(uv[:, 1]))
+    uv = uv + rng.normal(0, noise.kp_size_sigma * size_px, (25, 2))
+    if rng.random() < noise.kp_swap_rate:
+        pairs = np.asarray(SWAPS[int(rng.integers(2))])
+        uv[np.r_[pairs[:, 0], pairs[:, 1]]] = uv[np.r_[pairs[:, 1], pairs[:, 0]]]
     conf = rng.uniform(0.6, 0.95, 25)
     inside = (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height) & (p_cam[:, 2] > 0.1)
     out = rng.random(25) < noise.kp_outlier_rate
-    uv[out] += rng.uniform(20, 60, (out.sum(), 2)) * rng.choice([-1, 1], (out.sum(), 2))
+    uv[out] += rng.uniform(0.15, 0.4, (out.sum(), 2)) * size_px * rng.choice([-1, 1], (out.sum(), 2))
     conf[out] = rng.uniform(0.3, 0.7, out.sum())
     miss = (rng.random(25) < noise.kp_miss_rate) | ~inside
     kp = np.concatenate([uv, conf[:, None]], axis=1)

@@ -9,7 +9,6 @@ import numpy as np
 
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import numpy_forward
-from emdb_core.body.openpose import body25_from_body
 from emdb_core.geometry.camera import cv_to_gl_pose, intrinsics, invert_rigid, project
 from emdb_core.io.audio import write_wav
 from emdb_core.io.em_log import write_em_log
@@ -17,31 +16,34 @@ from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
 from emdb_core.io.images import write_image
 from emdb_core.io.record3d import R3DMeta, R3DWriter
 from emdb_core.render.scene import Environment, body_colours, render_view
+from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.em_stream import em_log_from_world, sensor_poses
 from emdb_core.synthetic.motion import CLAP_S
 from emdb_core.synthetic.phone import (AUDIO_RATE_HZ, arkit_estimate, clap_audio, lidar_depth, phone_trajectory,
                                        write_keypoints)
 from emdb_core.synthetic.profiles import NoiseProfile
-from emdb_core.synthetic.subject import Subject, body_track
+from emdb_core.synthetic.subject import MotionSource, Subject, body_track
 
 PHONE_HEIGHT_M = 1.35  # the ground lies this far below ARKit's origin
 START_XZ = np.array([0.0, -3.0])  # the subject starts 3 m in front of the phone, facing it
 EM_MARGIN_S = 0.5  # the EM recording starts earlier and ends later than the video
 
 
-def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, activity: str, location: str, seconds: float,
-                   fps: float, width: int, height: int, noise: NoiseProfile, rng: np.random.Generator) -> None:
+def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, motion: MotionSource, activity: str,
+                   location: str, seconds: float, fps: float, width: int, height: int, noise: NoiseProfile,
+                   hardware: EMHardware, rng: np.random.Generator) -> None:
+    """``motion`` for ``seconds`` [s]; ``activity`` labels it in the metadata."""
     n = int(round(seconds * fps))
     t = np.arange(n) / fps
     ground_y = -PHONE_HEIGHT_M
     seed = int(rng.integers(1 << 30))
-    track = body_track(subject, activity, t, seed, START_XZ, ground_y)
+    track = body_track(subject, motion, t, START_XZ, ground_y)
     clock_offset = float(rng.uniform(5.0, 50.0))
     phase = rng.uniform(0, 1.0 / noise.em_rate_hz) if noise.em_random_phase else 0.0
     t_em_phone = np.arange(-EM_MARGIN_S, seconds + EM_MARGIN_S, 1.0 / noise.em_rate_hz) + phase
-    p_w, R_w = sensor_poses(subject, body_track(subject, activity, t_em_phone, seed, START_XZ, ground_y), noise, rng)
+    p_w, R_w = sensor_poses(subject, body_track(subject, motion, t_em_phone, START_XZ, ground_y), noise, rng)
     write_em_log(seq / "em.parquet", em_log_from_world(p_w, R_w, t_em_phone + clock_offset, subject.sensors.names,
-                                                       noise, rng))
+                                                       noise, hardware, rng))
     T_world_cam = phone_trajectory(track.trans, t, rng)
     T_arkit = arkit_estimate(T_world_cam, fps, noise, rng)
     T_cam_world = invert_rigid(T_world_cam)
@@ -50,12 +52,13 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, activity: s
     body = numpy_forward(subject.model, track.poses_root, track.poses_body, track.trans, subject.betas)
     env = Environment(ground_y, START_XZ, seed=seed % 97)
     colours = body_colours(subject.model.smpl.lbs_weights.cpu().numpy(), subject.model.rest_vertices(subject.betas), rng)
-    kp25 = body25_from_body(body["joints"], body["vertices"])
+    kp25 = subject.person.keypoints(body["joints"], body["vertices"], body["rot_global"])
     good = np.zeros(n, bool)
     bboxes = np.zeros((n, 4))
     with R3DWriter(seq / "phone.r3d") as writer:
         for i in range(n):
-            view = render_view(body["vertices"][i], subject.model.faces, colours, env, K, T_cam_world[i], width, height)
+            dressed = subject.person.clothed(body["vertices"][i], subject.model.faces, t[i])
+            view = render_view(dressed, subject.model.faces, colours, env, K, T_cam_world[i], width, height)
             writer.add(view.rgb, *lidar_depth(view.depth, view.mask, dw, dh, noise, rng))
             write_image(seq / "masks" / f"{i:05d}.png", view.mask.astype(np.uint8) * 255)
             ys, xs = np.nonzero(view.mask)

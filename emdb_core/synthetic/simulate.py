@@ -1,4 +1,5 @@
-"""Writes a raw capture root (and, apart, its ground truth) for N subjects x M sequences.
+"""Writes a raw capture root (and, apart, its ground truth) for N subjects x M procedural sequences,
+or one sequence per recorded motion file (subjects grouped by the files' gender and betas).
 
 Raw layout (what the pipeline reads)::
 
@@ -30,10 +31,13 @@ import numpy as np
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import BodyModel
 from emdb_core.synthetic.apriltag_recordings import studio_cameras, write_phone_tag_recording, write_rig_recording
+from emdb_core.synthetic.em_errors import EMHardware
+from emdb_core.synthetic.motion import BLEND_START_S, ProceduralMotion
 from emdb_core.synthetic.profiles import PROFILES, NoiseProfile
+from emdb_core.synthetic.recorded_motion import RecordedMotion, motion_files, read_motion
 from emdb_core.synthetic.sequence import write_sequence
 from emdb_core.synthetic.studio_subject import write_calibration, write_scan
-from emdb_core.synthetic.subject import make_subject
+from emdb_core.synthetic.subject import MotionSource, make_subject
 
 STUDIO_ACTIVITIES = ("arm_rotations", "leg_raises", "jumps", "range_of_motion", "crouches")
 WILD_ACTIVITIES = ("walk_loop", "jog_circle", "lunges", "stairs")
@@ -59,6 +63,8 @@ class SimConfig:
     calibration_fps: float = 30.0  # the 3 s body-calibration sequence
     apriltag_seconds: float = 15.0
     calibration_seconds: float = 3.0
+    studio_sequences: int = 1  # the first this many sequences of each subject are studio (MVS) sequences
+    motions: list[Path] = field(default_factory=list)  # recorded motion files or folders (replace the activities)
     overrides: dict = field(default_factory=dict)
 
     @property
@@ -67,38 +73,72 @@ class SimConfig:
             raise ValueError(f"unknown profile {self.profile!r}; known: {sorted(PROFILES)}")
         return PROFILES[self.profile].override(**self.overrides)
 
-    def plan(self) -> list[tuple[str, str, str]]:
-        """(subject, sequence, location) per sequence; each subject's first is a studio sequence."""
-        out = []
-        for k in range(self.subjects):
-            for s in range(self.sequences):
-                pool = STUDIO_ACTIVITIES if s == 0 else WILD_ACTIVITIES
-                activity = pool[(k + s) % len(pool)]
-                out.append((f"P{k}", f"seq{s:02d}_{activity}", "MVS" if s == 0 else "outdoor"))
-        return out
+    def plan(self) -> list["PlannedSubject"]:
+        """Subjects and their sequences: N × M procedural ones, or one per recorded motion (read and
+        checked here, before anything is written); each subject's first ``studio_sequences`` are
+        studio sequences."""
+        if self.motions:
+            groups: dict[tuple, list[RecordedMotion]] = {}
+            for path in motion_files(self.motions):
+                m = read_motion(path)
+                groups.setdefault((m.gender, tuple(np.round(m.betas, 4))), []).append(m)
+            subjects = [(g[0].gender, np.asarray(g[0].betas), [(m.name, m, m.name, BLEND_START_S + m.seconds)
+                                                                for m in g]) for g in groups.values()]
+        else:
+            subjects = []
+            for k in range(self.subjects):
+                seqs = []
+                for s in range(self.sequences):
+                    pool = STUDIO_ACTIVITIES if s < self.studio_sequences else WILD_ACTIVITIES
+                    activity = pool[(k + s) % len(pool)]
+                    seqs.append((activity, activity, activity, self.seconds))
+                subjects.append(("male" if k % 2 == 0 else "female", None, seqs))
+        return [PlannedSubject(f"P{k}", gender, betas, [
+            PlannedSequence(f"seq{s:02d}_{label}", motion, activity, "MVS" if s < self.studio_sequences else "outdoor",
+                            seconds) for s, (label, motion, activity, seconds) in enumerate(seqs)])
+            for k, (gender, betas, seqs) in enumerate(subjects)]
+
+
+@dataclass
+class PlannedSequence:
+    """``motion``: an activity name or a recorded motion; ``activity`` labels it; ``seconds`` [s]."""
+
+    name: str
+    motion: str | RecordedMotion
+    activity: str
+    location: str
+    seconds: float
+
+
+@dataclass
+class PlannedSubject:
+    name: str
+    gender: str
+    betas: np.ndarray | None
+    sequences: list[PlannedSequence]
 
 
 def simulate(cfg: SimConfig) -> Iterator[str]:
     """Write the whole capture; yields a description of each unit of work as it completes."""
     noise = cfg.noise
-    models = {g: BodyModel(g) for g in ("male", "female")}
-    cams = studio_cameras(cfg.studio_cameras, cfg.studio_width, cfg.studio_height)
-    rig = write_rig_recording(cfg.out / "rig" / "apriltag_recording", cfg.gt_out / "rig", cams, cfg.apriltag_seconds,
-                              cfg.studio_fps, noise, np.random.default_rng([cfg.seed, 1]))
-    yield "rig apriltag recording"
     plan = cfg.plan()
-    for k in range(cfg.subjects):
-        gender = "male" if k % 2 == 0 else "female"
-        subject = make_subject(f"P{k}", gender, np.random.default_rng([cfg.seed, k, 0]), models[gender])
-        subject.v_offset[-1] = SOURCE_V_OFFSET_M
-        subject.Q_offset[-1] = np.eye(3)
+    models = {g: BodyModel(g) for g in sorted({p.gender for p in plan})}
+    cams = studio_cameras(cfg.studio_cameras, cfg.studio_width, cfg.studio_height)
+    hardware = EMHardware.draw(noise, np.random.default_rng([cfg.seed, 3]))
+    rig = write_rig_recording(cfg.out / "rig" / "apriltag_recording", cfg.gt_out / "rig", cams, cfg.apriltag_seconds,
+                              cfg.studio_fps, noise, hardware, np.random.default_rng([cfg.seed, 1]))
+    yield "rig apriltag recording"
+    for k, planned in enumerate(plan):
+        model = models[planned.gender]
+        subject = make_subject(planned.name, planned.gender, np.random.default_rng([cfg.seed, k, 0]), model, noise,
+                               SOURCE_V_OFFSET_M, planned.betas)
         base, gt = cfg.out / subject.name, cfg.gt_out / subject.name
         rng = np.random.default_rng([cfg.seed, k, 1])
         atomic_write_json(base / "subject.json", {"name": subject.name, "gender": subject.gender,
                                                   "sensor_names": subject.sensors.names})
         write_scan(base / "studio", subject, cams, noise, rng)
-        write_calibration(base / "calibration", gt / "calibration_truth.json", subject, cams, rig, cfg.calibration_seconds, cfg.calibration_fps, noise,
-                          rng)
+        write_calibration(base / "calibration", gt / "calibration_truth.json", subject, cams, rig, cfg.calibration_seconds,
+                          cfg.calibration_fps, noise, hardware, rng)
         write_phone_tag_recording(base / "phone_tag", gt / "phone_tag_truth.json", cams, cfg.apriltag_seconds,
                                   cfg.studio_fps, noise, rng)
         atomic_write_json(gt / "truth.json", {
@@ -106,7 +146,10 @@ def simulate(cfg: SimConfig) -> Iterator[str]:
             "v_offset": subject.v_offset[:-1].tolist(), "Q_offset": subject.Q_offset[:-1].tolist(),
             "source_v_offset": subject.v_offset[-1].tolist(), "source_Q_offset": subject.Q_offset[-1].tolist()})
         yield f"{subject.name} studio scan, calibration and phone-tag recording"
-        for s, (_, name, location) in enumerate(p for p in plan if p[0] == subject.name):
-            write_sequence(base / name, gt / name, subject, name, name.split("_", 1)[1], location, cfg.seconds,
-                           cfg.fps, cfg.width, cfg.height, noise, np.random.default_rng([cfg.seed, k, 2, s]))
-            yield f"{subject.name}/{name}"
+        for s, seq in enumerate(planned.sequences):
+            seq_rng = np.random.default_rng([cfg.seed, k, 2, s])
+            motion: MotionSource = (seq.motion.placed(model) if isinstance(seq.motion, RecordedMotion)
+                                    else ProceduralMotion(seq.motion, int(seq_rng.integers(1 << 30))))
+            write_sequence(base / seq.name, gt / seq.name, subject, seq.name, motion, seq.activity, seq.location,
+                           seq.seconds, cfg.fps, cfg.width, cfg.height, noise, hardware, seq_rng)
+            yield f"{subject.name}/{seq.name}"

@@ -10,14 +10,16 @@ import trimesh
 
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import numpy_forward
-from emdb_core.body.openpose import body25_from_body
+from emdb_core.geometry.mesh import vertex_normals
 from emdb_core.geometry.camera import invert_rigid, project, rigid
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
 from emdb_core.io.em_log import write_em_log
 from emdb_core.io.openpose import write_openpose_frame
 from emdb_core.io.studio import StudioCamera, write_mesh, write_studio_cameras
 from emdb_core.synthetic.apriltag_recordings import SOURCE_TAG_ID, TAG_SIZE_M, RigTruth, TagImageWriter
+from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.em_stream import em_log_from_world, sensor_poses
+from emdb_core.synthetic.motion import ProceduralMotion
 from emdb_core.synthetic.profiles import NoiseProfile
 from emdb_core.synthetic.subject import Subject, body_track
 
@@ -33,14 +35,15 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
     body = np.zeros((1, 69))
     body[0, 3 * 15 + 2], body[0, 3 * 16 + 2] = -A_POSE_SHOULDER_RAD, A_POSE_SHOULDER_RAD  # joints 16, 17
     out = numpy_forward(subject.model, np.zeros((1, 3)), body, np.zeros((1, 3)), subject.betas)
-    lift = np.array([0.0, -out["vertices"][0][:, 1].min(), 0.0])
-    v = out["vertices"][0] + lift
-    normals = trimesh.Trimesh(v, subject.model.faces, process=False).vertex_normals
+    skin = subject.person.skin(out["vertices"][0], subject.model.faces)
+    lift = np.array([0.0, -skin[:, 1].min(), 0.0])
+    v = skin + lift
+    normals = vertex_normals(v, subject.model.faces)
     cloth = 0.004 + 0.002 * np.sin(v[:, 1] * 9)
     v_scan = v + normals * cloth[:, None] + rng.normal(0, noise.scan_noise_m, v.shape)
     write_mesh(folder / "scan.ply", *trimesh.remesh.subdivide(v_scan, subject.model.faces))
     write_studio_cameras(folder / "cameras.json", cams)
-    kp3d = body25_from_body(out["joints"][0] + lift, v)
+    kp3d = subject.person.keypoints(out["joints"] + lift, out["vertices"] + lift, out["rot_global"])[0]
     for cam in cams:
         p_cam = kp3d @ cam.T_cam_world[:3, :3].T + cam.T_cam_world[:3, 3]
         uv = project(cam.K, p_cam) + rng.normal(0, noise.kp_pixel_sigma, (25, 2))
@@ -48,15 +51,16 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
 
 
 def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[StudioCamera], rig: RigTruth,
-                      seconds: float, fps: float, noise: NoiseProfile, rng: np.random.Generator) -> None:
+                      seconds: float, fps: float, noise: NoiseProfile, hardware: EMHardware,
+                      rng: np.random.Generator) -> None:
     """The 3 s calibration sequence in the studio: EM log (timecode-synced), the studio's SMPL
     registration (with registration noise) and images of the source's tag."""
     n = int(round(seconds * fps))
     t = np.arange(n) / fps
-    track = body_track(subject, "arm_rotations", t, int(rng.integers(1 << 30)), np.zeros(2), 0.0)
+    track = body_track(subject, ProceduralMotion("arm_rotations", int(rng.integers(1 << 30))), t, np.zeros(2), 0.0)
     p_w, R_w = sensor_poses(subject, track, noise, rng, with_slip=False)
     log = em_log_from_world(p_w, R_w, t + CALIBRATION_EM_TIME_OF_FRAME0_S, subject.sensors.names,
-                            noise.override(em_loss_enter=0.0), rng)
+                            noise.override(em_loss_enter=0.0), hardware, rng)
     write_em_log(folder / "em.parquet", log)
     pose = np.concatenate([track.poses_root, track.poses_body], axis=1).reshape(n, 24, 3)
     jitter = aa_to_matrix(rng.normal(0, np.radians(noise.registration_sigma_deg), (n, 24, 3)))

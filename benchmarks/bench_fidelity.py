@@ -1,0 +1,153 @@
+"""How faithful is the capture bench? Paper Table 1 on simulated studio sequences, beside the paper.
+
+Simulates studio (MVS) sequences, one subject per ``--subjects`` with ``--sequences`` studio
+sequences each (the procedural studio activities, or with ``--motion`` one sequence per recorded
+motion file), runs the pipeline's own assets in process (calibration, sync, stage 1, stage 2 and
+both ablations, smoothing, ``sequence_evaluation``, ``accuracy_report``) in ``--stage1-mode`` and
+``--stage2-mode`` (``paper`` or ``fast``), and prints Table 1's layout with the paper's figures beside the bench's, the
+ground-truth jitter, the per-activity ground-truth jitter of every procedural activity, and the
+targets met. Writes ``benchmarks/results/bench_fidelity.md``.
+
+    .venv/bin/python benchmarks/bench_fidelity.py [--subjects 2] [--sequences 3] [--seconds 10]
+        [--stage1-mode paper] [--stage2-mode fast] [--profile paper] [--set PARAM=VALUE ...] [--motion PATH ...] [--data DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import time
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
+from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
+from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.partitions import register
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation.metrics import jitter
+from emdb_core.evaluation.protocols import pooled
+from emdb_core.evaluation.report import LABELS, TABLE1_PAPER
+from emdb_core.evaluation.results_table import from_table
+from emdb_core.synthetic.motion import ACTIVITIES, ProceduralMotion
+from emdb_core.synthetic.profiles import PROFILES
+from emdb_core.synthetic.simulate import STUDIO_ACTIVITIES, SimConfig, simulate
+from emdb_core.synthetic.subject import body_track, make_subject
+
+HERE = Path(__file__).resolve().parent
+METRICS = (("mpjpe_pa_mm", "MPJPE-PA [mm]"), ("mpjae_pa_deg", "MPJAE-PA [deg]"), ("jitter", "jitter [10 m/s³]"))
+EVERYDAY = ("walk_loop", "arm_rotations", "leg_raises", "lunges", "crouches", "range_of_motion")
+
+
+def activity_jitter(seconds: float = 12.0) -> dict[str, float]:
+    """Ground-truth jitter [10 m/s³] of each procedural activity on one simulated subject."""
+    model = BodyModel("male")
+    subject = make_subject("P0", "male", np.random.default_rng(0), model, PROFILES["paper"], np.zeros(3))
+    t = np.arange(0, seconds, 1 / 30)
+    out = {}
+    for name in ACTIVITIES:
+        track = body_track(subject, ProceduralMotion(name, 1), t, np.zeros(2), 0.0)
+        out[name] = jitter(numpy_forward(model, track.poses_root, track.poses_body, track.trans, subject.betas)["joints"])
+    return out
+
+
+def run(data: Path, args: argparse.Namespace) -> dict[str, dict[str, tuple[float, float]]]:
+    cfg = SimConfig(out=data / "raw", gt_out=data / "ground_truth", subjects=args.subjects, sequences=args.sequences,
+                    studio_sequences=args.sequences, seconds=args.seconds, width=160, height=120, studio_cameras=4,
+                    apriltag_seconds=6.0, calibration_fps=30.0, seed=args.seed, profile=args.profile,
+                    motions=args.motion, overrides=dict(args.set))
+    if not (data / "raw").is_dir():
+        for done in simulate(cfg):
+            print("simulated", done, flush=True)
+    instance = dg.DagsterInstance.ephemeral()
+    _, sequences = register(instance, cfg.out)
+    resources = pipeline_resources(CaptureRoots(raw_root=str(cfg.out), output_root=str(data / "out"),
+                                                ground_truth_root=str(cfg.gt_out)), BodyModelResource(torch_threads=2))
+    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation,
+              accuracy_report]
+    fit_config = {"ops": {a.key.to_user_string(): {"config": {"mode": args.stage2_mode}}
+                          for a in FIT_ASSETS if a.key.to_user_string() not in ("stage2_smoothed", "stage1_fit")}}
+    fit_config["ops"]["stage1_fit"] = {"config": {"mode": args.stage1_mode}}
+    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
+    for key in sequences:
+        t0 = time.time()
+        assert dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,
+                                                 sequence_evaluation], partition_key=key, resources=resources,
+                              instance=instance, run_config=fit_config).success
+        print(f"{key}: {time.time() - t0:.0f} s", flush=True)
+    result = dg.materialize(assets, selection=[accuracy_report], resources=resources, instance=instance)
+    results = from_table(result.output_for_node("accuracy_report"))
+    return {name: pooled(results["accuracy", name]) for name in FIT_NAMES if ("accuracy", name) in results}
+
+
+def _cell(v: tuple[float, float] | None) -> str:
+    return "–" if v is None else f"{v[0]:.1f} ± {v[1]:.1f}"
+
+
+def table(ours: dict[str, dict[str, tuple[float, float]]], title: str) -> str:
+    header = ["fit"] + [f"{label} bench" for _, label in METRICS] + [f"{label} paper" for _, label in METRICS]
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name, p in ours.items():
+        ref = TABLE1_PAPER.get(name)
+        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join([_cell(p.get(k)) for k, _ in METRICS]
+                     + [_cell(ref[i]) if ref else "–" for i in range(3)]) + " |")
+    gt = next(iter(ours.values())).get("jitter_gt")
+    lines.append(f"| ground truth (the motion itself) | – | – | {_cell(gt)} | – | – | – |")
+    return "\n".join(lines) + "\n"
+
+
+def targets(ours: dict[str, dict[str, tuple[float, float]]]) -> list[tuple[str, bool]]:
+    s1, s2 = ours["stage1_fit"], ours["stage2_fit"]
+    within = lambda v, paper: abs(v - paper) <= 0.3 * paper  # noqa: E731
+    return [
+        ("stage 1 jitter within the paper's 6.0 ± 2.9", abs(s1["jitter"][0] - 6.0) <= 2.9),
+        ("stage 2 jitter above stage 1's", s2["jitter"][0] > s1["jitter"][0]),
+        ("both ablations worse than stage 2 (MPJPE-PA)",
+         all(ours[a]["mpjpe_pa_mm"][0] > s2["mpjpe_pa_mm"][0] for a in ("stage2_fit_no_rec", "stage2_fit_no_prior"))),
+        ("stage 1 MPJPE-PA within ±30 % of 26.0 mm", within(s1["mpjpe_pa_mm"][0], 26.0)),
+        ("stage 2 MPJPE-PA within ±30 % of 23.7 mm", within(s2["mpjpe_pa_mm"][0], 23.7)),
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--subjects", type=int, default=2)
+    ap.add_argument("--sequences", type=int, default=3, help="studio sequences per subject")
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--stage1-mode", default="paper", choices=["fast", "paper"])
+    ap.add_argument("--stage2-mode", default="fast", choices=["fast", "paper"],
+                    help="stage 2 and its ablations; paper costs about 2.9 s per frame and fit on this machine")
+    ap.add_argument("--profile", default="paper", choices=sorted(PROFILES))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--set", type=lambda s: (s.split("=")[0], float(s.split("=")[1])), action="append", default=[],
+                    metavar="PARAM=VALUE")
+    ap.add_argument("--motion", type=Path, nargs="+", default=[])
+    ap.add_argument("--data", type=Path, default=Path("data/bench_fidelity"), help="work folder (replaced)")
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "bench_fidelity.md")
+    args = ap.parse_args()
+    shutil.rmtree(args.data, ignore_errors=True)
+    t0 = time.time()
+    ours = run(args.data, args)
+    motion = (f"{len(args.motion)} recorded motion path(s)" if args.motion else
+              f"procedural studio activities {STUDIO_ACTIVITIES[:args.sequences + args.subjects - 1]}")
+    md = table(ours, f"Paper Table 1 on the bench: {args.subjects} subject(s) × {args.sequences} studio sequence(s), "
+                     f"{motion}, {args.seconds:g} s, profile {args.profile}, stage 1 {args.stage1_mode}, "
+                     f"stage 2 {args.stage2_mode}")
+    md += "\n| target | met |\n|---|---|\n" + "".join(f"| {t} | {'yes' if ok else 'no'} |\n" for t, ok in targets(ours))
+    acts = activity_jitter()
+    md += ("\n### Ground-truth jitter of the procedural activities [10 m/s³] (12 s each; everyday ≤ 5, impact ≤ 15)\n\n"
+           "| activity | kind | jitter |\n|---|---|---|\n"
+           + "".join(f"| {a} | {'everyday' if a in EVERYDAY else 'impact'} | {v:.2f} |\n" for a, v in acts.items()))
+    overrides = ", ".join(f"{k}={v:g}" for k, v in args.set) or "none"
+    md += f"\nOverrides: {overrides}. Wall time {time.time() - t0:.0f} s on this machine.\n"
+    print(md)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(md)
+
+
+if __name__ == "__main__":
+    main()
