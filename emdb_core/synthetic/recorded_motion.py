@@ -20,6 +20,7 @@ it at any times (SLERP per joint, linear translation), starting at the preamble'
 
 from __future__ import annotations
 
+import argparse
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -31,8 +32,10 @@ from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
 from emdb_core.geometry.rotations import euler_xyz_to_aa
-from emdb_core.synthetic.motion import (BLEND_START_S, MotionFrames, blend_weight, foot_height, preamble_euler,
-                                        slerp_aa)
+from emdb_core.synthetic.motion import (ACTIVITIES, BLEND_S, BLEND_START_S, MotionFrames, ProceduralMotion,
+                                        blend_weight, foot_height, preamble_euler, slerp_aa)
+from emdb_core.synthetic.profiles import PROFILES
+from emdb_core.synthetic.subject import body_track, make_subject
 
 GENDERS = ("male", "female", "neutral")
 MIN_SECONDS = 1.0
@@ -139,9 +142,10 @@ def _gender(path: Path, value: object) -> str:
 
 
 def _betas(path: Path, data: dict) -> np.ndarray:
-    b = np.asarray(data.get("betas", np.zeros(0)), dtype=np.float64) if "betas" in data else None
-    if b is None:
+    """The first 10 betas of ``data["betas"]`` (N,) or (T, N) (the first frame's), N ≥ 10."""
+    if "betas" not in data:
         raise InputFileError(path, "missing", field="betas")
+    b = np.asarray(data["betas"], dtype=np.float64)
     b = b[0] if b.ndim == 2 else b
     if b.ndim != 1 or len(b) < 10:
         raise InputFileError(path, f"shape {np.shape(data['betas'])}, expected at least 10 betas", field="betas")
@@ -216,10 +220,6 @@ def write_example_amass(path: Path, activity: str, seconds: float, gender: str =
     """Write a procedural ``activity`` (its fully faded-in part) as an AMASS-layout file of our own:
     SMPL-H ``poses`` (T, 156) (hands zero but for SMPL's hand joints in ``*_middle1``), z-up ``trans``,
     16 ``betas``, ``mocap_framerate`` and ``gender``. For demos and tests; AMASS itself may not ship."""
-    from emdb_core.synthetic.motion import BLEND_S, ProceduralMotion
-    from emdb_core.synthetic.profiles import PROFILES
-    from emdb_core.synthetic.subject import body_track, make_subject
-
     model = BodyModel(gender)
     b = np.zeros(10) if betas is None else np.asarray(betas, float)[:10]
     subject = make_subject("example", gender, np.random.default_rng(seed), model, PROFILES["clean"], np.zeros(3), b)
@@ -241,10 +241,6 @@ def write_example_amass(path: Path, activity: str, seconds: float, gender: str =
 
 
 def main(argv: list[str] | None = None) -> None:
-    import argparse
-
-    from emdb_core.synthetic.motion import ACTIVITIES
-
     ap = argparse.ArgumentParser(description="Write an example recorded-motion file in the AMASS layout, made from a "
                                              "procedural activity (for trying `emdb-simulate --motion`).")
     ap.add_argument("out", type=Path, help="the .npz to write")
