@@ -275,10 +275,9 @@ def _smoothed(activity: Callable[[np.ndarray, np.random.Generator], MotionSample
     return MotionSample(**smooth_on_grid(raw, tau, SMOOTHING_S))
 
 
-def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> tuple[MotionSample, np.ndarray]:
-    """The motion sample of ``activity`` (its time 0 at :data:`BLEND_START_S`) and the preamble's
-    Euler angles (T, 24, 3) at times ``t`` [s]; the subject's own joint offsets (a few degrees) are
-    part of the activity."""
+def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> MotionSample:
+    """The motion sample of ``activity`` at times ``t`` [s], its time 0 at :data:`BLEND_START_S`; the
+    subject's own joint offsets (a few degrees) are part of the activity."""
     if activity not in ACTIVITIES:
         raise ValueError(f"unknown activity {activity!r}; known: {sorted(ACTIVITIES)}")
     personal = rng.normal(0, 2.0, size=(1, NUM_JOINTS, 3))
@@ -288,7 +287,16 @@ def sequence_motion(activity: str, t: np.ndarray, rng: np.random.Generator) -> t
         m.euler_deg = m.euler_deg + personal
         return m
 
-    return _smoothed(with_offsets, np.asarray(t, float) - BLEND_START_S, rng), preamble_euler(np.asarray(t, float))
+    return _smoothed(with_offsets, np.asarray(t, float) - BLEND_START_S, rng)
+
+
+def fade_in(t: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Joint rotations (T, 24, 3) axis-angle (root first) of a motion ``poses`` (T, 24, 3) at times
+    ``t`` [s] faded in over the preamble (SLERP by :func:`blend_weight`), and that weight (T,)."""
+    w = blend_weight(t)
+    return slerp_aa(euler_xyz_to_aa(np.radians(preamble_euler(t))), poses, w), w
+
+
 def foot_height(joints: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     """Lowest height (T,) [m] of the toes, heels, ankles and feet of posed bodies (joints (T, 24, 3),
     vertices (T, V, 3), y up)."""
@@ -330,14 +338,11 @@ class ProceduralMotion:
 
     def frames(self, t: np.ndarray) -> MotionFrames:
         t = np.asarray(t, float)
-        act, pre = sequence_motion(self.activity, t, np.random.default_rng(self.seed))
-        w = blend_weight(t)
-        body_act, root_act = to_smpl(act)
+        act = sequence_motion(self.activity, t, np.random.default_rng(self.seed))
+        body, root = to_smpl(act)
         n = len(t)
-        body_pre = euler_xyz_to_aa(np.radians(pre))[:, 1:]
-        body = slerp_aa(body_pre, body_act.reshape(n, 23, 3), w).reshape(n, 69)
-        root = slerp_aa(np.zeros((n, 3)), root_act, w)
-        return MotionFrames(root, body, w[:, None] * act.xz, w * act.lift, w * act.ground)
+        poses, w = fade_in(t, np.concatenate([root[:, None], body.reshape(n, 23, 3)], axis=1))
+        return MotionFrames(poses[:, 0], poses[:, 1:].reshape(n, 69), w[:, None] * act.xz, w * act.lift, w * act.ground)
 
 
 def to_smpl(m: MotionSample) -> tuple[np.ndarray, np.ndarray]:

@@ -31,9 +31,8 @@ from scipy.spatial.transform import Rotation
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
-from emdb_core.geometry.rotations import euler_xyz_to_aa
-from emdb_core.synthetic.motion import (ACTIVITIES, BLEND_S, BLEND_START_S, MotionFrames, ProceduralMotion,
-                                        blend_weight, foot_height, preamble_euler, slerp_aa)
+from emdb_core.synthetic.motion import (ACTIVITIES, BLEND_S, BLEND_START_S, MotionFrames, ProceduralMotion, fade_in,
+                                        foot_height, slerp_aa)
 from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.subject import body_track, make_subject
 
@@ -86,9 +85,7 @@ class RecordedMotion:
         a = f - i0
         poses = slerp_aa(self.poses[i0], self.poses[i0 + 1], a)
         trans = (1 - a)[:, None] * self.trans[i0] + a[:, None] * self.trans[i0 + 1]
-        w = blend_weight(t)
-        pre = euler_xyz_to_aa(np.radians(preamble_euler(t)))
-        blended = slerp_aa(pre, poses, w)
+        blended, w = fade_in(t, poses)
         n = len(t)
         return MotionFrames(blended[:, 0], blended[:, 1:].reshape(n, 69), np.zeros((n, 2)), np.zeros(n), np.zeros(n),
                             trans, w)
