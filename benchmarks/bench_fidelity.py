@@ -24,7 +24,8 @@ import numpy as np
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
-from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
+from emdb_assets.assets.fitting import FIT_ASSETS
+from emdb_assets.assets.refinement import FIT_NAMES
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots

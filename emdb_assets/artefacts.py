@@ -46,6 +46,11 @@ def read_sequence_artefact(roots: CaptureRoots, name: str, key: str) -> dict[str
     return read_arrays(artefact_path(roots.outputs, name, key, "sequence", "npz"))
 
 
+def fit_exists(roots: CaptureRoots, key: str, fit_name: str) -> bool:
+    """Whether sequence ``key`` has the fit artefact ``fit_name``."""
+    return artefact_path(roots.outputs, fit_name, key, "sequence", "npz").is_file()
+
+
 def fit_sequence(roots: CaptureRoots, key: str, fit_name: str) -> SmplSequence:
     """A fit artefact of one sequence as an :class:`SmplSequence` with the subject's gender."""
     gender = str(read_sequence_artefact(roots, "subject_shape", key)["gender"])

@@ -71,7 +71,7 @@ class BodyModelResource(dg.ConfigurableResource):
 
 
 class Stage3Resource(dg.ConfigurableResource):
-    """Stage 3 settings: ``preset`` ("tiny" or "full"; empty: "full" on a GPU, "tiny" on the CPU)
+    """Stage 3 settings: ``preset`` ("cpu", "full" or "tiny"; empty: "full" on a GPU, "cpu" on the CPU)
     and overrides of its ``epochs`` and ``chunk_frames`` (0: the preset's). Environment:
     ``EMDB_STAGE3_PRESET``, ``EMDB_STAGE3_EPOCHS``, ``EMDB_STAGE3_CHUNK_FRAMES``."""
 
@@ -79,11 +79,19 @@ class Stage3Resource(dg.ConfigurableResource):
     epochs: int = int(os.environ.get("EMDB_STAGE3_EPOCHS", "0"))
     chunk_frames: int = int(os.environ.get("EMDB_STAGE3_CHUNK_FRAMES", "0"))
 
+    def preset_name(self, device: str) -> str:
+        """The preset used on ``device`` ("cpu" or "cuda")."""
+        return self.preset or ("full" if device.startswith("cuda") else "cpu")
+
+    def overrides(self) -> dict[str, int]:
+        """The preset's settings this resource overrides."""
+        return {k: v for k, v in (("epochs", self.epochs), ("chunk_frames", self.chunk_frames)) if v}
+
+    def describe(self, device: str) -> str:
+        """The preset and its overrides, as recorded with the fits: "cpu", "full (epochs 50)"."""
+        extra = ", ".join(f"{k} {v}" for k, v in self.overrides().items())
+        return self.preset_name(device) + (f" ({extra})" if extra else "")
+
     def config(self, device: str) -> Stage3Config:
-        """The settings for ``device`` ("cpu" or "cuda")."""
-        overrides: dict[str, object] = {"device": device}
-        if self.epochs:
-            overrides["epochs"] = self.epochs
-        if self.chunk_frames:
-            overrides["chunk_frames"] = self.chunk_frames
-        return preset(self.preset or ("full" if device.startswith("cuda") else "tiny"), **overrides)
+        """The settings for ``device``."""
+        return preset(self.preset_name(device), device=device, **self.overrides())

@@ -2,8 +2,8 @@
 # Materialises the whole pipeline with the Dagster CLI, one call per partition level: the rig and
 # the raw inventory, each subject, each sequence's chain, the dataset-level reports and splits,
 # each sequence's release folder, then the release and its evaluations. Arguments pick levels
-# (rig subjects sequences refine reports releases dataset; default: all, in that order, except
-# refine, stage 3, which is in the default only with EMDB_DEVICE=cuda: on a CPU it takes hours).
+# (rig subjects sequences reports releases dataset; default: all, in that order). A sequence's
+# chain runs through stage 3 and EMP (the stage 3 preset follows EMDB_DEVICE: "cpu" or "full").
 # Resumes: each call selects only what has no materialisation yet (emdb-pending), so after a crash
 # or a kill a second run does only the rest; EMDB_FORCE=1 rematerialises everything.
 # EMDB_PARALLEL=N runs N partitions of a level at a time (default 1), each its own Dagster run.
@@ -42,18 +42,15 @@ partitions=$("$venv/emdb-register-partitions")
 subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
 sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
 per_sequence='subject_shape,skin_to_sensor_offsets,synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec'
-per_sequence+=',stage2_fit_no_prior,stage2_smoothed,sequence_evaluation'
-defaults='rig subjects sequences reports releases dataset'
-[[ "${EMDB_DEVICE:-cpu}" == cuda* ]] && defaults='rig subjects sequences refine reports releases dataset'
-for level in ${*:-$defaults}; do
+per_sequence+=',stage2_fit_no_prior,stage2_smoothed,stage3_fit,emp_fit,sequence_evaluation'
+for level in ${*:-rig subjects sequences reports releases dataset}; do
   case $level in
     rig) materialise 'raw_capture_inventory,demo_frame_preview,em_source_offsets' ;;
     subjects) each 'phone_pose_accuracy' $subjects ;;
     sequences) each "$per_sequence" $sequences ;;
-    refine) each 'stage3_fit,emp_fit,stage3_evaluation' $sequences ;;
     reports) materialise 'accuracy_report,emdb1_split,emdb2_split' ;;
     releases) each 'release_sequence' $sequences ;;
     dataset) materialise 'emdb_release,dataset_statistics,baseline_evaluation,global_evaluation' ;;
-    *) echo "unknown level '$level': use rig subjects sequences refine reports releases dataset" >&2; exit 2 ;;
+    *) echo "unknown level '$level': use rig subjects sequences reports releases dataset" >&2; exit 2 ;;
   esac
 done

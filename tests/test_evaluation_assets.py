@@ -14,14 +14,16 @@ import numpy as np
 import pytest
 from conftest import MOVING, STUDIO
 
+import emdb_core
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
                                            sequence_evaluation)
 from emdb_assets.assets.fitting import FIT_ASSETS
+from emdb_assets.assets.refinement import REFINEMENT_ASSETS
 from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
@@ -29,11 +31,12 @@ from emdb_core.evaluation.results_table import read_results
 from emdb_core.evaluation.smpl_sequence import SmplSequence, world_to_camera
 from emdb_core.fitting.result import BodyFit
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
+from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 
 ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
-          sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+          *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
           emdb_splits, release_sequence, emdb_release, dataset_statistics]
 KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
 SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
@@ -41,11 +44,13 @@ SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  
 
 @pytest.fixture(scope="module")
 def pipeline(sim, fitted, tmp_path_factory):
-    """Per-sequence evaluation, splits and release, and the aggregates; (roots, instance, events)."""
+    """Stage 3 and EMP, per-sequence evaluation, splits and release, and the aggregates; (roots,
+    instance, events). Stage 3 runs 2 epochs here: these tests follow EMP's fit into the
+    evaluation and the release; what stage 3 achieves is test_stage3.py's."""
     out, _ = fitted
     roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
                          predictions_root=str(tmp_path_factory.mktemp("predictions")))
-    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2))
+    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2), Stage3Resource(epochs=2))
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
     events = {}
@@ -59,7 +64,7 @@ def pipeline(sim, fitted, tmp_path_factory):
         return result
 
     for key in KEYS:
-        run([sequence_evaluation], key)
+        run([*REFINEMENT_ASSETS, sequence_evaluation], key)
     run([accuracy_report, emdb_splits], run_config=SPLITS_CONFIG)
     for key in KEYS:
         run([release_sequence], key)
@@ -135,6 +140,21 @@ def test_release_loads_with_the_public_reader_logic(sim, pipeline):
         video = cv2.VideoCapture(str(f.parent / f"P0_{f.parent.name}_video.mp4"))
         assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == n and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * r3d.meta.width
     assert events["emdb_release", None]["emdb1_sequences"].value == 1
+
+
+def test_release_says_what_made_each_sequence(pipeline):
+    """release.json: every sequence made from EMP's fit, with the stage 3 preset, the body model's
+    file and hash and the code version; nothing but sequence folders under P0/."""
+    roots, _, _ = pipeline
+    made = json.loads((roots.release / "release.json").read_text())["sequences"]
+    model = BodyModel("male")
+    assert [m["name"] for m in made] == KEYS
+    for m in made:
+        assert (m["fit"], m["stage3_preset"]) == ("emp_fit", "cpu (epochs 2)")
+        assert m["body_model"] == {"source": "procedural", "gender": "male", "file": model.path.name,
+                                   "sha256": file_sha256(model.path)}
+        assert m["code_version"].startswith(emdb_core.__version__)
+    assert sorted(p.name for p in (roots.release / "P0").iterdir()) == sorted([STUDIO, MOVING])
 
 
 def _camera_prediction(roots, seq, model_for, root_offset_deg=0.0):

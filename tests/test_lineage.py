@@ -20,14 +20,15 @@ from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import FIT_ASSETS, stage2_smoothed
+from emdb_assets.assets.refinement import REFINEMENT_ASSETS
 from emdb_assets.assets.sources import raw_ground_truth, raw_rig_recording, raw_sequence, raw_subject_studio
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 
 pytestmark = pytest.mark.filterwarnings("ignore:Property `OpDefinition.version` is deprecated:DeprecationWarning")
 
 SOURCES = [raw_rig_recording, raw_subject_studio, raw_sequence, raw_ground_truth]
-PER_SEQUENCE = [subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation]
+PER_SEQUENCE = [subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, *REFINEMENT_ASSETS, sequence_evaluation]
 
 
 def _name(a) -> str:
@@ -43,7 +44,8 @@ def lineage(tmp_path_factory):
     instance = dg.DagsterInstance.ephemeral()
     _, keys = register(instance, sim.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(root / "out"),
-                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2))
+                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2),
+                                   Stage3Resource(epochs=2))  # lineage, not stage 3's accuracy
     assets = [*SOURCES, em_source_offsets, *PER_SEQUENCE, accuracy_report]
     assert observe(SOURCES, instance=instance, resources=resources).success
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success

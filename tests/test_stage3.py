@@ -1,5 +1,5 @@
 """Stage 3 (pixel-level refinement): the pieces against analytic answers, and the assets on a
-simulated studio sequence with the tiny preset against the simulator's ground truth."""
+simulated studio sequence with the cpu preset against the simulator's ground truth."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import torch
 import trimesh
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.evaluation import sequence_evaluation
 from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
 from emdb_assets.assets.refinement import REFINEMENT_ASSETS
 from emdb_assets.io_managers import pipeline_resources
@@ -22,6 +23,7 @@ from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.config import preset
 from emdb_core.fitting.stage3.fields import SdfGrid
 from emdb_core.fitting.stage3.frames import Frames, scaled_intrinsics
+from emdb_core.fitting.stage3.optimise import fit_chunk
 from emdb_core.fitting.stage3.rendering import alphas, importance, sphere_interval, transmittance
 from emdb_core.fitting.stage3.skinning import Skinning
 from emdb_core.geometry.rotations import aa_to_matrix
@@ -75,17 +77,24 @@ def test_sdf_grid_of_a_sphere():
 
 
 def test_inverse_skinning_recovers_the_canonical_points():
+    """Two frames posed at once: each frame's points go back through that frame's transforms."""
     model = BodyModel("female")
     betas = np.linspace(-1, 1, 10)
     skin = Skinning(model, betas)
     rng = np.random.default_rng(2)
-    A = skin.transforms(torch.as_tensor(rng.normal(0, 0.4, (1, 3)), dtype=torch.float32),
-                        torch.as_tensor(rng.normal(0, 0.3, (1, 69)), dtype=torch.float32), torch.tensor([[0.3, 1.0, -2.0]]))
-    frame = skin.frame(A)
-    x_c = frame.to_canonical(frame.anchors)  # the anchors' own skinning weights
-    np.testing.assert_allclose(x_c.numpy(), skin.rest[skin.ids].numpy(), atol=1e-3)  # the anchor itself dominates its weights
-    near = frame.anchors + torch.as_tensor(rng.normal(0, 0.003, frame.anchors.shape), dtype=torch.float32)
-    assert float((frame.to_canonical(near) - skin.rest[skin.ids]).norm(dim=-1).median()) < 0.01
+    A = skin.transforms(torch.as_tensor(rng.normal(0, 0.4, (2, 3)), dtype=torch.float32),
+                        torch.as_tensor(rng.normal(0, 0.3, (2, 69)), dtype=torch.float32),
+                        torch.tensor([[0.3, 1.0, -2.0], [-0.5, 1.0, 1.0]]))
+    frames = skin.frames(A)
+    rest = skin.rest[skin.ids].repeat(2, 1)
+    f = torch.arange(2).repeat_interleave(len(skin.ids))
+    x_c = frames.to_canonical(frames.anchors.reshape(-1, 3), f)  # the anchors' own skinning weights
+    err = (x_c - rest).norm(dim=-1).numpy()
+    assert np.quantile(err, 0.99) < 1e-3 and err.max() < 0.01  # the anchor itself dominates its weights, but
+    # for a few anchors, touching another body part in these random poses, a neighbour's weights mix in
+    near = frames.anchors.reshape(-1, 3) + torch.as_tensor(rng.normal(0, 0.003, (len(f), 3)), dtype=torch.float32)
+    assert float((frames.to_canonical(near, f) - rest).norm(dim=-1).median()) < 0.01
+    assert float((frames.to_canonical(near, 1 - f) - rest).norm(dim=-1).median()) > 0.1  # the other frame's pose
 
 
 def test_volume_rendering_of_a_constant_slab():
@@ -126,20 +135,21 @@ def test_rays_of_the_principal_point_follow_the_optical_axis():
 def test_presets_and_bad_settings():
     assert preset("full").lr == 5e-4 and preset("full").milestones == (200, 500)
     assert (preset("full").lambda_rgb, preset("full").lambda_eik, preset("full").lambda_reg) == (1.0, 0.1, 10.0)
-    assert Stage3Resource().config("cpu").max_width == preset("tiny").max_width
+    assert Stage3Resource().config("cpu").max_width == preset("cpu").max_width
     assert Stage3Resource().config("cuda").epochs == preset("full").epochs
     with pytest.raises(ValueError, match="unknown stage 3 preset"):
         preset("huge")
     with pytest.raises(ValueError, match="unknown stage 3 settings"):
-        preset("tiny", rays=3)
+        preset("cpu", rays=3)
     with pytest.raises(ValueError, match="chunk_overlap"):
-        preset("tiny", chunk_frames=10)
+        preset("cpu", chunk_frames=10)
 
 
 @pytest.fixture(scope="module")
 def refined(tmp_path_factory):
-    """A 2 s studio sequence: calibration, stages 1-2 and stage 3 (tiny preset, two chunks of 36
-    frames) materialised; the output root and the materialisation events."""
+    """A 2 s studio sequence: calibration, stages 1-2, stage 3 (cpu preset, two chunks of 36
+    frames), EMP and the sequence's evaluation materialised; the output folder, the
+    materialisation events and the steps."""
     root = tmp_path_factory.mktemp("stage3")
     sim = run_sim(root, sequences=1, seconds=2.0)
     instance = dg.DagsterInstance.ephemeral()
@@ -147,9 +157,9 @@ def refined(tmp_path_factory):
     out = root / "outputs"
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out),
                                                 ground_truth_root=str(sim.gt_out)),
-                                   BodyModelResource(torch_threads=2), Stage3Resource(preset="tiny", chunk_frames=36))
+                                   BodyModelResource(torch_threads=2), Stage3Resource(preset="cpu", chunk_frames=36))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
-              stage2_smoothed, *REFINEMENT_ASSETS]
+              stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
     result = dg.materialize(assets, selection=assets[1:], partition_key="P0_seq00_arm_rotations", resources=resources,
                             instance=instance)
@@ -157,12 +167,12 @@ def refined(tmp_path_factory):
     events = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
               for e in result.get_asset_materialization_events()}
     steps = [e.step_key for e in result.all_events if e.event_type_value == "STEP_SUCCESS"]
-    return out / "P0" / "seq00_arm_rotations", events, steps
+    return out / "P0" / "seq00_arm_rotations", events, steps, sim.out / "P0" / "seq00_arm_rotations"
 
 
 @pytest.mark.slow
 def test_stage3_runs_one_step_per_chunk(refined):
-    folder, events, steps = refined
+    folder, events, steps, _ = refined
     chunk_steps = sorted(s for s in steps if "stage3_chunk" in s)
     assert chunk_steps == ["stage3_fit.stage3_chunk[frames_00000_00036]", "stage3_fit.stage3_chunk[frames_00024_00060]"]
     assert sorted(p.name for p in (folder / "stage3_fit_steps").iterdir()) == [
@@ -176,24 +186,42 @@ def test_stage3_runs_one_step_per_chunk(refined):
 
 
 @pytest.mark.slow
-def test_stage3_explains_the_silhouette_without_losing_accuracy(refined):
-    """On the capture bench (a clothed person, not an SMPL body) the tiny preset's rendered human
-    explains the person mask better than stage 2's mesh (IoU 0.85 against 0.74 measured), its own
-    mesh stays as good (0.73), its MPJPE-PA within 0.5 mm of stage 2's and EMP's jitter below half
-    of stage 2's. It does not lower stage 3's jitter before smoothing here (121 against 107
-    measured; it did, 192 against 236, on the old white-noise bench): issue 16 is to make it."""
-    folder, events, _ = refined
+def test_stage3_explains_the_silhouette_and_lowers_jitter_without_losing_accuracy(refined):
+    """On the capture bench (a clothed person, not an SMPL body), scored by ``sequence_evaluation``
+    like every fit: stage 3's rendered human explains the person mask better than stage 2's mesh
+    and its own mesh does too; its jitter before smoothing is below stage 2's, EMP's below stage 2
+    smoothed's, and MPJPE-PA and MPJAE-PA are no worse than stage 2's. (The issue's goal of
+    40 % less jitter before smoothing is not reached: see the README's stage 3 section.)"""
+    folder, events, _, _ = refined
     s3 = np.load(folder / "stage3_fit.npz")
     iou2, iou3, iou_r = s3["iou_stage2"].mean(), s3["iou_mesh"].mean(), s3["iou_render"].mean()
-    results = from_table(read_table(folder / "stage3_evaluation.parquet"))
+    results = from_table(read_table(folder / "sequence_evaluation.parquet"))
     acc = {m: r[0] for (p, m), r in results.items() if p == "accuracy"}
+    assert sorted(acc) == ["emp_fit", "stage1_fit", "stage2_fit", "stage2_smoothed", "stage3_fit"]
     mpjpe = {m: float(r.per_frame["mpjpe_pa_mm"].mean()) for m, r in acc.items()}
+    mpjae = {m: float(r.per_frame["mpjae_pa_deg"].mean()) for m, r in acc.items()}
     jitter = {m: r.per_sequence["jitter"] for m, r in acc.items()}
-    measured = {"iou": (iou2, iou3, iou_r), "mpjpe": mpjpe, "jitter": jitter}
-    assert iou_r > iou2 + 0.05 and iou3 > iou2 - 0.03, measured
-    assert jitter["stage3_fit"] < 1.3 * jitter["stage2_fit"], measured
-    assert jitter["emp_fit"] < 0.5 * jitter["stage2_fit"], measured
-    assert mpjpe["stage3_fit"] < mpjpe["stage2_fit"] + 0.5, measured
-    assert mpjpe["emp_fit"] < mpjpe["stage2_fit"] + 0.5, measured
+    measured = {"iou": (iou2, iou3, iou_r), "mpjpe": mpjpe, "mpjae": mpjae, "jitter": jitter}
+    print(measured)  # shown with pytest -rP
+    assert iou_r > iou2 + 0.05 and iou3 > iou2, measured
+    assert jitter["stage3_fit"] < jitter["stage2_fit"], measured
+    assert jitter["emp_fit"] < jitter["stage2_smoothed"], measured
+    assert mpjpe["stage3_fit"] <= mpjpe["stage2_fit"] and mpjae["stage3_fit"] <= mpjae["stage2_fit"], measured
+    assert mpjpe["emp_fit"] <= mpjpe["stage2_fit"], measured
     chunk = np.load(folder / "stage3_fit_steps" / "stage3_chunk_frames_00000_00036_result.npz")
     assert chunk["curve_total"][-1] < chunk["curve_total"][0]
+    assert events["stage3_fit"]["preset"].value == "cpu (chunk_frames 36)"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA path needs a GPU (run on the device machine)")
+def test_stage3_cuda_path_matches_the_cpu_fit(refined):
+    """The first chunk again on CUDA (the nearest-anchor search by cdist instead of the k-d tree):
+    a finite fit whose rendered human explains the mask as well as the CPU's, within 0.05 IoU."""
+    folder, _, _, raw = refined
+    cpu = np.load(folder / "stage3_fit_steps" / "stage3_chunk_frames_00000_00036_result.npz")
+    stage2 = BodyFit.load(folder / "stage2_fit.npz")
+    model = BodyModel(str(np.load(folder / "subject_shape.npz")["gender"]), device="cuda")
+    result = fit_chunk(model, stage2, raw, 0, 36, preset("cpu", chunk_frames=36, device="cuda"))
+    assert np.isfinite(result.fit.poses_body).all() and np.isfinite(result.fit.trans).all()
+    assert abs(result.iou_render.mean() - cpu["iou_render"].mean()) < 0.05, (result.iou_render, cpu["iou_render"])

@@ -78,24 +78,23 @@ def webserver(sim, tmp_path_factory) -> Iterator[str]:
 def page(webserver) -> Iterator[Page]:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        yield browser.new_page(viewport={"width": 3000, "height": 2000})  # the whole fitting group
+        yield browser.new_page(viewport={"width": 3000, "height": 3000})  # the whole fitting group
         browser.close()
 
 
 def _shows(page: Page, *texts: str) -> None:
-    for text in texts:
-        page.get_by_text(text, exact=True).first.wait_for(timeout=60_000)
+    for text in texts:  # a visible element with exactly this text (a truncated breadcrumb does not count)
+        page.get_by_text(text, exact=True).filter(visible=True).first.wait_for(timeout=60_000)
 
 
 def test_asset_graph_shows_the_pipeline(webserver, page):
     page.goto(f"{webserver}/asset-groups")
     _shows(page, "Global asset lineage", *("raw", "ingest", "calibration", "sync", "fitting", "evaluation", "release"))
     page.goto(f"{webserver}/locations/emdb_pipeline/asset-groups/fitting")  # the group and its upstream nodes
-    _shows(page, "stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "synced_streams",
-           "subject_shape", "skin_to_sensor_offsets")
-    page.goto(f"{webserver}/assets/stage2_smoothed?view=lineage")  # one asset's neighbours across groups
-    _shows(page, "stage2_smoothed", "stage2_fit", "sequence_evaluation", "emdb1_split", "emdb2_split",
-           "release_sequence")
+    _shows(page, "stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "stage3_fit", "emp_fit",
+           "synced_streams", "subject_shape", "skin_to_sensor_offsets")
+    page.goto(f"{webserver}/assets/emp_fit?view=lineage")  # one asset's neighbours across groups
+    _shows(page, "emp_fit", "stage3_fit", "sequence_evaluation", "emdb1_split", "emdb2_split", "release_sequence")
 
 
 def test_asset_page_shows_materialisation_metadata(webserver, page):

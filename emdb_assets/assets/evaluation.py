@@ -10,8 +10,8 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.artefacts import EAGER, as_sequence, fit_sequence, input_aware_version, location, png_md, sequence_paths
-from emdb_assets.assets.fitting import FIT_ASSETS, FIT_NAMES
+from emdb_assets.artefacts import EAGER, fit_exists, fit_sequence, input_aware_version, location, png_md, sequence_paths
+from emdb_assets.assets.refinement import EVALUATED_FITS, FIT_NAMES
 from emdb_assets.assets.release import RELEASED_FIT, split_members
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
@@ -21,14 +21,13 @@ from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.calibration.rig import read_recording_meta
 from emdb_core.calibration.tag_tracking import track_tags
-from emdb_core.evaluation.against_reference import evaluate_accuracy, evaluate_camera_relative, evaluate_global
+from emdb_core.evaluation.against_reference import evaluate_camera_relative, evaluate_fits, evaluate_global
 from emdb_core.evaluation.phone_alignment import align_phone_to_tag
 from emdb_core.evaluation.predictions import available_methods, load_method
 from emdb_core.evaluation.protocols import SequenceMetrics, pooled
 from emdb_core.evaluation.report import (TABLE1_METRICS, TABLE1_PAPER, TABLE3_METRICS, TABLE3_PAPER,
                                          global_table, paper_table)
 from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
-from emdb_core.fitting.result import BodyFit
 from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.arkit_poses import read_arkit_poses
@@ -37,7 +36,7 @@ from emdb_core.io.studio import read_studio_cameras
 from emdb_core.release.reader import load_sequence, reference_sequence
 from emdb_core.render.plots import line_plot_png, top_down_png
 
-COLOURS = [(0, 120, 220), (0, 0, 200), (160, 0, 160), (0, 140, 140), (0, 150, 0), (120, 120, 120)]
+COLOURS = [(0, 120, 220), (0, 0, 200), (160, 0, 160), (0, 140, 140), (0, 150, 0), (200, 80, 0), (220, 0, 0), (120, 120, 120)]
 GT_COLOUR = (0, 0, 0)
 
 
@@ -57,44 +56,39 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
                   "W-MPJPE100 [mm]", "root error [mm]"]
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions, deps=[raw_ground_truth],
-          ins={name: dg.AssetIn(name, dagster_type=BodyFit) for name in FIT_NAMES}, automation_condition=EAGER,
-          io_manager_key="table_io_manager")
+@dg.asset(group_name="evaluation", code_version="2", partitions_def=sequence_partitions,
+          deps=[raw_ground_truth, *EVALUATED_FITS], automation_condition=EAGER, io_manager_key="table_io_manager")
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                        subject_shape: dict, **fit_values: BodyFit) -> dg.MaterializeResult:
-    """Every fit of the sequence against its studio ground truth: accuracy (Table 1),
-    camera-relative (Table 3; world fits moved into the phone's estimated cameras) and global
-    (EMDB2) protocols. A sequence without ground truth gets an empty table."""
+                        subject_shape: dict) -> dg.MaterializeResult:
+    """Every fit of the sequence that exists (stages 1 and 2, the ablations, stage 2 smoothed,
+    stage 3 and EMP) against its studio ground truth: accuracy (Table 1), camera-relative (Table 3;
+    world fits moved into the phone's estimated cameras) and global (EMDB2) protocols. A sequence
+    without ground truth gets an empty table."""
     key = context.partition_key
     p = sequence_paths(roots, key)
-    results: Results = {}
     truth = p["ground_truth"].parent
     version = input_aware_version(context, folder_fingerprint(truth) if truth.is_dir() else "none")
     if not p["ground_truth"].is_file():
-        return dg.MaterializeResult(value=to_table(results), data_version=version,
+        return dg.MaterializeResult(value=to_table({}), data_version=version,
                                     metadata={"ground_truth": f"none at {p['ground_truth']}"})
     ref = load_sequence(p["ground_truth"].parent)
     model_for = body_model.loader()
     T_cam_world = R3DReader(p["raw"] / "phone.r3d").T_cam_world()
-    fits = {name: as_sequence(fit_values[name], str(subject_shape["gender"])) for name in FIT_NAMES}
-    for name, seq in fits.items():
-        results["accuracy", name] = [evaluate_accuracy(ref, seq, model_for)]
-        if seq.frame == "world":
-            results["camera", name] = [evaluate_camera_relative(ref, world_to_camera(seq, T_cam_world, model_for),
-                                                                model_for)]
-            results["global", name] = [evaluate_global(ref, seq, model_for)]
+    fits = {name: fit_sequence(roots, key, name) for name in FIT_NAMES if fit_exists(roots, key, name)}
+    results = evaluate_fits(ref, fits, model_for, T_cam_world)
     context.log.info(f"{key}: evaluated {len(fits)} fits on {int(ref['good_frames_mask'].sum())} good frames")
     good = ref["good_frames_mask"]
     curves = []
-    for k, name in enumerate(FIT_NAMES):
+    for k, name in enumerate(fits):
         err = results["accuracy", name][0].per_frame["mpjpe_pa_mm"]
         curves.append((np.arange(len(err)), err, COLOURS[k], name))
     ground_xz = lambda seq: pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]  # noqa: E731
     paths = [(ground_xz(reference_sequence(ref)[0]), GT_COLOUR, "ground truth")]
-    paths += [(ground_xz(fits[name]), COLOURS[k + 1], name) for k, name in enumerate(("stage2_fit", "stage2_smoothed"))]
+    paths += [(ground_xz(fits[name]), COLOURS[k + 1], name) for k, name in enumerate(("stage2_fit", RELEASED_FIT))
+              if name in fits]
     return dg.MaterializeResult(value=to_table(results), data_version=version, metadata={
         "good_frames": int(good.sum()),
-        "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
+        "fits": ", ".join(fits), "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
         "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame [mm]", "frame", shared_y=True),
                                      "MPJPE-PA per frame"),
         "root_trajectory_top_down": png_md(top_down_png(paths, "root, world x-z"), "trajectories")})
@@ -173,7 +167,7 @@ def _split_report(context: dg.AssetExecutionContext, roots: CaptureRoots, name: 
         "markdown": dg.MetadataValue.path(str(report))})
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *FIT_ASSETS],
+@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                         body_model: BodyModelResource, emdb1_split: pa.Table) -> dg.MaterializeResult:
@@ -191,7 +185,7 @@ def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluati
     return _split_report(context, roots, "baseline_evaluation", results, md, config)
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *FIT_ASSETS],
+@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                       body_model: BodyModelResource, emdb2_split: pa.Table) -> dg.MaterializeResult:

@@ -92,5 +92,4 @@ def stage2_smoothed(stage2_fit: BodyFit) -> dg.MaterializeResult:
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})
 
 
-FIT_ASSETS = [stage1_fit, *stage2_fits, stage2_smoothed]
-FIT_NAMES = [a.key.to_user_string() for a in FIT_ASSETS]
+FIT_ASSETS = [stage1_fit, *stage2_fits, stage2_smoothed]  # with stage 3 and EMP: refinement.EVALUATED_FITS

@@ -1,31 +1,28 @@
 """Stage 3 assets per sequence: ``stage3_fit`` (E_S3, a graph of one step per chunk: the plan, the
-chunk fits side by side, the merge), ``emp_fit`` (stage 3 after the light Savitzky-Golay smoothing,
-the final EMP fit) and ``stage3_evaluation`` (stage 2, stage 3 and EMP against the studio ground
-truth, with the silhouette IoU). Stage 3 is the GPU stage: it is materialised on request (UI,
-``scripts/materialise.sh refine``), not by the eager automation."""
+chunk fits side by side, the merge, with the silhouette IoU of stage 2 and stage 3) and ``emp_fit``
+(stage 3 after the light Savitzky-Golay smoothing: EMP, the released fit). Both follow their
+inputs like the other fits; the stage 3 preset follows the device (``Stage3Resource``).
+:data:`EVALUATED_FITS` lists every fit, in the order of the paper's Table 1."""
 
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import as_sequence, input_aware_version, png_md, sequence_paths
-from emdb_assets.assets.sources import raw_ground_truth
+from emdb_assets.artefacts import EAGER, png_md, sequence_paths
+from emdb_assets.assets.fitting import FIT_ASSETS
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
-from emdb_core.evaluation.against_reference import evaluate_accuracy
-from emdb_core.evaluation.results_table import Results, to_table
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.optimise import TERMS, ChunkResult, fit_chunk
-from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.images import encode_image
-from emdb_core.release.reader import load_sequence
 from emdb_core.render.plots import line_plot_png
 
 TERM_COLOURS = {"rgb": (200, 80, 0), "eik": (0, 140, 0), "mask": (0, 0, 200), "bce": (160, 0, 160), "reg": (0, 140, 140),
                 "total": (0, 0, 0)}
 IOU_KINDS = ("iou_stage2", "iou_mesh", "iou_render")
+PRESET_KEY = "preset"  # stage3_fit's metadata entry naming the preset that made it
 
 
 @dg.op(out=dg.DynamicOut(dict, io_manager_key="step_io_manager"))
@@ -63,9 +60,10 @@ def _curves_png(results: list[ChunkResult]) -> bytes:
 
 
 @dg.op
-def stage3_merge(context: dg.OpExecutionContext, chunks: list[dict], stage2_fit: BodyFit):
-    """The chunks cross-faded into one fit of the sequence, with the IoU of every evaluated frame,
-    the loss curves and the middle chunk's rendered frame in the metadata."""
+def stage3_merge(context: dg.OpExecutionContext, stage3: Stage3Resource, body_model: BodyModelResource,
+                 chunks: list[dict], stage2_fit: BodyFit):
+    """The chunks cross-faded into one fit of the sequence, with the preset, the IoU of every
+    evaluated frame, the loss curves and the middle chunk's rendered frame in the metadata."""
     results = sorted((ChunkResult.from_arrays(c) for c in chunks), key=lambda r: r.start)
     fit = merge_chunks([(r.start, r.fit) for r in results], stage2_fit.n_frames)
     ious = {k: np.concatenate([getattr(r, k) for r in results]) for k in IOU_KINDS}
@@ -74,7 +72,7 @@ def stage3_merge(context: dg.OpExecutionContext, chunks: list[dict], stage2_fit:
     rows = [[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
             zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))]
     yield dg.Output(value, metadata={
-        "frames": fit.n_frames, "chunks": len(results),
+        "frames": fit.n_frames, "chunks": len(results), PRESET_KEY: stage3.describe(body_model.device),
         "silhouette_iou": markdown_table(["silhouette vs person mask", "mean IoU", "min IoU"], rows),
         "loss_curves": png_md(_curves_png(results), "E_S3 per epoch"),
         "rendered_frame": png_md(encode_image(preview.preview),
@@ -83,7 +81,7 @@ def stage3_merge(context: dg.OpExecutionContext, chunks: list[dict], stage2_fit:
         **{f"final_{k}": float(np.mean([r.curves[k][-1] for r in results])) for k in TERMS}})
 
 
-@dg.graph_asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions)
+@dg.graph_asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER)
 def stage3_fit(stage2_fit, subject_shape):
     """Ω^S3: the neural implicit human and background fitted to the phone's RGB frames and person
     masks jointly with the SMPL poses, chunk by chunk (one step each), merged."""
@@ -91,7 +89,7 @@ def stage3_fit(stage2_fit, subject_shape):
     return stage3_merge(fits.collect(), stage2_fit)
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions)
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
 def emp_fit(stage3_fit: BodyFit) -> dg.MaterializeResult:
     """The final EMP fit: stage 3 after the light Savitzky-Golay smoothing (window 7, order 2)."""
     smoothed = smooth_fit(stage3_fit)
@@ -100,31 +98,6 @@ def emp_fit(stage3_fit: BodyFit) -> dg.MaterializeResult:
         "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - stage3_fit.trans).mean())})
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=sequence_partitions, deps=[raw_ground_truth],
-          io_manager_key="table_io_manager")
-def stage3_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                      subject_shape: dict, stage2_fit: BodyFit, stage2_smoothed: BodyFit, stage3_fit: dict,
-                      emp_fit: BodyFit) -> dg.MaterializeResult:
-    """Paper Table 1 metrics (MPJPE-PA, MPJAE-PA, jitter) of stage 2, stage 2 smoothed, stage 3
-    (after E_S3) and EMP against the studio ground truth, and stage 3's silhouette IoU. A sequence
-    without ground truth gets an empty table."""
-    p = sequence_paths(roots, context.partition_key)
-    truth = p["ground_truth"].parent
-    version = input_aware_version(context, folder_fingerprint(truth) if truth.is_dir() else "none")
-    iou_rows = [[k, float(stage3_fit[k].mean())] for k in IOU_KINDS]
-    results: Results = {}
-    if p["ground_truth"].is_file():
-        ref, model_for, gender = load_sequence(truth), body_model.loader(), str(subject_shape["gender"])
-        fits = {"stage2_fit": stage2_fit, "stage2_smoothed": stage2_smoothed, "stage3_fit": BodyFit.from_arrays(stage3_fit),
-                "emp_fit": emp_fit}
-        for name, fit in fits.items():
-            results["accuracy", name] = [evaluate_accuracy(ref, as_sequence(fit, gender), model_for)]
-    rows = [[name, float(r[0].per_frame["mpjpe_pa_mm"].mean()), float(r[0].per_frame["mpjae_pa_deg"].mean()),
-             r[0].per_sequence["jitter"]] for (_, name), r in results.items()]
-    return dg.MaterializeResult(value=to_table(results), data_version=version, metadata={
-        "accuracy": markdown_table(["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter [10 m/s³]"], rows),
-        "silhouette_iou": markdown_table(["IoU", "mean"], iou_rows),
-        **{f"mean_{k}": v for k, v in iou_rows}})
-
-
-REFINEMENT_ASSETS = [stage3_fit, emp_fit, stage3_evaluation]
+REFINEMENT_ASSETS = [stage3_fit, emp_fit]
+EVALUATED_FITS = [*FIT_ASSETS, *REFINEMENT_ASSETS]
+FIT_NAMES = [a.key.to_user_string() for a in EVALUATED_FITS]

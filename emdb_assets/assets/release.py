@@ -2,8 +2,9 @@
 the EMDB format, the release index (read back with the public evaluation code's loading logic)
 and the dataset statistics.
 
-The released reference is :data:`RELEASED_FIT`, the final fit available: the smoothed stage 2
-until stage 3 lands (then ``emp_fit``).
+The released reference is :data:`RELEASED_FIT`, EMP's final fit ``emp_fit``; ``release.json``
+beside the sequence folders records which fit, stage 3 preset, body model and code version made
+each sequence.
 """
 
 import json
@@ -13,7 +14,7 @@ import numpy as np
 import pyarrow as pa
 
 from emdb_assets.artefacts import as_sequence, location, png_md, sequence_keys, sequence_paths
-from emdb_assets.assets.fitting import stage2_smoothed
+from emdb_assets.assets.refinement import PRESET_KEY, emp_fit, stage3_fit
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_key, sequence_partitions, split_sequence_key
@@ -28,13 +29,15 @@ from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.record3d import R3DReader
 from emdb_core.release.export import export_sequence, release_record
+from emdb_core.release.provenance import code_version
 from emdb_core.release.reader import load_sequence, reference_sequence, sequence_roots
 from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 from emdb_core.release.visibility import mask_visibility
 from emdb_core.render.plots import histogram_png
 
-RELEASED_FIT = stage2_smoothed.key.to_user_string()
+RELEASED_FIT = emp_fit.key.to_user_string()
+PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
 SPLITS = ("emdb1", "emdb2")
 
 
@@ -56,17 +59,18 @@ SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequence
 
 
 @dg.multi_asset(group_name="release", outs={
-    f"{split}_split": dg.AssetOut(code_version="1", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
-                                  description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS})
+    f"{split}_split": dg.AssetOut(code_version="2", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
+                                  description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS},
+                ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
 def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
-                body_model: BodyModelResource, stage2_smoothed: dict[str, BodyFit], subject_shape: dict[str, dict],
+                body_model: BodyModelResource, released_fit: dict[str, BodyFit], subject_shape: dict[str, dict],
                 synced_streams: dict[str, dict]):
-    """Both splits from one table of per-sequence criteria; each split's table holds the criteria
-    rows of its members (``reports/emdb{1,2}_split.parquet``)."""
+    """Both splits from one table of per-sequence criteria of the released fit; each split's table
+    holds the criteria rows of its members (``reports/emdb{1,2}_split.parquet``)."""
     cfg = SplitConfig(config.emdb1_fraction, config.min_root_path_m, config.min_camera_path_m)
     model_for = body_model.loader()
     features = []
-    for key, fit in stage2_smoothed.items():
+    for key, fit in released_fit.items():
         seq = as_sequence(fit, str(subject_shape[key]["gender"]))
         r3d = R3DReader(sequence_paths(roots, key)["raw"] / "phone.r3d")
         features.append(sequence_features(key, location(roots, key), seq.poses_body, pose(seq, model_for).joints,
@@ -83,7 +87,7 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
             "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
 
 
-@dg.asset(group_name="release", code_version="1", partitions_def=sequence_partitions,
+@dg.asset(group_name="release", code_version="2", partitions_def=sequence_partitions,
           ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
 def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                      released_fit: BodyFit, subject_shape: dict, emdb1_split: pa.Table,
@@ -109,7 +113,13 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
 
     folder = export_sequence(roots.release, subject, sequence, record, r3d, model, progress)
     mid = record["n_frames"] // 2
+    stage3 = context.instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=stage3_fit.key, asset_partitions=[key]), limit=1).records
+    preset = stage3[0].asset_materialization.metadata.get(PRESET_KEY) if stage3 else None
+    provenance = {"name": key, "fit": RELEASED_FIT, "stage3_preset": preset.value if preset else "unknown",
+                  "body_model": model.identity(), "code_version": code_version()}
     return dg.MaterializeResult(metadata={
+        PROVENANCE_KEY: dg.MetadataValue.json(provenance),
         "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
         **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
         "middle_frame": png_md(encode_image(read_image(folder / "images" / f"{mid:05d}.jpg")), "release frame")})
@@ -126,12 +136,25 @@ def kp2d_reprojection_px(data: dict, model_for) -> float:
     return float(np.linalg.norm(project(data["camera"]["intrinsics"], joints[good]) - data["kp2d"][good], axis=-1).max())
 
 
-@dg.asset(group_name="release", code_version="1", deps=[release_sequence],
+def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> list[dict]:
+    """Per released sequence, from its latest ``release_sequence`` materialisation: the fit, the
+    stage 3 preset, the body model (file and SHA-256) and the code version that made it."""
+    out = []
+    for key in keys:
+        records = context.instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=release_sequence.key, asset_partitions=[key]), limit=1).records
+        entry = records[0].asset_materialization.metadata.get(PROVENANCE_KEY) if records else None
+        out.append(entry.value if entry else {"name": key, "fit": "unknown"})
+    return out
+
+
+@dg.asset(group_name="release", code_version="2", deps=[release_sequence],
           check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True)])
 def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                  body_model: BodyModelResource) -> dg.MaterializeResult:
     """The whole release read back as the public EMDB evaluation code reads it (``*/*/*_data.pkl``,
-    split flags from the pickles), checked against ``formats.md``; ``release/index.json`` lists it."""
+    split flags from the pickles), checked against ``formats.md``; ``release/index.json`` lists it
+    and ``release/release.json`` says what made each sequence (:func:`release_provenance`)."""
     model_for = body_model.loader()
     expected = set(sequence_keys(context))
     index, worst = [], 0.0
@@ -150,6 +173,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
     if missing:
         raise InputFileError(roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence")
     atomic_write_json(roots.release / "index.json", index)
+    atomic_write_json(roots.release / "release.json", {"sequences": release_provenance(context, [r["name"] for r in index])})
     splits = {s: [r for r in index if r[s]] for s in SPLITS}
     return dg.MaterializeResult(
         metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),

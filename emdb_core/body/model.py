@@ -26,6 +26,7 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 from emdb_core.body import procedural
 from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
 from emdb_core.body.posed_subset import JointBlend, PosedSubset
+from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.body.skeleton import NUM_JOINTS
 
 GENDERS = ("neutral", "male", "female")
@@ -91,6 +92,11 @@ class BodyModel(torch.nn.Module):
         self.faces = np.asarray(data["f"], dtype=np.int64)
         self.register_buffer("faces_t", torch.as_tensor(self.faces))
         self.to(device)
+
+    def identity(self) -> dict[str, str]:
+        """What was loaded: source ("smpl" or "procedural"), gender, file name and the file's
+        SHA-256, as recorded with fits and releases."""
+        return {"source": self.source, "gender": self.gender, "file": self.path.name, "sha256": file_sha256(self.path)}
 
     @property
     def device(self) -> torch.device:

@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 
 from emdb_core.evaluation.protocols import SequenceMetrics, accuracy_metrics, camera_relative_metrics, global_metrics
-from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose
+from emdb_core.evaluation.results_table import Results
+from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.release.reader import reference_sequence
 
 
@@ -46,3 +47,18 @@ def evaluate_global(reference: dict[str, Any], pred_world: SmplSequence, model_f
         raise ValueError(f"{reference['name']}: the global protocols need a world-frame prediction")
     good, ref, _ = _good(reference, pred_world)
     return global_metrics(reference["name"], pose(pred_world.select(good), model_for), pose(ref, model_for))
+
+
+def evaluate_fits(reference: dict[str, Any], fits: dict[str, SmplSequence], model_for: ModelFor,
+                  T_cam_world: np.ndarray) -> Results:
+    """Every fit of one sequence (name → prediction) against its reference: the accuracy protocol
+    (Table 1) for all, and for world-frame fits the camera-relative protocol (Table 3, the fit moved
+    into the phone's estimated cameras ``T_cam_world`` (T, 4, 4)) and the global protocols."""
+    results: Results = {}
+    for name, seq in fits.items():
+        results["accuracy", name] = [evaluate_accuracy(reference, seq, model_for)]
+        if seq.frame == "world":
+            results["camera", name] = [evaluate_camera_relative(reference, world_to_camera(seq, T_cam_world, model_for),
+                                                                model_for)]
+            results["global", name] = [evaluate_global(reference, seq, model_for)]
+    return results

@@ -1,5 +1,5 @@
-"""Stage 3 settings and the two presets: ``tiny`` (CPU tests on low-resolution simulator frames)
-and ``full`` (a GPU; the paper's optimiser settings)."""
+"""Stage 3 settings and the two presets: ``cpu`` (the default without a GPU: 320-pixel frames,
+small networks, 14 epochs) and ``full`` (a GPU; the paper's optimiser settings)."""
 
 from __future__ import annotations
 
@@ -75,15 +75,19 @@ class Stage3Config:
 
 
 # ``full``: the paper's optimiser (Adam 5e-4, halved after 200 and 500 epochs) and weights at the
-# phone's resolution. ``tiny``: at most 320 pixels wide, small networks and 30 epochs; to move
-# in so few steps its learning rates are raised and its milestones scaled.
+# phone's resolution. ``cpu``: at most 320 pixels wide, small networks and 14 epochs, three
+# quarters of the rays on the person; to move in so few steps its learning rates are raised and
+# its milestones scaled. Its chunks (160 frames) let a 300-frame sequence run as two steps side
+# by side. Chosen on a demo studio sequence (60 frames) against 20 epochs, 256 or 384 rays, 4, 8
+# or all frames per step, λ_reg 1, 3 or 10 and pose learning rates 5e-3 and 1e-2: none lowered
+# the jitter before smoothing by more than 16 %; this one costs least for 12 %.
 PRESETS = {
     "full": Stage3Config(),
-    "tiny": Stage3Config(max_width=320, rays_per_frame=256, frames_per_batch=4, coarse_samples=12, fine_samples=12,
-                         inner_samples=8, outer_samples=4, eikonal_points=256, width=64, depth=3, background_width=48, frequencies=4,
-                         sdf_grid=96, init_beta_m=0.005, residual_m=0.02, epochs=30, lr=2e-3, pose_lr=5e-3, milestones=(20, 26),
-                         pose_warmup_epochs=5,
-                         chunk_frames=80, chunk_overlap=8, eval_frames=8),
+    "cpu": Stage3Config(max_width=320, rays_per_frame=384, frames_per_batch=4, person_ray_fraction=0.75, coarse_samples=12,
+                        fine_samples=12, inner_samples=8, outer_samples=4, eikonal_points=256, width=64, depth=3,
+                        background_width=48, frequencies=4, sdf_grid=96, init_beta_m=0.01, residual_m=0.04, epochs=14,
+                        lr=2e-3, pose_lr=5e-3, milestones=(8, 11), pose_warmup_epochs=3, chunk_frames=160, chunk_overlap=10,
+                        eval_frames=8),
 }
 
 

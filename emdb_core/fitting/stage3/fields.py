@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from scipy.spatial import cKDTree
 from torch import nn
 
@@ -37,8 +38,14 @@ def mlp(n_in: int, width: int, depth: int, n_out: int, activation: type[nn.Modul
 
 class SdfGrid(nn.Module):
     """Signed distance [m] of a closed triangle mesh (V, 3), (F, 3) sampled on a ``res``³ grid over
-    its box plus ``margin``; queried trilinearly, plus the distance to the box outside it. The sign
-    comes from the normal of the nearest dense surface sample (negative inside)."""
+    its box plus ``margin``; queried trilinearly, plus the distance to the box outside it.
+
+    Distances are to dense surface samples (7 per face): exact within a band of ``BAND_CELLS``
+    cells of the surface, where the sign comes from the nearest sample's face normal (negative
+    inside); beyond it each cell takes the nearest sample of its nearest band cell (a Euclidean
+    distance transform) and the sign of the band's filled interior."""
+
+    BAND_CELLS = 3
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, res: int, margin: float = 0.15) -> None:
         super().__init__()
@@ -51,10 +58,20 @@ class SdfGrid(nn.Module):
         samples = np.einsum("sk,fkc->fsc", bary, tri).reshape(-1, 3)
         sample_normals = np.repeat(normals, len(bary), axis=0)
         axes = [np.linspace(lo[d], hi[d], res) for d in range(3)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        dist, idx = cKDTree(samples).query(grid)
-        sign = np.sign(np.einsum("nc,nc->n", grid - samples[idx], sample_normals[idx]))
-        sdf = (dist * np.where(sign == 0, 1.0, sign)).reshape(res, res, res)
+        grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(res, res, res, 3)
+        spacing = (hi - lo) / (res - 1)
+        band_m = self.BAND_CELLS * float(spacing.max())
+        dist, idx = cKDTree(samples).query(grid.reshape(-1, 3), distance_upper_bound=band_m, workers=-1)
+        band = np.isfinite(dist).reshape(res, res, res)
+        nearest_band = ndimage.distance_transform_edt(~band, sampling=spacing, return_distances=False,
+                                                     return_indices=True)
+        idx = idx.reshape(res, res, res)[tuple(nearest_band)]
+        offset = grid - samples[idx]
+        dist = np.linalg.norm(offset, axis=-1)
+        sign = np.sign(np.einsum("...c,...c->...", offset, sample_normals[idx]))
+        inside_far = ndimage.binary_fill_holes(band) & ~band
+        sign = np.where(band, np.where(sign == 0, 1.0, sign), np.where(inside_far, -1.0, 1.0))
+        sdf = dist * sign
         # grid_sample's volume is (D, H, W) = (z, y, x)
         self.register_buffer("values", torch.as_tensor(sdf.transpose(2, 1, 0).copy(), dtype=torch.float32)[None, None])
         self.register_buffer("lo", torch.as_tensor(lo, dtype=torch.float32))

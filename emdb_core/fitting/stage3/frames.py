@@ -54,18 +54,30 @@ class Frames:
         in a band of 2 px about the mask's outline, half in the mask's box grown by 15 % and 4 px —
         and the rest uniform over the image."""
         W, H = self.size
-        mask = self.mask[i].astype(np.uint8)
-        n_person = int(round(n * person_fraction)) if mask.any() else 0
-        kernel = np.ones((5, 5), np.uint8)
-        band = np.flatnonzero(cv2.dilate(mask, kernel) != cv2.erode(mask, kernel))
-        ys, xs = np.nonzero(mask) if mask.any() else (np.array([0]), np.array([0]))
-        gx, gy = 0.15 * np.ptp(xs) + 4, 0.15 * np.ptp(ys) + 4
-        x0, x1 = int(max(xs.min() - gx, 0)), int(min(xs.max() + gx, W - 1))
-        y0, y1 = int(max(ys.min() - gy, 0)), int(min(ys.max() + gy, H - 1))
+        band, (x0, y0, x1, y1) = self._person_regions(i)
+        n_person = int(round(n * person_fraction)) if x1 >= 0 else 0
         n_band = n_person // 2 if len(band) else 0
         box = rng.integers([x0, y0], [x1 + 1, y1 + 1], size=(n_person - n_band, 2))
         return np.concatenate([rng.choice(band, n_band) if n_band else np.zeros(0, np.int64), box[:, 1] * W + box[:, 0],
                                rng.integers(0, W * H, size=n - n_person)])
+
+    def _person_regions(self, i: int) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+        """Frame ``i``'s outline band (pixel indices) and grown box (x0, y0, x1, y1; x1 = −1
+        without a person), computed once per frame."""
+        cache = self.__dict__.setdefault("_regions", {})
+        if i not in cache:
+            W, H = self.size
+            mask = self.mask[i].astype(np.uint8)
+            if not mask.any():
+                cache[i] = np.zeros(0, np.int64), (0, 0, -1, -1)
+                return cache[i]
+            kernel = np.ones((5, 5), np.uint8)
+            band = np.flatnonzero(cv2.dilate(mask, kernel) != cv2.erode(mask, kernel))
+            ys, xs = np.nonzero(mask)
+            gx, gy = 0.15 * np.ptp(xs) + 4, 0.15 * np.ptp(ys) + 4
+            cache[i] = band, (int(max(xs.min() - gx, 0)), int(max(ys.min() - gy, 0)), int(min(xs.max() + gx, W - 1)),
+                              int(min(ys.max() + gy, H - 1)))
+        return cache[i]
 
 
 def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from torch.profiler import record_function
 
 from emdb_core.body.model import BodyModel
 from emdb_core.fitting.result import BodyFit
@@ -31,9 +32,10 @@ from emdb_core.fitting.stage3.fields import BackgroundField, HumanField, SdfGrid
 from emdb_core.fitting.stage3.frames import Frames, load_frames
 from emdb_core.fitting.stage3.rendering import Rendered, render, sdf_gradients
 from emdb_core.fitting.stage3.silhouettes import iou, mesh_masks
-from emdb_core.fitting.stage3.skinning import PosedFrame, Skinning
+from emdb_core.fitting.stage3.skinning import PosedFrames, Skinning
 
 TERMS = ("rgb", "eik", "mask", "bce", "reg", "total")
+STEP_LABEL = "stage3.step"  # profiler label of one Adam step; its parts are labelled "stage3.<part>"
 SCENE_MARGIN_M = 2.5
 
 
@@ -83,64 +85,73 @@ class _Scene(torch.nn.Module):
         centre = anchors.mean(0)
         radius = np.linalg.norm(anchors - centre, axis=1).max() + SCENE_MARGIN_M
         self.background = BackgroundField(centre, radius, cfg.background_width, cfg.frequencies)
-        as_p = lambda x: torch.nn.Parameter(torch.as_tensor(x[ids], dtype=torch.float32))  # noqa: E731
-        self.poses_root, self.poses_body, self.trans = as_p(stage2.poses_root), as_p(stage2.poses_body), as_p(stage2.trans)
-        self.register_buffer("theta_s2", torch.as_tensor(np.concatenate([stage2.poses_root, stage2.poses_body], 1)[ids],
-                                                         dtype=torch.float32))
-        self.register_buffer("trans_s2", torch.as_tensor(stage2.trans[ids], dtype=torch.float32))
+        omega_s2 = np.concatenate([stage2.poses_root, stage2.poses_body, stage2.trans], 1)[ids]
+        # Ω of every frame as rows of a sparse embedding: SparseAdam keeps each frame's moments and
+        # moves a frame only when a step renders it, whatever the chunk's length
+        self.omega = torch.nn.Embedding(len(ids), 75, sparse=True)
+        self.omega.weight.data = torch.as_tensor(omega_s2, dtype=torch.float32)
+        self.register_buffer("omega_s2", torch.as_tensor(omega_s2, dtype=torch.float32))
 
     def transforms(self, idx: torch.Tensor) -> torch.Tensor:
-        return self.skin.transforms(self.poses_root[idx], self.poses_body[idx], self.trans[idx])
+        omega = self.omega(idx)
+        return self.skin.transforms(omega[:, :3], omega[:, 3:72], omega[:, 72:])
 
     def regulariser(self, idx: torch.Tensor, cfg: Stage3Config) -> torch.Tensor:
         """E_reg per frame (len(idx),)."""
-        theta = torch.cat([self.poses_root[idx], self.poses_body[idx]], 1)
-        return (cfg.lambda_reg * ((theta - self.theta_s2[idx]) ** 2).sum(1)
-                + cfg.lambda_trans * ((self.trans[idx] - self.trans_s2[idx]) ** 2).sum(1))
+        change = (self.omega(idx) - self.omega_s2[idx]) ** 2
+        return cfg.lambda_reg * change[:, :72].sum(1) + cfg.lambda_trans * change[:, 72:].sum(1)
 
 
-def _render(scene: _Scene, frame: PosedFrame, o: torch.Tensor, d: torch.Tensor, cfg: Stage3Config,
+def _render(scene: _Scene, frames: PosedFrames, f: torch.Tensor, o: torch.Tensor, d: torch.Tensor, cfg: Stage3Config,
             generator: torch.Generator | None, background: bool = True) -> Rendered:
-    return render(scene.human, scene.background if background else None, frame, o, d, cfg.coarse_samples,
+    return render(scene.human, scene.background if background else None, frames, f, o, d, cfg.coarse_samples,
                   cfg.fine_samples, cfg.inner_samples, cfg.outer_samples, generator)
 
 
 def render_frame(scene: _Scene, frames: Frames, i: int, cfg: Stage3Config, background: bool = True,
                  block: int = 4096) -> Rendered:
     """Every pixel of chunk frame ``i`` without gradients (deterministic samples), in blocks."""
-    device = scene.trans.device
+    device = scene.omega_s2.device
     with torch.no_grad():
-        frame = scene.skin.frame(scene.transforms(torch.tensor([i], device=device)))
+        posed = scene.skin.frames(scene.transforms(torch.tensor([i], device=device)))
         o, d = frames.rays(i, device=device)
-        parts = [_render(scene, frame, o[s:s + block], d[s:s + block], cfg, None, background) for s in range(0, len(o), block)]
-    return Rendered(*(torch.cat([getattr(p, f) for p in parts]) for f in ("rgb", "opacity", "human_rgb",
-                                                                         "background_rgb", "samples")))
+        f = torch.zeros(len(o), dtype=torch.long, device=device)
+        parts = [_render(scene, posed, f[s:s + block], o[s:s + block], d[s:s + block], cfg, None, background)
+                 for s in range(0, len(o), block)]
+    return Rendered(*(torch.cat([getattr(p, name) for p in parts]) for name in Rendered.__dataclass_fields__))
 
 
 def _step_losses(scene: _Scene, frames: Frames, idx: np.ndarray, cfg: Stage3Config, rng: np.random.Generator,
                  generator: torch.Generator, rgb_t: torch.Tensor, mask_t: torch.Tensor) -> dict[str, torch.Tensor]:
-    device = scene.trans.device
-    A = scene.transforms(torch.as_tensor(idx, device=device))
-    rgb, target, opacity, mask, grads = [], [], [], [], []
-    for j, i in enumerate(idx):
-        pixels = frames.sample_pixels(i, cfg.rays_per_frame, cfg.person_ray_fraction, rng)
-        o, d = frames.rays(i, pixels, device)
-        frame = scene.skin.frame(A[j:j + 1])
-        out = _render(scene, frame, o, d, cfg, generator)
-        px = torch.as_tensor(pixels, device=device)
-        rgb.append(out.rgb)
-        target.append(rgb_t[i][px])
-        opacity.append(out.opacity)
-        mask.append(mask_t[i][px])
-        if len(out.samples):
-            pick = torch.randperm(len(out.samples), generator=generator, device=device)[:cfg.eikonal_points]
-            grads.append(sdf_gradients(scene.human, frame, out.samples[pick]))
-    opacity_all = torch.cat(opacity).clamp(1e-4, 1 - 1e-4)
-    g = torch.cat(grads) if grads else torch.zeros(0, 3, device=device)
-    terms = {"rgb": cfg.lambda_rgb * (torch.cat(rgb) - torch.cat(target)).abs().mean(),
-             "eik": cfg.lambda_eik * ((g.norm(dim=-1) - 1) ** 2).mean() if len(g) else torch.zeros((), device=device),
-             "mask": cfg.lambda_mask * F.binary_cross_entropy(opacity_all, torch.cat(mask)),
-             "bce": cfg.lambda_bce * -(opacity_all * opacity_all.log() + (1 - opacity_all) * (1 - opacity_all).log()).mean(),
+    """The terms of E_S3 on ``cfg.rays_per_frame`` rays of each chunk frame in ``idx``, rendered
+    together."""
+    device = scene.omega_s2.device
+    with record_function("stage3.pose_frames"):
+        posed = scene.skin.frames(scene.transforms(torch.as_tensor(idx, device=device)))
+    with record_function("stage3.rays"):
+        o, d, f, target, mask = [], [], [], [], []
+        for j, i in enumerate(idx):
+            pixels = frames.sample_pixels(i, cfg.rays_per_frame, cfg.person_ray_fraction, rng)
+            o_i, d_i = frames.rays(i, pixels, device)
+            px = torch.as_tensor(pixels, device=device)
+            o.append(o_i)
+            d.append(d_i)
+            f.append(torch.full((len(pixels),), j, dtype=torch.long, device=device))
+            target.append(rgb_t[i][px])
+            mask.append(mask_t[i][px])
+    out = _render(scene, posed, torch.cat(f), torch.cat(o), torch.cat(d), cfg, generator)
+    opacity = out.opacity.clamp(1e-4, 1 - 1e-4)
+    if len(out.samples):
+        with record_function("stage3.eikonal"):
+            pick = torch.randperm(len(out.samples), generator=generator, device=device)[:cfg.eikonal_points * len(idx)]
+            g = sdf_gradients(scene.human, posed, out.samples[pick], out.sample_frames[pick])
+            eik = cfg.lambda_eik * ((g.norm(dim=-1) - 1) ** 2).mean()
+    else:
+        eik = torch.zeros((), device=device)
+    terms = {"rgb": cfg.lambda_rgb * (out.rgb - torch.cat(target)).abs().mean(),
+             "eik": eik,
+             "mask": cfg.lambda_mask * F.binary_cross_entropy(opacity, torch.cat(mask)),
+             "bce": cfg.lambda_bce * -(opacity * opacity.log() + (1 - opacity) * (1 - opacity).log()).mean(),
              "reg": scene.regulariser(torch.as_tensor(idx, device=device), cfg).mean()}
     terms["total"] = sum(terms.values())
     return terms
@@ -166,14 +177,14 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
     generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + start)
     frames = load_frames(seq_dir, start, stop, cfg.max_width)
     scene = _Scene(model, stage2, frames, cfg).to(cfg.device)
-    device = scene.trans.device
+    device = scene.omega_s2.device
     rgb_t = torch.as_tensor(frames.rgb, device=device).reshape(len(frames.frame_ids), -1, 3)
     mask_t = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(len(frames.frame_ids), -1)
-    poses = [scene.poses_root, scene.poses_body, scene.trans]
     networks = [*scene.human.parameters(), *scene.background.parameters()]
-    optimiser = torch.optim.Adam([{"params": networks, "lr": cfg.lr}, {"params": poses, "lr": cfg.pose_lr}])
+    optimisers = [torch.optim.Adam(networks, lr=cfg.lr), torch.optim.SparseAdam([scene.omega.weight], lr=cfg.pose_lr)]
     halvings = lambda epoch: 0.5 ** sum(epoch >= m for m in cfg.milestones)  # noqa: E731
-    schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, [halvings, lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs)])
+    schedules = [torch.optim.lr_scheduler.LambdaLR(optimisers[0], halvings),
+                 torch.optim.lr_scheduler.LambdaLR(optimisers[1], lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs))]
     n = len(frames.frame_ids)
     curves = {k: np.zeros(cfg.epochs) for k in TERMS}
     steps = 0
@@ -182,14 +193,20 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
         sums = dict.fromkeys(TERMS, 0.0)
         batches = [order[s:s + cfg.frames_per_batch] for s in range(0, n, cfg.frames_per_batch)]
         for idx in batches:
-            optimiser.zero_grad(set_to_none=True)
-            terms = _step_losses(scene, frames, idx, cfg, rng, generator, rgb_t, mask_t)
-            terms["total"].backward()
-            optimiser.step()
+            with record_function(STEP_LABEL):
+                for optimiser in optimisers:
+                    optimiser.zero_grad(set_to_none=True)
+                terms = _step_losses(scene, frames, idx, cfg, rng, generator, rgb_t, mask_t)
+                with record_function("stage3.backward"):
+                    terms["total"].backward()
+                with record_function("stage3.adam"):
+                    for optimiser in optimisers:
+                        optimiser.step()
             steps += 1
             for k in TERMS:
                 sums[k] += float(terms[k].detach()) / len(batches)
-        schedule.step()
+        for schedule in schedules:
+            schedule.step()
         for k in TERMS:
             curves[k][epoch] = sums[k]
         if epoch % max(cfg.epochs // 10, 1) == 0 or epoch == cfg.epochs - 1:
@@ -205,11 +222,11 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
 def _evaluate(model: BodyModel, stage2: BodyFit, scene: _Scene, frames: Frames, cfg: Stage3Config, start: int, stop: int,
               curves: dict[str, np.ndarray]) -> ChunkResult:
     n = stop - start
-    idx = torch.arange(n, device=scene.trans.device)
+    idx = torch.arange(n, device=scene.omega_s2.device)
     with torch.no_grad():
         reg = scene.regulariser(idx, cfg).cpu().numpy().astype(np.float64)
-    as_np = lambda p: p.detach().cpu().numpy().astype(np.float64)  # noqa: E731
-    fit = BodyFit(as_np(scene.poses_root), as_np(scene.poses_body), as_np(scene.trans), stage2.betas, "world",
+    omega = scene.omega.weight.detach().cpu().numpy().astype(np.float64)
+    fit = BodyFit(omega[:, :3], omega[:, 3:72], omega[:, 72:], stage2.betas, "world",
                   {"reg": reg}, {f"final_{k}": float(v[-1]) for k, v in curves.items()})
     local = np.unique(np.linspace(0, n - 1, min(cfg.eval_frames, n)).round().astype(int))
     size = frames.size

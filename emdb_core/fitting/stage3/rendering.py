@@ -1,7 +1,7 @@
 """Volume rendering of the human and the background along camera rays (world frame, metres).
 
 A ray is ``o + t d`` with ``d`` a unit vector. Human samples lie where the ray passes within
-``BODY_MARGIN_M`` of the posed body's vertices: ``coarse`` stratified samples, then ``fine`` ones
+``BODY_MARGIN_M`` of the spheres around clusters of the posed body's vertices: ``coarse`` stratified samples, then ``fine`` ones
 drawn from the coarse weights (inverse CDF); their density is VolSDF's Laplace transform of the
 signed distance.
 Background samples lie inside the scene sphere (stratified in t) and beyond it on NeRF++'s
@@ -14,25 +14,28 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+from torch.profiler import record_function
 
 from emdb_core.fitting.stage3.fields import BackgroundField, HumanField
-from emdb_core.fitting.stage3.skinning import PosedFrame
+from emdb_core.fitting.stage3.skinning import PosedFrames
 
 NEAR_M = 0.05
-BODY_MARGIN_M = 0.06  # anchor spacing + the SDF residual's bound + a few β
+BODY_MARGIN_M = 0.03  # the SDF residual's bound + a few β
 
 
 @dataclass
 class Rendered:
     """Per ray (R,): ``rgb`` (R, 3) composite; ``opacity`` of the human alone; ``human_rgb`` (R, 3)
     the human's accumulated colour; ``background_rgb`` (R, 3) the background alone;
-    ``samples`` (M, 3) the world points of the human samples."""
+    ``samples`` (M, 3) the world points of the human samples and ``sample_frames`` (M,) their
+    frames."""
 
     rgb: torch.Tensor
     opacity: torch.Tensor
     human_rgb: torch.Tensor
     background_rgb: torch.Tensor
     samples: torch.Tensor
+    sample_frames: torch.Tensor
 
 
 def sphere_interval(o: torch.Tensor, d: torch.Tensor, centre: torch.Tensor, radius: torch.Tensor | float
@@ -45,17 +48,19 @@ def sphere_interval(o: torch.Tensor, d: torch.Tensor, centre: torch.Tensor, radi
     return (-b - root).clamp(min=NEAR_M), -b + root, (disc > 0) & (-b + root > NEAR_M)
 
 
-def body_interval(o: torch.Tensor, d: torch.Tensor, anchors: torch.Tensor, margin: float
+def body_interval(o: torch.Tensor, d: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor, margin: float
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Entry and exit t (R,) of rays (R, 3) through the body, bounded by the posed vertices
-    ``anchors`` (V, 3) that lie within ``margin`` [m] of each ray (± margin along it), and whether
-    any does (R,). A tight interval per ray keeps thin limbs between no two samples."""
-    rel = anchors[None] - o[:, None]  # (R, V, 3)
+    """Entry and exit t (R,) of rays (R, 3) through the body, bounded by each ray's spheres
+    (R, K, 3), (R, K) around clusters of posed vertices grown by ``margin`` [m], and whether the ray
+    meets any (R,). A tight interval per ray keeps thin limbs between no two samples."""
+    rel = centres - o[:, None]  # (R, K, 3)
     t = (rel * d[:, None]).sum(-1)
-    near = ((rel * rel).sum(-1) - t * t < margin ** 2) & (t > NEAR_M)
-    t0 = torch.where(near, t, torch.full_like(t, torch.inf)).min(-1).values - margin
-    t1 = torch.where(near, t, torch.full_like(t, -torch.inf)).max(-1).values + margin
+    half2 = (radii + margin) ** 2 - ((rel * rel).sum(-1) - t * t)
+    near = (half2 > 0) & (t > NEAR_M)
+    half = torch.sqrt(half2.clamp(min=0))
     hit = near.any(-1)
+    t0 = torch.where(near, t - half, torch.inf).min(-1).values
+    t1 = torch.where(near, t + half, -torch.inf).max(-1).values
     return torch.where(hit, t0.clamp(min=NEAR_M), 0.0), torch.where(hit, t1, 1.0), hit
 
 
@@ -95,31 +100,36 @@ def transmittance(alpha: torch.Tensor) -> torch.Tensor:
     return torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], -1), -1)
 
 
-def human_samples(human: HumanField, frame: PosedFrame, o: torch.Tensor, d: torch.Tensor,
+def human_samples(human: HumanField, frames: PosedFrames, f: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
                   t0: torch.Tensor, t1: torch.Tensor, n_coarse: int, n_fine: int, generator: torch.Generator | None,
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Depths (R, N), opacities (R, N), colours (R, N, 3) of the human along rays (R, 3) of one
-    ``frame``."""
+    """Depths (R, N), opacities (R, N), colours (R, N, 3) of the human along rays (R, 3) of
+    frames ``f`` (R,)."""
     R = o.shape[0]
     with torch.no_grad():
         tc = stratified(t0, t1, n_coarse, generator)
-        sdf = human.sdf(frame.to_canonical((o[:, None] + tc[..., None] * d[:, None]).reshape(-1, 3)))[0]
-        sdf = sdf.reshape(R, n_coarse)
-        a = alphas(human.density(sdf), tc, t1)
-        w = a * transmittance(a)[:, :-1]
-        t = torch.sort(torch.cat([tc, importance(tc, w, t1, n_fine, generator)], -1), -1).values
-    x_c = frame.to_canonical((o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3))
-    sdf, feature = human.sdf(x_c)
-    colour = human.colour(x_c, feature)
-    alpha = alphas(human.density(sdf.reshape(R, -1)), t, t1)
+        x_w = (o[:, None] + tc[..., None] * d[:, None]).reshape(-1, 3)
+        with record_function("stage3.inverse_lbs"):
+            x_c = frames.to_canonical(x_w, f.repeat_interleave(n_coarse))
+        with record_function("stage3.human_coarse"):
+            sdf = human.sdf(x_c)[0].reshape(R, n_coarse)
+            a = alphas(human.density(sdf), tc, t1)
+            w = a * transmittance(a)[:, :-1]
+            t = torch.sort(torch.cat([tc, importance(tc, w, t1, n_fine, generator)], -1), -1).values
+    with record_function("stage3.inverse_lbs"):
+        x_c = frames.to_canonical((o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3), f.repeat_interleave(t.shape[1]))
+    with record_function("stage3.human_fine"):
+        sdf, feature = human.sdf(x_c)
+        colour = human.colour(x_c, feature)
+        alpha = alphas(human.density(sdf.reshape(R, -1)), t, t1)
     return t, alpha, colour.reshape(R, -1, 3)
 
 
-def sdf_gradients(human: HumanField, frame: PosedFrame, x_world: torch.Tensor) -> torch.Tensor:
-    """World-frame gradients (N, 3) of the human SDF at world points (N, 3) of ``frame``, kept in
-    the graph (for E_eik)."""
+def sdf_gradients(human: HumanField, frames: PosedFrames, x_world: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """World-frame gradients (N, 3) of the human SDF at world points (N, 3) of frames ``f`` (N,),
+    kept in the graph (for E_eik)."""
     x_world = x_world.detach().requires_grad_(True)
-    sdf = human.sdf(frame.to_canonical(x_world))[0]
+    sdf = human.sdf(frames.to_canonical(x_world, f))[0]
     return torch.autograd.grad(sdf.sum(), x_world, create_graph=True)[0]
 
 
@@ -155,27 +165,34 @@ def composite(t_h: torch.Tensor, a_h: torch.Tensor, c_h: torch.Tensor, t_b: torc
     return ((a * T[:, :-1])[..., None] * c).sum(1) + T[:, -1:] * far_rgb
 
 
-def render(human: HumanField, bg: BackgroundField | None, frame: PosedFrame, o: torch.Tensor, d: torch.Tensor,
-           n_coarse: int, n_fine: int, n_inner: int, n_outer: int, generator: torch.Generator | None = None) -> Rendered:
-    """Render rays (R, 3) of one posed ``frame``; without ``bg`` only the human."""
+def render(human: HumanField, bg: BackgroundField | None, frames: PosedFrames, f: torch.Tensor, o: torch.Tensor,
+           d: torch.Tensor, n_coarse: int, n_fine: int, n_inner: int, n_outer: int,
+           generator: torch.Generator | None = None) -> Rendered:
+    """Render rays (R, 3) of the posed ``frames``, ray r in frame ``f[r]``; without ``bg`` only
+    the human."""
     R = o.shape[0]
-    t0, t1, hit = body_interval(o, d, frame.anchors, BODY_MARGIN_M)
+    with record_function("stage3.body_interval"):
+        t0, t1, hit = body_interval(o, d, frames.centres[f], frames.radii[f], BODY_MARGIN_M)
     n = n_coarse + n_fine
     t_h = torch.full((R, n), 1e6, device=o.device)
     a_h = torch.zeros(R, n, device=o.device)
     c_h = torch.zeros(R, n, 3, device=o.device)
     samples = torch.zeros(0, 3, device=o.device)
+    sample_frames = torch.zeros(0, dtype=torch.long, device=o.device)
     if hit.any():
-        th, ah, ch = human_samples(human, frame, o[hit], d[hit], t0[hit], t1[hit], n_coarse, n_fine, generator)
+        th, ah, ch = human_samples(human, frames, f[hit], o[hit], d[hit], t0[hit], t1[hit], n_coarse, n_fine, generator)
         t_h, a_h, c_h = t_h.index_put((hit,), th), a_h.index_put((hit,), ah), c_h.index_put((hit,), ch)
         samples = (o[hit][:, None] + th.detach()[..., None] * d[hit][:, None]).reshape(-1, 3)
+        sample_frames = f[hit].repeat_interleave(n)
     T_h = transmittance(a_h)
     human_rgb = ((a_h * T_h[:, :-1])[..., None] * c_h).sum(1)
     opacity = 1 - T_h[:, -1]
     if bg is None:
-        return Rendered(human_rgb, opacity, human_rgb, torch.zeros_like(human_rgb), samples)
-    t_b, a_b, c_b, far = background_samples(bg, o, d, n_inner, n_outer, generator)
-    rgb = composite(t_h, a_h, c_h, t_b, a_b, c_b, far)
+        return Rendered(human_rgb, opacity, human_rgb, torch.zeros_like(human_rgb), samples, sample_frames)
+    with record_function("stage3.background"):
+        t_b, a_b, c_b, far = background_samples(bg, o, d, n_inner, n_outer, generator)
+    with record_function("stage3.composite"):
+        rgb = composite(t_h, a_h, c_h, t_b, a_b, c_b, far)
     T_b = transmittance(a_b)
     background_rgb = ((a_b * T_b[:, :-1])[..., None] * c_b).sum(1) + T_b[:, -1:] * far
-    return Rendered(rgb, opacity, human_rgb, background_rgb, samples)
+    return Rendered(rgb, opacity, human_rgb, background_rgb, samples, sample_frames)
