@@ -97,7 +97,8 @@ def main() -> None:
     stage3 = Stage3Resource(preset=a.preset, epochs=a.profile_epochs)
     cfg = stage3.config(a.device)
     start, stop = chunk_ranges(n, cfg.chunk_frames, cfg.chunk_overlap)[0]
-    model = BodyModelResource(device=a.device, torch_threads=a.threads).load(str(read_arrays(folder / "subject_shape.npz")["gender"]))
+    gender = str(read_arrays(folder / "subject_shape.npz")["gender"])
+    model = BodyModelResource(device=a.device, torch_threads=a.threads).load(gender)
     lines += ["", *profile_table(model, BodyFit.load(folder / "stage2_fit.npz"), sim.out / "P0" / "seq00_arm_rotations",
                                  start, stop, cfg)]
     table = "\n".join(lines)
@@ -124,7 +125,8 @@ def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, 
     lines = [f"Profile: {len(steps)} steps of {cfg.frames_per_batch} frames × {cfg.rays_per_frame} rays "
              f"({cfg.coarse_samples} coarse + {cfg.fine_samples} fine human samples, {cfg.inner_samples} + "
              f"{cfg.outer_samples} background samples per ray), {step_us / 1e3:.1f} ms per step, "
-             f"{step_us / rays:.1f} µs per ray", "", "| part of a step | ms per step | share | µs per ray |", "|---|---|---|---|"]
+             f"{step_us / rays:.1f} µs per ray", "",
+             "| part of a step | ms per step | share | µs per ray |", "|---|---|---|---|"]
     for name, us in sorted(totals.items(), key=lambda kv: -kv[1]):
         per_step = us / len(steps)
         lines.append(f"| {name[7:]} | {per_step / 1e3:.2f} | {100 * per_step / step_us:.0f} % | {per_step / rays:.2f} |")

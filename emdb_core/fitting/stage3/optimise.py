@@ -35,6 +35,7 @@ from emdb_core.fitting.stage3.silhouettes import iou, mesh_masks
 from emdb_core.fitting.stage3.skinning import PosedFrames, Skinning
 
 TERMS = ("rgb", "eik", "mask", "bce", "reg", "total")
+MAX_SKIPPED = 3  # steps with a non-finite loss or gradient a chunk may skip (or 1 %) before it fails
 STEP_LABEL = "stage3.step"  # profiler label of one Adam step; its parts are labelled "stage3.<part>"
 SCENE_MARGIN_M = 2.5
 
@@ -157,6 +158,13 @@ def _step_losses(scene: _Scene, frames: Frames, idx: np.ndarray, cfg: Stage3Conf
     return terms
 
 
+def _finite(loss: torch.Tensor, optimisers: list[torch.optim.Optimizer]) -> bool:
+    """Whether a step's loss and every gradient are finite."""
+    grads = [p.grad for o in optimisers for g in o.param_groups for p in g["params"] if p.grad is not None]
+    return bool(torch.isfinite(loss)) and all(bool(torch.isfinite(g.coalesce().values() if g.is_sparse else g).all())
+                                              for g in grads)
+
+
 def _preview(frames: Frames, i: int, out: Rendered) -> np.ndarray:
     W, H = frames.size
     human = out.human_rgb + (1 - out.opacity[:, None])  # over white
@@ -187,7 +195,7 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
                  torch.optim.lr_scheduler.LambdaLR(optimisers[1], lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs))]
     n = len(frames.frame_ids)
     curves = {k: np.zeros(cfg.epochs) for k in TERMS}
-    steps = 0
+    steps = skipped = 0
     for epoch in range(cfg.epochs):
         order = rng.permutation(n)
         sums = dict.fromkeys(TERMS, 0.0)
@@ -199,12 +207,20 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
                 terms = _step_losses(scene, frames, idx, cfg, rng, generator, rgb_t, mask_t)
                 with record_function("stage3.backward"):
                     terms["total"].backward()
-                with record_function("stage3.adam"):
-                    for optimiser in optimisers:
-                        optimiser.step()
+                if not _finite(terms["total"], optimisers):
+                    skipped += 1
+                    log(f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}: step {steps + 1} has a non-finite loss or "
+                        f"gradient; skipped ({skipped} so far)")
+                    if skipped > max(MAX_SKIPPED, steps // 100):
+                        raise FloatingPointError(f"{seq_dir}: stage 3 on frames [{start}, {stop}) diverged: {skipped} of "
+                                                 f"{steps + 1} steps had non-finite losses or gradients")
+                else:
+                    with record_function("stage3.adam"):
+                        for optimiser in optimisers:
+                            optimiser.step()
             steps += 1
             for k in TERMS:
-                sums[k] += float(terms[k].detach()) / len(batches)
+                sums[k] += float(terms[k].detach()) / len(batches) if torch.isfinite(terms[k]) else 0.0
         for schedule in schedules:
             schedule.step()
         for k in TERMS:
@@ -214,8 +230,9 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
                 + ", ".join(f"{k} {sums[k]:.4f}" for k in TERMS))
     scene.eval()
     result = _evaluate(model, stage2, scene, frames, cfg, start, stop, curves)
-    result.fit.stats.update(epochs=cfg.epochs, steps=steps, beta_m=float(scene.human.beta.detach()), seconds=time.perf_counter() - began,
-                            seconds_per_frame=(time.perf_counter() - began) / n)
+    seconds = time.perf_counter() - began
+    result.fit.stats.update(epochs=cfg.epochs, steps=steps, skipped_steps=skipped, beta_m=float(scene.human.beta.detach()),
+                            seconds=seconds, seconds_per_frame=seconds / n)
     return result
 
 

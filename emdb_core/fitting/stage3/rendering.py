@@ -1,9 +1,10 @@
 """Volume rendering of the human and the background along camera rays (world frame, metres).
 
-A ray is ``o + t d`` with ``d`` a unit vector. Human samples lie where the ray passes within
-``BODY_MARGIN_M`` of the spheres around clusters of the posed body's vertices: ``coarse`` stratified samples, then ``fine`` ones
-drawn from the coarse weights (inverse CDF); their density is VolSDF's Laplace transform of the
-signed distance.
+A ray is ``o + t d`` with ``d`` a unit vector; the rays of several frames are rendered together,
+each with the index of its frame. Human samples lie where the ray passes within ``BODY_MARGIN_M``
+of the spheres around clusters of its frame's posed body vertices: ``coarse`` stratified samples,
+then ``fine`` ones drawn from the coarse weights (inverse CDF); their density is VolSDF's Laplace
+transform of the signed distance.
 Background samples lie inside the scene sphere (stratified in t) and beyond it on NeRF++'s
 inverted sphere (stratified in s = R/r). Human and inner background samples are merged in depth
 order for the transmittance; the inverted sphere closes every ray.
@@ -96,8 +97,11 @@ def alphas(density: torch.Tensor, t: torch.Tensor, t_end: torch.Tensor) -> torch
 
 
 def transmittance(alpha: torch.Tensor) -> torch.Tensor:
-    """Light reaching each sample (R, N) and leaving the last (R,), as (R, N + 1)."""
-    return torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha + 1e-10], -1), -1)
+    """Light reaching each sample (R, N) and leaving the last (R,), as (R, N + 1): the product of
+    (1 − α) before it, summed in log space (a cumulative product's gradient divides by its
+    factors and turns to NaN once it underflows behind an opaque sample)."""
+    log_pass = torch.log(1 - alpha + 1e-10)
+    return torch.exp(torch.cat([torch.zeros_like(alpha[:, :1]), log_pass.cumsum(-1)], -1))
 
 
 def human_samples(human: HumanField, frames: PosedFrames, f: torch.Tensor, o: torch.Tensor, d: torch.Tensor,
