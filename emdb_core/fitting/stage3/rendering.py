@@ -21,6 +21,7 @@ from emdb_core.fitting.stage3.fields import BackgroundField, HumanField
 from emdb_core.fitting.stage3.skinning import PosedFrames
 
 NEAR_M = 0.05
+MIN_INVERSE_RADIUS = 1e-3  # the farthest background sample lies at most 1000 scene radii out
 BODY_MARGIN_M = 0.03  # the SDF residual's bound + a few β
 
 
@@ -145,7 +146,8 @@ def background_samples(bg: BackgroundField, o: torch.Tensor, d: torch.Tensor, n_
     t = stratified(torch.full_like(t_exit, NEAR_M), t_exit, n_inner, generator)
     density, colour = bg.inner_field(o[:, None] + t[..., None] * d[:, None])
     alpha = alphas(density, t, t_exit)
-    s = 1 - stratified(torch.zeros_like(t_exit), torch.ones_like(t_exit), n_outer, generator)  # R/r, descending
+    # R/r, descending; kept from 0, which float32 rounding of the last bin's jitter can reach (r = ∞)
+    s = (1 - stratified(torch.zeros_like(t_exit), torch.ones_like(t_exit), n_outer, generator)).clamp(min=MIN_INVERSE_RADIUS)
     r = bg.radius / s
     oc = o[:, None] - bg.centre
     b = (oc * d[:, None]).sum(-1)
