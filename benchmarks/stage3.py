@@ -133,3 +133,7 @@ def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, 
     rest = step_us - sum(totals.values()) / len(steps)
     lines.append(f"| other (losses, Python) | {rest / 1e3:.2f} | {100 * rest / step_us:.0f} % | {rest / rays:.2f} |")
     return lines
+
+
+if __name__ == "__main__":
+    main()
