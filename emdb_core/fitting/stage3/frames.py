@@ -6,7 +6,7 @@ phone stream; pixel centres at integer coordinates, so resizing by s maps u to (
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -29,6 +29,7 @@ class Frames:
     K: np.ndarray
     T_world_cam: np.ndarray
     frame_ids: np.ndarray
+    _regions: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = field(default_factory=dict, init=False, repr=False)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -64,7 +65,7 @@ class Frames:
     def _person_regions(self, i: int) -> tuple[np.ndarray, tuple[int, int, int, int]]:
         """Frame ``i``'s outline band (pixel indices) and grown box (x0, y0, x1, y1; x1 = −1
         without a person), computed once per frame."""
-        cache = self.__dict__.setdefault("_regions", {})
+        cache = self._regions
         if i not in cache:
             W, H = self.size
             mask = self.mask[i].astype(np.uint8)
