@@ -38,7 +38,7 @@ from emdb_core.io.artefacts import read_arrays, read_table
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
 HERE = Path(__file__).resolve().parent
-KEY = "P0_seq00_arm_rotations"
+KEY = "P0_00_arm_rotations"
 
 
 def main() -> None:
@@ -77,7 +77,7 @@ def main() -> None:
     wall = time.perf_counter() - start
     assert dg.materialize(assets, selection=[sequence_evaluation], partition_key=KEY, resources=resources,
                           instance=instance).success
-    folder = out / "P0" / "seq00_arm_rotations"
+    folder = out / "P0" / "00_arm_rotations"
     s3 = read_arrays(folder / "stage3_fit.npz")
     n = len(s3["trans"])
     acc = {m: r[0] for (p, m), r in from_table(read_table(folder / "sequence_evaluation.parquet")).items() if p == "accuracy"}
@@ -99,7 +99,7 @@ def main() -> None:
     start, stop = chunk_ranges(n, cfg.chunk_frames, cfg.chunk_overlap)[0]
     gender = str(read_arrays(folder / "subject_shape.npz")["gender"])
     model = BodyModelResource(device=a.device, torch_threads=a.threads).load(gender)
-    lines += ["", *profile_table(model, BodyFit.load(folder / "stage2_fit.npz"), sim.out / "P0" / "seq00_arm_rotations",
+    lines += ["", *profile_table(model, BodyFit.load(folder / "stage2_fit.npz"), sim.out / "P0" / "00_arm_rotations",
                                  start, stop, cfg)]
     table = "\n".join(lines)
     print(table)

@@ -36,7 +36,7 @@ from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
 HERE = Path(__file__).resolve().parent
-SEQ = "seq00_arm_rotations"
+SEQ = "00_arm_rotations"
 
 
 def prepare(data: Path, seconds: float) -> Path:

@@ -9,7 +9,8 @@ from dagster._core.definitions.data_version import DATA_VERSION_TAG
 import numpy as np
 
 from emdb_assets.io_managers import artefact_path
-from emdb_assets.partitions import sequence_partitions, split_sequence_key
+from emdb_assets.partitions import sequence_partitions
+from emdb_core.ingest.naming import split_sequence_key
 from emdb_assets.resources import CaptureRoots
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.fitting.result import BodyFit

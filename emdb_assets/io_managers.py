@@ -2,7 +2,7 @@
 
 Layout (``{outputs}`` is ``CaptureRoots.output_root``):
 
-- a ``sequence`` partition ``P0_seq01_jog`` -> ``{outputs}/P0/seq01_jog/{asset}.{ext}``
+- a ``sequence`` partition ``P0_01_jog`` -> ``{outputs}/P0/01_jog/{asset}.{ext}``
 - a ``subject`` partition ``P0`` -> ``{outputs}/P0/{asset}.{ext}``
 - unpartitioned -> ``{outputs}/{folder}/{asset}.{ext}``, ``folder`` from the asset's definition
   metadata ``emdb/folder`` (default ``dataset``)
@@ -22,7 +22,8 @@ from pathlib import Path
 import dagster as dg
 import pyarrow as pa
 
-from emdb_assets.partitions import check_subject, split_sequence_key, subject_partitions
+from emdb_assets.partitions import subject_partitions
+from emdb_core.ingest.naming import check_subject, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
@@ -129,7 +130,7 @@ class TableIOManager(_ArtefactIOManager):
 
 class StepIOManager(dg.ConfigurableIOManager):
     """Outputs of the ops inside a graph-backed asset (stage 3's chunk plan and chunk fits), as
-    ``.npz`` like :class:`ArrayIOManager`: ``{outputs}/P0/seq01_jog/{asset}_steps/{op}[_{mapping key
+    ``.npz`` like :class:`ArrayIOManager`: ``{outputs}/P0/01_jog/{asset}_steps/{op}[_{mapping key
     of a mapped step}]_{output}[_{mapping key of a dynamic output}].npz`` of the run's sequence
     partition. Values are dicts of arrays."""
 

@@ -1,6 +1,6 @@
 """Partitions, and how lineage crosses the levels of the capture.
 
-- ``sequence`` (``P0_seq00_arm_rotations``, the EMDB name, which names its subject) and ``subject``
+- ``sequence`` (``P0_00_arm_rotations``, the EMDB name, which names its subject) and ``subject``
   (``P0``): dynamic, registered from the raw root by ``raw_data_sensor`` or
   ``emdb-register-partitions``, so new data needs no code change and the UI offers only keys
   that exist.
@@ -20,55 +20,25 @@
 - Per-subject evaluations that feed nothing per sequence (``phone_pose_accuracy``): ``subject``.
 - Dataset level (reports, splits, release): unpartitioned, depending on all sequence partitions.
 
-Keys are checked against strict patterns wherever they become paths (subjects ``[A-Za-z0-9-]``,
-sequence folders ``[A-Za-z0-9_-]``, starting alphanumeric): no key, registered or typed into the
-UI, can name a folder outside the raw or output root. Raw folders with other names are not
-registered; the sensor reports them.
+Keys follow EMDB's naming rule (:mod:`emdb_core.ingest.naming`: subjects ``P{k}``, sequence
+folders ``{NN}_{name}``, keys ``{subject}_{sequence}``) and are checked wherever they become paths:
+no key, registered or typed into the UI, can name a folder outside the raw or output root. Raw
+folders with other names are not registered; the sensor reports them.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import re
 from pathlib import Path
 
 import dagster as dg
 
 from emdb_core.ingest.inventory import discover_sequences
+from emdb_core.ingest.naming import NamingError, sequence_key
 
 subject_partitions = dg.DynamicPartitionsDefinition(name="subject")
 sequence_partitions = dg.DynamicPartitionsDefinition(name="sequence")
-
-
-SUBJECT_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9-]{0,63}")
-SEQUENCE_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,127}")
-
-
-class PartitionKeyError(ValueError):
-    """A partition key (or raw folder name) outside the allowed patterns."""
-
-
-def check_subject(subject: str) -> str:
-    """``subject`` if it is a valid subject key (a folder name under the roots), else raise."""
-    if not isinstance(subject, str) or not SUBJECT_PATTERN.fullmatch(subject):
-        raise PartitionKeyError(f"subject key {subject!r} must match {SUBJECT_PATTERN.pattern}")
-    return subject
-
-
-def sequence_key(subject: str, sequence: str) -> str:
-    if not SEQUENCE_PATTERN.fullmatch(sequence):
-        raise PartitionKeyError(f"sequence folder {sequence!r} must match {SEQUENCE_PATTERN.pattern}")
-    return f"{check_subject(subject)}_{sequence}"
-
-
-def split_sequence_key(key: str) -> tuple[str, str]:
-    """(subject, sequence folder) of a sequence partition key ``<subject>_<sequence>``."""
-    subject, _, sequence = key.partition("_") if isinstance(key, str) else ("", "", "")
-    if not subject or not sequence:
-        raise PartitionKeyError(f"sequence partition key {key!r} is not '<subject>_<sequence>'")
-    sequence_key(subject, sequence)
-    return subject, sequence
 
 
 def discovered(raw_root: Path) -> tuple[list[str], list[str], list[str]]:
@@ -78,7 +48,7 @@ def discovered(raw_root: Path) -> tuple[list[str], list[str], list[str]]:
     for subject, sequence in discover_sequences(raw_root):
         try:
             keys.append((subject, sequence_key(subject, sequence)))
-        except PartitionKeyError:
+        except NamingError:
             rejected.append(f"{subject}/{sequence}")
     return sorted({s for s, _ in keys}), [k for _, k in keys], rejected
 

@@ -62,18 +62,21 @@ def atomic_savez(path: str | os.PathLike, **arrays: object) -> None:
 
 
 @contextmanager
-def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; on success it replaces ``path`` (an old folder is
-    moved aside first and removed after), so readers see the old or the new folder, never a mix."""
+def atomic_directory(path: str | os.PathLike, staging: str | os.PathLike | None = None) -> Iterator[Path]:
+    """Yield a temporary folder in ``staging`` (default: beside ``path``; it must be on the same
+    file system); on success it replaces ``path`` (an old folder is moved aside first and removed
+    after), so readers see the old or the new folder, never a mix."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp"))
+    where = Path(staging) if staging is not None else path.parent
+    where.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=where, prefix=f".{path.name}.", suffix=".tmp"))
     os.chmod(tmp, 0o777 & ~_UMASK)
     try:
         yield tmp
         old = None
         if path.exists():
-            old = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.", suffix=".old"))
+            old = Path(tempfile.mkdtemp(dir=where, prefix=f".{path.name}.", suffix=".old"))
             os.replace(path, old / path.name)
         os.replace(tmp, path)
         if old is not None:

@@ -1,8 +1,13 @@
 #!/usr/bin/env bash
-# Creates .venv and installs the project with its test extras (idempotent).
+# Creates .venv and installs the project with its test extras (idempotent: reinstalls when
+# pyproject.toml changed since the last install, so new dependencies and commands appear).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then python3 -m venv .venv; fi
-if ! .venv/bin/python -c "import emdb_core, dagster, distributed, dagster_postgres, smplx, pytest, playwright" 2>/dev/null; then
+stamp=.venv/.emdb-pyproject.sha256
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || \
+   ! .venv/bin/python -c "import emdb_core, dagster, distributed, dagster_postgres, smplx, pytest, playwright" 2>/dev/null; then
   .venv/bin/pip install -q -e '.[test]'
+  echo "$want" > "$stamp"
 fi

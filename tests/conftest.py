@@ -1,5 +1,5 @@
 """Shared fixtures: one small simulated capture (paper noise) and its calibration, sync and fits,
-materialised once for the whole session."""
+then stage 3, the evaluations and the release, each materialised once for the whole session."""
 
 from __future__ import annotations
 
@@ -9,17 +9,21 @@ import dagster as dg
 import pytest
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
-from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+                                           sequence_evaluation)
+from emdb_assets.assets.fitting import FIT_ASSETS, stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.assets.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
 SMALL = dict(studio_cameras=4, subjects=1, sequences=2, seconds=5.0, width=160, height=120, apriltag_seconds=3.0, studio_fps=10.0,
              calibration_fps=10.0)
 
 
-STUDIO, MOVING = "seq00_arm_rotations", "seq01_jog_circle"
+STUDIO, MOVING = "00_arm_rotations", "01_jog_circle"
 
 
 def run_sim(root: Path, **kw) -> SimConfig:
@@ -54,3 +58,40 @@ def fitted(sim, tmp_path_factory):
         events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
                        for e in result.get_asset_materialization_events()}
     return out, events
+
+
+ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
+          *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
+          emdb_splits, release_sequence, emdb_release, dataset_statistics]
+KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
+SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
+
+
+@pytest.fixture(scope="session")
+def pipeline(sim, fitted, tmp_path_factory):
+    """Stage 3 and EMP, per-sequence evaluation, splits and release, and the aggregates; (roots,
+    instance, events). Stage 3 runs 2 epochs here: these tests follow EMP's fit into the
+    evaluation and the release; what stage 3 achieves is test_stage3.py's."""
+    out, _ = fitted
+    roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
+                         predictions_root=str(tmp_path_factory.mktemp("predictions")))
+    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2), Stage3Resource(epochs=2))
+    instance = dg.DagsterInstance.ephemeral()
+    register(instance, sim.out)
+    events = {}
+
+    def run(selection, partition_key=None, run_config=None):
+        result = dg.materialize(ASSETS, selection=selection, partition_key=partition_key, resources=resources,
+                                instance=instance, run_config=run_config)
+        assert result.success
+        for e in result.get_asset_materialization_events():
+            events[e.asset_key.to_user_string(), partition_key] = e.event_specific_data.materialization.metadata
+        return result
+
+    for key in KEYS:
+        run([*REFINEMENT_ASSETS, sequence_evaluation], key)
+    run([accuracy_report, emdb_splits], run_config=SPLITS_CONFIG)
+    for key in KEYS:
+        run([release_sequence], key)
+    run([emdb_release, dataset_statistics])
+    return roots, run, events

@@ -20,7 +20,7 @@ from emdb_core.sync.resample import resample_to_frames
 
 @pytest.fixture()
 def seq(sim, tmp_path):
-    src = next(sim.out.glob("P0/seq01*"))
+    src = next(sim.out.glob("P0/01_*"))
     dst = tmp_path / src.name
     shutil.copytree(src, dst)
     return dst

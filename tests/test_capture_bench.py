@@ -243,4 +243,4 @@ def test_recorded_motion_simulates_deterministically(tmp_path):
         digests.append({str(p.relative_to(tmp_path / run)): hashlib.sha256(p.read_bytes()).hexdigest()
                         for p in sorted((tmp_path / run).rglob("*")) if p.is_file()})
     assert digests[0] == digests[1]
-    assert "raw/P0/seq00_crouch/meta.json" in digests[0] and "gt/P0/seq00_crouch/P0_seq00_crouch_data.pkl" in digests[0]
+    assert "raw/P0/00_crouch/meta.json" in digests[0] and "gt/P0/00_crouch/P0_00_crouch_data.pkl" in digests[0]

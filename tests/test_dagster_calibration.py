@@ -11,7 +11,7 @@ from emdb_core.io.artefacts import read_arrays
 def test_calibration_and_sync_assets(sim, tmp_path):
     instance = dg.DagsterInstance.ephemeral()
     subjects, sequences = register(instance, sim.out)
-    assert subjects == ["P0"] and sequences == ["P0_seq00_arm_rotations", "P0_seq01_jog_circle"]
+    assert subjects == ["P0"] and sequences == ["P0_00_arm_rotations", "P0_01_jog_circle"]
     assert register(instance, sim.out) == ([], [])  # idempotent
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
@@ -29,13 +29,13 @@ def test_calibration_and_sync_assets(sim, tmp_path):
                                                                               "skin_to_sensor_offsets.npz")]
     assert reused == {sequences[0]: [False, False], sequences[1]: [True, True]}
     assert files[sequences[0]] == files[sequences[1]]
-    skin = read_arrays(tmp_path / "P0" / "seq00_arm_rotations" / "skin_to_sensor_offsets.npz")
+    skin = read_arrays(tmp_path / "P0" / "00_arm_rotations" / "skin_to_sensor_offsets.npz")
     assert skin["v"].shape == (12, 3) and np.all(np.linalg.norm(skin["v"], axis=1) < 0.06)
-    result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_seq01_jog_circle",
+    result = dg.materialize(assets, selection=[synced_streams], partition_key="P0_01_jog_circle",
                             resources=resources, instance=instance)
     assert result.success
     meta = result.get_asset_materialization_events()[0].event_specific_data.materialization.metadata
     assert meta["clap_alignment"].value.startswith("![clap](data:image/png;base64,")
     assert meta["keypoint_frames_with_several_people"].value > 0
-    streams = read_arrays(tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz")
+    streams = read_arrays(tmp_path / "P0" / "01_jog_circle" / "synced_streams.npz")
     assert streams["p_em"].shape == (150, 12, 3) and 5.0 < float(streams["clock_offset_s"]) < 50.0

@@ -28,12 +28,12 @@ def test_raw_data_versions_are_content_hashes(sim, tmp_path):
     for asset in (raw_sequence, raw_subject_studio, raw_rig_recording):
         assert observe([asset], instance=instance, resources=resources).success
     before = _versions(instance, "raw_sequence")
-    assert set(before) == {"P0_seq00_arm_rotations", "P0_seq01_jog_circle"}
-    wav = raw / "P0" / "seq01_jog_circle" / "audio.wav"
+    assert set(before) == {"P0_00_arm_rotations", "P0_01_jog_circle"}
+    wav = raw / "P0" / "01_jog_circle" / "audio.wav"
     wav.write_bytes(wav.read_bytes()[:-2] + b"\x01\x02")
     observe([raw_sequence], instance=instance, resources=resources)
     after = _versions(instance, "raw_sequence")
-    assert after["P0_seq01_jog_circle"] != before["P0_seq01_jog_circle"]
-    assert after["P0_seq00_arm_rotations"] == before["P0_seq00_arm_rotations"]
+    assert after["P0_01_jog_circle"] != before["P0_01_jog_circle"]
+    assert after["P0_00_arm_rotations"] == before["P0_00_arm_rotations"]
     studio = _versions(instance, "raw_subject_studio")  # keyed by sequence, each with its subject's fingerprint
-    assert set(studio) == set(before) and len(set(studio.values())) == 1 and len(studio["P0_seq00_arm_rotations"]) == 82
+    assert set(studio) == set(before) and len(set(studio.values())) == 1 and len(studio["P0_00_arm_rotations"]) == 82

@@ -55,10 +55,10 @@ def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory
     assert len(submitted) == kinds.count(dg.DagsterEventType.STEP_SUCCESS) > 15
     assert all("Dask scheduler tcp://127.0.0.1:" in m for m in submitted)  # every step ran on a Dask worker
     default, dask = file_hashes(root / "out_default"), file_hashes(root / "out_dask")
-    seq = "P0/seq00_arm_rotations"
+    seq = "P0/00_arm_rotations"
     expected = {f"{seq}/{name}.npz" for name in ("synced_streams", "subject_shape", "skin_to_sensor_offsets",
                                                   "stage1_fit", "stage2_fit", "stage2_smoothed")}
     expected |= {f"{seq}/sequence_evaluation.parquet", "reports/accuracy_report.parquet", "rig/em_source_offsets.npz",
-                 "P0/phone_pose_accuracy.npz", f"release/{seq}/P0_seq00_arm_rotations_data.pkl", "release/index.json"}
+                 "P0/phone_pose_accuracy.npz", f"release/{seq}/P0_00_arm_rotations_data.pkl", "release/index.json"}
     assert expected <= set(default)
     assert dask == default

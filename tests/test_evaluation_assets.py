@@ -9,21 +9,12 @@ import json
 import pickle
 
 import cv2
-import dagster as dg
 import numpy as np
 import pytest
-from conftest import MOVING, STUDIO
+from conftest import KEYS, MOVING, STUDIO
 
 import emdb_core
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
-from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
-                                           sequence_evaluation)
-from emdb_assets.assets.fitting import FIT_ASSETS
-from emdb_assets.assets.refinement import REFINEMENT_ASSETS
-from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
-from emdb_assets.io_managers import pipeline_resources
-from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation, phone_pose_accuracy
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
@@ -34,42 +25,6 @@ from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.record3d import R3DReader
-
-ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
-          *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
-          emdb_splits, release_sequence, emdb_release, dataset_statistics]
-KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
-SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
-
-
-@pytest.fixture(scope="module")
-def pipeline(sim, fitted, tmp_path_factory):
-    """Stage 3 and EMP, per-sequence evaluation, splits and release, and the aggregates; (roots,
-    instance, events). Stage 3 runs 2 epochs here: these tests follow EMP's fit into the
-    evaluation and the release; what stage 3 achieves is test_stage3.py's."""
-    out, _ = fitted
-    roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
-                         predictions_root=str(tmp_path_factory.mktemp("predictions")))
-    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2), Stage3Resource(epochs=2))
-    instance = dg.DagsterInstance.ephemeral()
-    register(instance, sim.out)
-    events = {}
-
-    def run(selection, partition_key=None, run_config=None):
-        result = dg.materialize(ASSETS, selection=selection, partition_key=partition_key, resources=resources,
-                                instance=instance, run_config=run_config)
-        assert result.success
-        for e in result.get_asset_materialization_events():
-            events[e.asset_key.to_user_string(), partition_key] = e.event_specific_data.materialization.metadata
-        return result
-
-    for key in KEYS:
-        run([*REFINEMENT_ASSETS, sequence_evaluation], key)
-    run([accuracy_report, emdb_splits], run_config=SPLITS_CONFIG)
-    for key in KEYS:
-        run([release_sequence], key)
-    run([emdb_release, dataset_statistics])
-    return roots, run, events
 
 
 def _gt(sim, seq):
@@ -188,10 +143,10 @@ def test_baseline_evaluation_of_external_predictions(pipeline):
     results = read_results(roots.reports / "baseline_evaluation.parquet")
     e = {m: {k: v.mean() for k, v in results["emdb1", m][0].per_frame.items()} for m in ("exact", "turned", "HybrIK")}
     assert max(e["exact"][k] for k in ("mpjpe_mm", "mpjpe_pa_mm", "mve_mm", "mve_pa_mm")) < 1e-2
-    assert e["exact"]["mpjae_deg"] < 0.05  # float32 body model: arccos near 0 resolves ~0.02°
+    assert e["exact"]["mpjae_deg"] < 1e-4  # stable geodesic angle: no arccos floor (~0.02° in float32)
     assert e["turned"]["mpjae_deg"] == pytest.approx(7.0, abs=0.01)  # every global rotation turned by 7°
-    assert e["turned"]["mpjae_pa_deg"] < 0.05 and e["turned"]["mpjpe_pa_mm"] < 1e-2
-    assert e["HybrIK"]["mpjae_deg"] < 0.05  # same rotations; only the neutral body differs
+    assert e["turned"]["mpjae_pa_deg"] < 1e-3 and e["turned"]["mpjpe_pa_mm"] < 1e-2
+    assert e["HybrIK"]["mpjae_deg"] < 1e-3  # same rotations; only the neutral body differs
     assert 0 < e["HybrIK"]["mpjpe_mm"] < 60
     report = events["baseline_evaluation", None]["report"].value
     assert "| exact |" in report and "| HybrIK |" in report and "103.0 ± 44.3" in report

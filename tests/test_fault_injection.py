@@ -98,7 +98,7 @@ def test_disk_full_fails_the_step_and_the_rerun_materialises(sim, tmp_path, monk
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path)))
-    key, path = "P0_seq01_jog_circle", tmp_path / "P0" / "seq01_jog_circle" / "synced_streams.npz"
+    key, path = "P0_01_jog_circle", tmp_path / "P0" / "01_jog_circle" / "synced_streams.npz"
     monkeypatch.setattr(artefacts.np, "savez", _disk_full_after(10_000))
     result = dg.materialize([synced_streams], partition_key=key, resources=resources, instance=instance,
                             raise_on_error=False)
@@ -126,7 +126,7 @@ def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
            "EMDB_GT_ROOT": str(sim.gt_out)}
     venv = REPO / ".venv" / "bin"
     subprocess.run([venv / "emdb-register-partitions"], env=env, check=True, capture_output=True)
-    key = "P0_seq00_arm_rotations"
+    key = "P0_00_arm_rotations"
     cli = [str(venv / "dagster"), "asset", "materialize", "-m", "emdb_assets.definitions"]
     subprocess.run([*cli, "--select", "em_source_offsets"], env=env, cwd=REPO, check=True, capture_output=True)
     run = subprocess.Popen([*cli, "--select", ",".join(CHAIN), "--partition", key], env=env, cwd=REPO,
@@ -142,7 +142,7 @@ def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
         pending = missing_assets(instance, CHAIN, key)
     assert {"subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit"} <= set(done)
     assert "sequence_evaluation" in pending
-    folder = out / "P0" / "seq00_arm_rotations"
+    folder = out / "P0" / "00_arm_rotations"
     kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
     for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
         read_arrays(artefact)

@@ -88,7 +88,7 @@ def _rerun_until_fresh(instance, resources, assets, keys) -> tuple[list[set], se
 
 def test_one_subjects_change_stales_exactly_its_partitions_and_reruns_only_them(lineage):
     sim, instance, resources, assets, keys = lineage
-    assert keys == ["P0_seq00_arm_rotations", "P1_seq00_leg_raises"]
+    assert keys == ["P0_00_arm_rotations", "P1_00_leg_raises"]
     assert _stale(instance, assets, keys) == set()
     defs = dg.Definitions(assets=assets, resources=resources)
     before = dg.evaluate_automation_conditions(defs=defs, instance=instance)

@@ -14,7 +14,7 @@ from emdb_core.evaluation.protocols import SequenceMetrics, pooled
 from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
 from emdb_core.geometry.alignment import umeyama
 from emdb_core.geometry.camera import rigid
-from emdb_core.geometry.rotations import aa_to_matrix, random_rotation
+from emdb_core.geometry.rotations import aa_to_matrix, geodesic_deg, random_rotation
 
 RNG = np.random.default_rng(7)
 
@@ -54,6 +54,21 @@ def test_known_angular_offset_gives_that_mpjae():
     _, _, r = _body()
     offset = aa_to_matrix(np.array([0.0, 0.0, np.radians(12.5)]))
     np.testing.assert_allclose(M.mpjae_deg(offset @ r, r), 12.5, rtol=1e-7)
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_geodesic_angle_is_exact_from_zero_to_a_half_turn(dtype):
+    """Identical rotations give exactly 0 (arccos of the trace had a ~0.02° float32 floor); known
+    angles about random axes come back to the rounding of the inputs, near 0° and 180° too."""
+    rng = np.random.default_rng(4)
+    R = random_rotation(rng, np.pi, 200).astype(dtype)
+    assert np.all(geodesic_deg(R, R) == 0.0)
+    axes = rng.normal(size=(6, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.array([1e-4, 0.01, 1.0, 45.0, 179.0, 179.99])
+    R_b = aa_to_matrix(axes * np.radians(angles)[:, None]) @ R[:6].astype(np.float64)
+    tol = 1e-12 if dtype is np.float64 else 5e-6  # [deg]; float32 inputs carry ~1e-7 rad of rounding
+    np.testing.assert_allclose(geodesic_deg(R_b.astype(dtype), R[:6]), angles, atol=tol, rtol=0)
 
 
 def test_jitter_of_a_cubic_is_its_exact_jerk():

@@ -57,7 +57,7 @@ JSON_FILES = ["keypoints.json", "cameras.json", "arkit_poses.json"]
 def samples(sim) -> Path:
     """One valid file of each kind, from the session's simulated capture."""
     folder = Path(tempfile.mkdtemp(prefix="emdb-fuzz-"))
-    seq, subject = sim.out / "P0" / "seq00_arm_rotations", sim.out / "P0"
+    seq, subject = sim.out / "P0" / "00_arm_rotations", sim.out / "P0"
     for name, src in [("em.parquet", seq / "em.parquet"), ("phone.r3d", seq / "phone.r3d"),
                       ("audio.wav", seq / "audio.wav"), ("keypoints.json", next((seq / "keypoints").glob("*.json"))),
                       ("mask.png", seq / "masks" / "00000.png"), ("cameras.json", subject / "studio" / "cameras.json"),

@@ -57,7 +57,7 @@ def test_subject_keypoints_chosen_consistently(sim):
     from emdb_core.io.images import read_mask
     from emdb_core.io.openpose import read_openpose_folder
 
-    seq = next(sim.out.glob("P0/seq01*"))
+    seq = next(sim.out.glob("P0/01_*"))
     frames = read_openpose_folder(seq / "keypoints", 150)
     chosen = select_subject(frames, lambda i: read_mask(seq / "masks" / f"{i:05d}.png"))
     assert chosen.choices > 3 and chosen.empty == 0
@@ -73,7 +73,7 @@ def test_subject_keypoints_chosen_consistently(sim):
 def test_unzipped_r3d_folder_reads_like_the_archive(sim, tmp_path):
     import zipfile
 
-    archive = next(sim.out.glob("P0/seq00*/phone.r3d"))
+    archive = next(sim.out.glob("P0/00_*/phone.r3d"))
     with zipfile.ZipFile(archive) as z:
         z.extractall(tmp_path / "unzipped")
     a, b = R3DReader(archive), R3DReader(tmp_path / "unzipped")

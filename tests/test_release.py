@@ -14,7 +14,8 @@ from emdb_core.evaluation.predictions import available_methods, load_method, pre
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
 from emdb_core.io.errors import InputFileError
-from emdb_core.release.reader import load_sequence, reference_sequence, sequence_roots
+from emdb_core.evaluation.against_reference import reference_sequence
+from emdb_core.io.release_reader import load_sequence, sequence_roots
 from emdb_core.release.splits import SequenceFeatures, SplitConfig, choose_splits
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 

@@ -36,7 +36,7 @@ def test_same_seed_gives_identical_bytes(sim, tmp_path):
 
 def test_every_sequence_file_parses(sim):
     seqs = _sequences(sim)
-    assert [s.name for s in seqs] == ["seq00_arm_rotations", "seq01_jog_circle"]
+    assert [s.name for s in seqs] == ["00_arm_rotations", "01_jog_circle"]
     for seq in seqs:
         meta = json.loads((seq / "meta.json").read_text())
         r3d = R3DReader(seq / "phone.r3d")

@@ -161,13 +161,13 @@ def refined(tmp_path_factory):
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
               stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
-    result = dg.materialize(assets, selection=assets[1:], partition_key="P0_seq00_arm_rotations", resources=resources,
+    result = dg.materialize(assets, selection=assets[1:], partition_key="P0_00_arm_rotations", resources=resources,
                             instance=instance)
     assert result.success
     events = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
               for e in result.get_asset_materialization_events()}
     steps = [e.step_key for e in result.all_events if e.event_type_value == "STEP_SUCCESS"]
-    return out / "P0" / "seq00_arm_rotations", events, steps, sim.out / "P0" / "seq00_arm_rotations"
+    return out / "P0" / "00_arm_rotations", events, steps, sim.out / "P0" / "00_arm_rotations"
 
 
 @pytest.mark.slow

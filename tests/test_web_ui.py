@@ -100,7 +100,7 @@ def test_asset_graph_shows_the_pipeline(webserver, page):
 def test_asset_page_shows_materialisation_metadata(webserver, page):
     page.goto(f"{webserver}/assets/raw_capture_inventory")
     # the metadata table: keys, the frame count of the two 5 s sequences, the inventory's rows
-    _shows(page, "Latest materialization", "sequences", "frames", "300", "seq00_arm_rotations", "seq01_jog_circle")
+    _shows(page, "Latest materialization", "sequences", "frames", "300", "00_arm_rotations", "01_jog_circle")
 
 
 def listening_addresses(port: int) -> set[str]:

@@ -14,7 +14,8 @@ from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subj
 from emdb_assets.artefacts import EAGER, input_aware_version, png_md
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import sequence_partitions, split_sequence_key
+from emdb_assets.partitions import sequence_partitions
+from emdb_core.ingest.naming import split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
@@ -50,7 +51,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-SHAPE_VERSION = "1"
+SHAPE_VERSION = "2"  # 2: smplx joints in E_J
 OFFSETS_VERSION = "1"
 
 

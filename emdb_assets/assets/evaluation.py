@@ -4,7 +4,7 @@ EMDB2 and each subject's phone-pose accuracy. Results are long Parquet tables
 (:mod:`emdb_core.evaluation.results_table`) stored by the table IO manager; the reports are also
 Markdown files under ``outputs/reports`` and in the materialisation metadata."""
 
-from collections.abc import Callable
+from functools import partial
 
 import dagster as dg
 import numpy as np
@@ -16,24 +16,24 @@ from emdb_assets.assets.release import RELEASED_FIT, split_members
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import check_subject, sequence_partitions, split_sequence_key, subject_partitions
+from emdb_assets.partitions import sequence_partitions, subject_partitions
+from emdb_core.ingest.naming import check_subject, sequence_key, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.calibration.rig import read_recording_meta
 from emdb_core.calibration.tag_tracking import track_tags
-from emdb_core.evaluation.against_reference import evaluate_camera_relative, evaluate_fits, evaluate_global
+from emdb_core.evaluation.against_reference import evaluate_fits, reference_sequence
 from emdb_core.evaluation.phone_alignment import align_phone_to_tag
-from emdb_core.evaluation.predictions import available_methods, load_method
-from emdb_core.evaluation.protocols import SequenceMetrics, pooled
-from emdb_core.evaluation.report import (TABLE1_METRICS, TABLE1_PAPER, TABLE3_METRICS, TABLE3_PAPER,
-                                         global_table, paper_table)
+from emdb_core.evaluation.protocols import pooled
+from emdb_core.evaluation.report import TABLE1_METRICS, TABLE1_PAPER, paper_table
 from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
 from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
+from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_studio_cameras
-from emdb_core.release.reader import load_sequence, reference_sequence
+from emdb_core.io.release_reader import load_sequence
 from emdb_core.render.plots import line_plot_png, top_down_png
 
 COLOURS = [(0, 120, 220), (0, 0, 200), (160, 0, 160), (0, 140, 140), (0, 150, 0), (200, 80, 0), (220, 0, 0), (120, 120, 120)]
@@ -56,7 +56,7 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
                   "W-MPJPE100 [mm]", "root error [mm]"]
 
 
-@dg.asset(group_name="evaluation", code_version="2", partitions_def=sequence_partitions,
+@dg.asset(group_name="evaluation", code_version="3", partitions_def=sequence_partitions,
           deps=[raw_ground_truth, *EVALUATED_FITS], automation_condition=EAGER, io_manager_key="table_io_manager")
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                         subject_shape: dict) -> dg.MaterializeResult:
@@ -129,77 +129,56 @@ class SplitEvaluationConfig(dg.Config):
     ignore_trans: bool = True
 
 
-def evaluate_split(context: dg.AssetExecutionContext, roots: CaptureRoots, model_for: ModelFor,
-                   config: SplitEvaluationConfig, split: str, members: list[str], frame: str,
-                   evaluate: Callable[[dict, SmplSequence], SequenceMetrics]) -> Results:
-    """Our world fits (moved into the phone's cameras for ``frame`` "camera") and every external
-    method under ``roots.predictions`` with predictions in ``frame``, on the ``members`` of ``split``."""
+def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, model_for: ModelFor,
+                      config: SplitEvaluationConfig, split: str, members: list[str]) -> dg.MaterializeResult:
+    """:func:`emdb_core.evaluation.split_evaluation.evaluate_split` on the ``members`` of ``split``
+    for our world fits (moved into the phone's cameras for EMDB1) and every external method under
+    ``roots.predictions``; the report goes to ``reports/`` and the metadata."""
     if config.reference not in ("release", "ground_truth"):
         raise ValueError(f"reference must be 'release' or 'ground_truth', got {config.reference!r}")
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
     ours = [n for n in FIT_NAMES if n != "stage1_fit" and not (config.reference == "release" and n == RELEASED_FIT)]
-    external = available_methods(roots.predictions)
-    results: Results = {}
-    for key in members:
-        subject, sequence = split_sequence_key(key)
-        ref = load_sequence(ref_root / subject / sequence)
-        T_cam_world = R3DReader(roots.raw / subject / sequence / "phone.r3d").T_cam_world()
-        for fit in ours:
-            seq = fit_sequence(roots, key, fit)
-            pred = world_to_camera(seq, T_cam_world, model_for) if frame == "camera" else seq
-            results.setdefault((split, fit), []).append(evaluate(ref, pred))
-        for method in external:
-            pred = load_method(roots.predictions, method, subject, sequence, ref["n_frames"])
-            if pred is None or pred.frame != frame:
-                context.log.warning(f"{method}: no {frame}-frame prediction for {key}; skipped")
-                continue
-            results.setdefault((split, method), []).append(evaluate(ref, pred))
-    return results
 
+    def our_fit(fit: str, subject: str, sequence: str, n_frames: int) -> SmplSequence:
+        key = sequence_key(subject, sequence)
+        seq = fit_sequence(roots, key, fit)
+        if FRAME_OF_SPLIT[split] == "world":
+            return seq
+        return world_to_camera(seq, R3DReader(sequence_paths(roots, key)["raw"] / "phone.r3d").T_cam_world(), model_for)
 
-def _split_report(context: dg.AssetExecutionContext, roots: CaptureRoots, name: str, results: Results, md: str,
-                  config: SplitEvaluationConfig) -> dg.MaterializeResult:
+    sources = {fit: partial(our_fit, fit) for fit in ours} | folder_sources(roots.predictions)
+    folders = [ref_root.joinpath(*split_sequence_key(key)) for key in members]
+    results, skipped = evaluate_split(split, folders, sources, model_for, config.ignore_trans)
+    for line in skipped:
+        context.log.warning(line)
+    md = split_report(split, results, config.reference)
+    name = {"emdb1": "baseline_evaluation", "emdb2": "global_evaluation"}[split]
     report = roots.reports / f"{name}.md"
     atomic_write_bytes(report, md.encode())
     context.log.info("\n" + md)
     return dg.MaterializeResult(value=to_table(results), metadata={
         "report": dg.MetadataValue.md(md), "reference": config.reference, "methods": sorted({m for _, m in results}),
-        "markdown": dg.MetadataValue.path(str(report))})
+        "skipped": len(skipped), "markdown": dg.MetadataValue.path(str(report))})
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                         body_model: BodyModelResource, emdb1_split: pa.Table) -> dg.MaterializeResult:
     """Paper Table 3: camera-relative MPJPE, MVE, MPJAE (each also PA) and jitter on EMDB1 for our
-    fits and any external method's camera-frame predictions (project ``.npz`` or HybrIK layout)."""
-    model_for = body_model.loader()
-    results = evaluate_split(context, roots, model_for, config, "emdb1", split_members(emdb1_split), "camera",
-                             lambda ref, pred: evaluate_camera_relative(ref, pred, model_for, config.ignore_trans))
-    ours = {m: pooled(r) for (_, m), r in results.items()}
-    n_seq = max((len(r) for r in results.values()), default=0)
-    md = paper_table(f"EMDB1, camera-relative protocol (paper Table 3), reference: {config.reference}",
-                     TABLE3_METRICS, ours, TABLE3_PAPER,
-                     f"{n_seq} EMDB1 sequences; pooled over good frames (jitter over sequences). The paper row is "
-                     "HybrIK on the real EMDB1.")
-    return _split_report(context, roots, "baseline_evaluation", results, md, config)
+    fits and any external method's camera-frame predictions (project ``.npz`` or HybrIK layout);
+    the same code as ``emdb-evaluate --split emdb1``."""
+    return _split_evaluation(context, roots, body_model.loader(), config, "emdb1", split_members(emdb1_split))
 
 
-@dg.asset(group_name="evaluation", code_version="1", deps=["emdb_release", *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                       body_model: BodyModelResource, emdb2_split: pa.Table) -> dg.MaterializeResult:
     """Global trajectories on EMDB2, both protocols (GLAMR 10 s windows; WHAM-style 100-frame
-    chunks with RTE and foot sliding), root-trajectory error and loop drift."""
-    model_for = body_model.loader()
-    results = evaluate_split(context, roots, model_for, config, "emdb2", split_members(emdb2_split), "world",
-                             lambda ref, pred: evaluate_global(ref, pred, model_for))
-    ours = {m: pooled(r) for (_, m), r in results.items()}
-    n_seq = max((len(r) for r in results.values()), default=0)
-    md = global_table(f"EMDB2, global protocols, reference: {config.reference}", ours,
-                      f"{n_seq} EMDB2 sequences. G-accel is the mean joint acceleration difference in m/s² "
-                      "(GLAMR's 12.6 is reported in its own units and not repeated here).")
-    return _split_report(context, roots, "global_evaluation", results, md, config)
+    chunks with RTE and foot sliding), root-trajectory error and loop drift; the same code as
+    ``emdb-evaluate --split emdb2``."""
+    return _split_evaluation(context, roots, body_model.loader(), config, "emdb2", split_members(emdb2_split))
 
 
 @dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_phone_tag])

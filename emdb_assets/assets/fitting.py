@@ -58,7 +58,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
-    @dg.asset(name=name, group_name="fitting", code_version="1", partitions_def=sequence_partitions,
+    @dg.asset(name=name, group_name="fitting", code_version="2", partitions_def=sequence_partitions,
               automation_condition=EAGER,
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,

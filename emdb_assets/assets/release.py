@@ -17,20 +17,23 @@ from emdb_assets.artefacts import as_sequence, location, png_md, sequence_keys, 
 from emdb_assets.assets.refinement import PRESET_KEY, emp_fit, stage3_fit
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
-from emdb_assets.partitions import sequence_key, sequence_partitions, split_sequence_key
+from emdb_assets.partitions import sequence_partitions
+from emdb_core.ingest.naming import sequence_key, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes, atomic_write_json
 from emdb_core.evaluation.smpl_sequence import pose
 from emdb_core.fitting.result import BodyFit
+from emdb_core.evaluation.against_reference import reference_sequence
 from emdb_core.geometry.camera import project
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.record3d import R3DReader
+from emdb_core.release.compatibility import layout_problems
 from emdb_core.release.export import export_sequence, release_record
 from emdb_core.release.provenance import code_version
-from emdb_core.release.reader import load_sequence, reference_sequence, sequence_roots
+from emdb_core.io.release_reader import load_sequence, sequence_roots
 from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 from emdb_core.release.visibility import mask_visibility
@@ -59,7 +62,7 @@ SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequence
 
 
 @dg.multi_asset(group_name="release", outs={
-    f"{split}_split": dg.AssetOut(code_version="2", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
+    f"{split}_split": dg.AssetOut(code_version="3", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
                                   description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS},
                 ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
 def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
@@ -87,7 +90,7 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
             "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
 
 
-@dg.asset(group_name="release", code_version="2", partitions_def=sequence_partitions,
+@dg.asset(group_name="release", code_version="3", partitions_def=sequence_partitions,
           ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
 def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                      released_fit: BodyFit, subject_shape: dict, emdb1_split: pa.Table,
@@ -148,12 +151,16 @@ def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> li
     return out
 
 
-@dg.asset(group_name="release", code_version="2", deps=[release_sequence],
-          check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True)])
+@dg.asset(group_name="release", code_version="3", deps=[release_sequence],
+          check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True),
+                       dg.AssetCheckSpec("public_tools_layout", asset="emdb_release", blocking=True,
+                                         description="folder names, files and float32 arrays as the public "
+                                                     "EMDB tools (EMDB, WHAM, TRAM, GVHMR) read them")])
 def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                  body_model: BodyModelResource) -> dg.MaterializeResult:
     """The whole release read back as the public EMDB evaluation code reads it (``*/*/*_data.pkl``,
-    split flags from the pickles), checked against ``formats.md``; ``release/index.json`` lists it
+    split flags from the pickles), checked against ``formats.md`` and against what the public
+    tools assume (:func:`emdb_core.release.compatibility.layout_problems`); ``release/index.json`` lists it
     and ``release/release.json`` says what made each sequence (:func:`release_provenance`)."""
     model_for = body_model.loader()
     expected = set(sequence_keys(context))
@@ -175,6 +182,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
     atomic_write_json(roots.release / "index.json", index)
     atomic_write_json(roots.release / "release.json", {"sequences": release_provenance(context, [r["name"] for r in index])})
     splits = {s: [r for r in index if r[s]] for s in SPLITS}
+    problems = layout_problems(roots.release)
     return dg.MaterializeResult(
         metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),
                   **{f"{s}_sequences": len(v) for s, v in splits.items()},
@@ -182,7 +190,9 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   "index": markdown_table(list(index[0]) if index else [], [list(r.values()) for r in index]),
                   "path": dg.MetadataValue.path(str(roots.release))},
         check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < 0.5,
-                                           metadata={"max_error_px": worst})])
+                                           metadata={"max_error_px": worst}),
+                       dg.AssetCheckResult(check_name="public_tools_layout", passed=not problems,
+                                           metadata={"problems": "\n".join(problems) or "none"})])
 
 
 @dg.asset(group_name="release", code_version="1", deps=[emdb_release])

@@ -6,8 +6,10 @@ Sources, in order: a real SMPL folder (``EMDB_SMPL_DIR`` or the ``model_dir`` ar
 ``~/.cache/emdb-pipeline``). Both load through ``smplx.SMPL`` from an SMPL-layout dict.
 
 Frames: SMPL's body frame (y up, facing +z); ``trans`` and outputs in the caller's world frame.
-Shapes: B frames; vertices (B, V, 3) [m]; joints (B, 24, 3) [m] are ``J_regressor`` applied to the
-posed vertices (the evaluation convention); ``rot_global`` (B, 24, 3, 3) global joint rotations.
+Shapes: B frames; vertices (B, V, 3) [m]; joints (B, 24, 3) [m] as ``smplx`` returns them
+(``joints[:, :24]``: the rest joints ``J_regressor · v_shaped`` through the kinematic chain), the
+joints of the public EMDB evaluation code, WHAM and TRAM, and of every metric here;
+``rot_global`` (B, 24, 3, 3) global joint rotations.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 
 from emdb_core.body import procedural
 from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
-from emdb_core.body.posed_subset import JointBlend, PosedSubset
+from emdb_core.body.posed_subset import PosedSubset
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.body.skeleton import NUM_JOINTS
 
@@ -62,11 +64,10 @@ def find_smpl_file(model_dir: str | os.PathLike, gender: str) -> Path:
 
 @dataclass
 class BodyOutput:
-    """Posed body: ``vertices`` (B, V, 3), ``joints`` (B, 24, 3) (None when not asked for),
-    ``rot_global`` (B, 24, 3, 3)."""
+    """Posed body: ``vertices`` (B, V, 3), ``joints`` (B, 24, 3), ``rot_global`` (B, 24, 3, 3)."""
 
     vertices: torch.Tensor
-    joints: torch.Tensor | None
+    joints: torch.Tensor
     rot_global: torch.Tensor
 
 
@@ -127,7 +128,7 @@ class BodyModel(torch.nn.Module):
         poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
         out = self.smpl(betas=betas.expand(poses_root.shape[0], -1), global_orient=poses_root, body_pose=poses_body, transl=trans)
         vertices = out.vertices
-        joints = torch.einsum("jv,bvc->bjc", self.J_regressor, vertices)
+        joints = out.joints[:, :NUM_JOINTS]
         rot_global = self._rigid(poses_root, poses_body, betas)[1][..., :3, :3]
         return BodyOutput(vertices, joints, rot_global)
 
@@ -141,20 +142,18 @@ class BodyModel(torch.nn.Module):
         _, A = batch_rigid_transform(rot, J, self.smpl.parents)
         return rot, A, v_shaped
 
-    def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids, joints: bool = True) -> BodyOutput:
-        """Pose only ``vertex_ids`` ((K,) or per frame (B, K)): vertices (B, K, 3); rot_global as in
-        :meth:`forward`; joints as in :meth:`forward` if ``joints`` (see :mod:`posed_subset`)."""
-        return BodyOutput(*self.posed_subset(betas, vertex_ids)(*self._prepare(poses_root, poses_body, trans, None)[:3], joints))
+    def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids) -> BodyOutput:
+        """Pose only ``vertex_ids`` ((K,) or per frame (B, K)): vertices (B, K, 3); joints and
+        rot_global as in :meth:`forward` (see :mod:`posed_subset`)."""
+        return BodyOutput(*self.posed_subset(betas, vertex_ids)(*self._prepare(poses_root, poses_body, trans, None)[:3]))
 
     def posed_subset(self, betas, vertex_ids) -> PosedSubset:
         """A reusable :class:`PosedSubset` of ``vertex_ids`` for fixed ``betas`` (10,)."""
-        if not hasattr(self, "_joint_blend"):
-            self._joint_blend = JointBlend(self.smpl)
         dt = self.smpl.v_template.dtype
         b = torch.zeros(10, dtype=dt, device=self.device) if betas is None else torch.as_tensor(betas, dtype=dt, device=self.device)
         if b.dim() != 1:
             raise ValueError(f"the sparse forward needs one betas (10,) for all frames, got {tuple(b.shape)}")
-        return PosedSubset(self.smpl, self._joint_blend, b, vertex_ids)
+        return PosedSubset(self.smpl, b, vertex_ids)
 
     def rest_vertices(self, betas=None) -> np.ndarray:
         """Shaped rest-pose (T-pose) vertices (V, 3) [m] for ``betas`` (10,)."""

@@ -10,7 +10,15 @@ import numpy as np
 from emdb_core.evaluation.protocols import SequenceMetrics, accuracy_metrics, camera_relative_metrics, global_metrics
 from emdb_core.evaluation.results_table import Results
 from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
-from emdb_core.release.reader import reference_sequence
+
+
+def reference_sequence(data: dict[str, Any]) -> tuple[SmplSequence, np.ndarray]:
+    """A release record's SMPL sequence (world frame, betas repeated per frame) and its
+    world-to-camera extrinsics (T, 4, 4)."""
+    s, n = data["smpl"], data["n_frames"]
+    seq = SmplSequence(s["poses_root"], s["poses_body"], s["trans"], np.repeat(s["betas"][None], n, axis=0),
+                       data["gender"], "world")
+    return seq, np.asarray(data["camera"]["extrinsics"], np.float64)
 
 
 def _good(reference: dict[str, Any], pred: SmplSequence) -> tuple[np.ndarray, SmplSequence, np.ndarray]:

@@ -52,10 +52,13 @@ def random_rotation(rng: np.random.Generator, max_angle_rad: float, size: int | 
 
 
 def geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
-    """Geodesic angle |log(R_a R_b^T)| in degrees, (...)."""
-    M = np.einsum("...ij,...kj->...ik", R_a, R_b)
-    cos = np.clip((np.trace(M, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    return np.degrees(np.arccos(cos))
+    """Geodesic angle |log(R_a R_b^T)| in degrees, (...), computed stably in float64 as
+    atan2(2 sin θ, 2 cos θ) from the skew part and the trace of M = R_a R_b^T: identical rotations
+    give exactly 0 (arccos of the trace has a floor of ~0.02° in float32 and loses precision near
+    0 and 180°)."""
+    M = np.einsum("...ij,...kj->...ik", np.asarray(R_a, np.float64), np.asarray(R_b, np.float64))
+    skew = np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0], M[..., 1, 0] - M[..., 0, 1]], axis=-1)
+    return np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1), np.trace(M, axis1=-2, axis2=-1) - 1.0))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:

@@ -17,6 +17,8 @@ import numpy as np
 from emdb_core.atomic import atomic_write
 from emdb_core.io.errors import InputFileError
 
+F32 = np.float32  # the dtype of every float array in a release record
+
 _ALLOWED = {
     ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
     ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
@@ -69,16 +71,18 @@ def emdb_record(name: str, gender: str, poses_root: np.ndarray, poses_body: np.n
                 betas: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray, width: int, height: int,
                 kp2d: np.ndarray, good_frames_mask: np.ndarray, bboxes: np.ndarray,
                 emdb1: bool = False, emdb2: bool = False) -> dict[str, Any]:
-    """Assemble the release dict with the documented keys, dtypes and shapes."""
+    """Assemble the release dict with the documented keys, dtypes and shapes; every float array is
+    float32 as in the published EMDB (WHAM's EMDB-2 script subtracts float32 predictions from
+    ``smpl.trans`` and fails on float64)."""
     n = len(poses_root)
     invalid = np.nonzero(~good_frames_mask | (bboxes[:, 2] <= bboxes[:, 0]) | (bboxes[:, 3] <= bboxes[:, 1]))[0]
     return {
         "gender": gender, "name": name, "emdb1": bool(emdb1), "emdb2": bool(emdb2), "n_frames": int(n),
         "good_frames_mask": good_frames_mask.astype(bool),
-        "camera": {"intrinsics": K.astype(np.float64), "extrinsics": T_cam_world.astype(np.float64),
+        "camera": {"intrinsics": K.astype(F32), "extrinsics": T_cam_world.astype(F32),
                    "width": int(width), "height": int(height)},
-        "smpl": {"poses_root": poses_root.astype(np.float64), "poses_body": poses_body.astype(np.float64),
-                 "trans": trans.astype(np.float64), "betas": betas.astype(np.float64)},
-        "kp2d": kp2d.astype(np.float64),
-        "bboxes": {"bboxes": bboxes.astype(np.float64), "invalid_idxs": invalid.astype(np.int64)},
+        "smpl": {"poses_root": poses_root.astype(F32), "poses_body": poses_body.astype(F32),
+                 "trans": trans.astype(F32), "betas": betas.astype(F32)},
+        "kp2d": kp2d.astype(F32),
+        "bboxes": {"bboxes": bboxes.astype(F32), "invalid_idxs": invalid.astype(np.int64)},
     }

@@ -1,7 +1,9 @@
 """Export of one sequence in the EMDB release format (``formats.md``):
 ``ROOT/{subject}/{sequence}/`` with ``images/%05d.jpg`` (the phone's JPEG frames, unchanged),
 ``{subject}_{sequence}_data.pkl`` and ``{subject}_{sequence}_video.mp4`` (RGB beside the
-reference body drawn over it). The folder is published atomically."""
+reference body drawn over it). The folder is published atomically, staged in ``ROOT/.staging``
+so that nothing but sequence folders ever appears under ``ROOT/{subject}/`` (TRAM reads every
+entry there as a sequence), even after a crash."""
 
 from __future__ import annotations
 
@@ -15,11 +17,13 @@ from emdb_core.atomic import atomic_directory, atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.geometry.camera import project
+from emdb_core.ingest.naming import sequence_key
 from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 from emdb_core.render.overlay import overlay_body, write_side_by_side_video
 
 BATCH = 128
+STAGING = ".staging"  # under the release root, beside the subject folders
 
 
 def release_record(name: str, seq: SmplSequence, joints_world: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray,
@@ -51,9 +55,9 @@ def export_sequence(root: Path, subject: str, sequence: str, record: dict[str, A
     n = record["n_frames"]
     if r3d.n_frames != n:
         raise ValueError(f"{r3d.path}: {r3d.n_frames} frames, the record has {n}")
-    name = f"{subject}_{sequence}"
+    name = sequence_key(subject, sequence)
     folder = root / subject / sequence
-    with atomic_directory(folder) as tmp:
+    with atomic_directory(folder, root / STAGING) as tmp:
         for i in range(n):
             atomic_write_bytes(tmp / "images" / f"{i:05d}.jpg", r3d.rgb_jpeg(i))
         write_emdb_pickle(tmp / f"{name}_data.pkl", record)

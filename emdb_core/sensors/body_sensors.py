@@ -28,7 +28,7 @@ class BodySensors:
 
     def anchor_frames(self, poses_root, poses_body, trans, betas) -> tuple[torch.Tensor, torch.Tensor]:
         """Anchor positions (B, S+1, 3) [m] and rotations (B, S+1, 3, 3); the last is the source."""
-        out = self.model.forward_sparse(poses_root, poses_body, trans, betas, self.set.vertex_ids, joints=False)
+        out = self.model.forward_sparse(poses_root, poses_body, trans, betas, self.set.vertex_ids)
         return self.set.frames(out.vertices)
 
     def sensors(self, poses_root, poses_body, trans, betas, v_offset, Q_offset):

@@ -8,7 +8,7 @@ Raw layout (what the pipeline reads)::
     RAW/P{k}/studio/{cameras.json, scan.ply, scan_keypoints/cam*/000000000000_keypoints.json}
     RAW/P{k}/calibration/{em.parquet, registration.npz, meta.json, source_tag/cam*/%05d.jpg}
     RAW/P{k}/phone_tag/{arkit_poses.json, meta.json, images/cam*/%05d.jpg}
-    RAW/P{k}/seq{NN}_{activity}/{em.parquet, phone.r3d, audio.wav, keypoints/*.json, masks/%05d.png, meta.json}
+    RAW/P{k}/{NN}_{activity}/{em.parquet, phone.r3d, audio.wav, keypoints/*.json, masks/%05d.png, meta.json}
 
 Ground truth (only evaluation reads it)::
 
@@ -30,6 +30,7 @@ import numpy as np
 
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import BodyModel
+from emdb_core.ingest.naming import sequence_folder
 from emdb_core.synthetic.apriltag_recordings import studio_cameras, write_phone_tag_recording, write_rig_recording
 from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.motion import BLEND_START_S, ProceduralMotion
@@ -94,7 +95,7 @@ class SimConfig:
                     seqs.append((activity, activity, activity, self.seconds))
                 subjects.append(("male" if k % 2 == 0 else "female", None, seqs))
         return [PlannedSubject(f"P{k}", gender, betas, [
-            PlannedSequence(f"seq{s:02d}_{label}", motion, activity, "MVS" if s < self.studio_sequences else "outdoor",
+            PlannedSequence(sequence_folder(s, label), motion, activity, "MVS" if s < self.studio_sequences else "outdoor",
                             seconds) for s, (label, motion, activity, seconds) in enumerate(seqs)])
             for k, (gender, betas, seqs) in enumerate(subjects)]
 

@@ -1,8 +1,7 @@
 """Reading an EMDB release the way the public EMDB evaluation code does: find ``*/*/*_data.pkl``
-under the root, keep a split by the pickle's own flag, load ``{subject}_{sequence}_data.pkl`` from
-each sequence folder, and build the reference SMPL sequence (root and body poses, betas repeated
-per frame, world translation) with the world-to-camera extrinsics. Pickles load restricted to
-numpy/builtin types, and every record is checked against ``formats.md``."""
+under the root, keep a split by the pickle's own flag, and load ``{subject}_{sequence}_data.pkl``
+from each sequence folder. Pickles load restricted to numpy/builtin types, and every record is
+checked against ``formats.md`` (the real EMDB release or ours)."""
 
 from __future__ import annotations
 
@@ -11,7 +10,6 @@ from typing import Any
 
 import numpy as np
 
-from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
 
@@ -71,12 +69,3 @@ def load_sequence(sequence_root: Path) -> dict[str, Any]:
     data = read_emdb_pickle(path)
     check_record(path, data)
     return data
-
-
-def reference_sequence(data: dict[str, Any]) -> tuple[SmplSequence, np.ndarray]:
-    """The record's SMPL sequence (world frame, betas repeated per frame) and its world-to-camera
-    extrinsics (T, 4, 4)."""
-    s, n = data["smpl"], data["n_frames"]
-    seq = SmplSequence(s["poses_root"], s["poses_body"], s["trans"], np.repeat(s["betas"][None], n, axis=0),
-                       data["gender"], "world")
-    return seq, data["camera"]["extrinsics"]
