@@ -42,12 +42,24 @@ def test_dense_and_sparse_forward_agree(model):
     assert torch.allclose(dense.rot_global, sparse.rot_global, atol=1e-6)
 
 
-def test_joints_are_regressor_on_posed_vertices(model):
+def test_joints_are_the_rest_joints_carried_through_the_chain(model):
+    """smplx's joints (the public EMDB code's): J_regressor on the shaped rest mesh, each bone then
+    turned by its parent's global rotation, plus trans; not the regressor on the posed mesh."""
     rng = np.random.default_rng(1)
-    out = model(*_random_pose(rng, 4))
-    J_reg = load_model_dict(model.path)["J_regressor"].toarray()
-    expect = np.einsum("jv,bvc->bjc", J_reg, out.vertices.double().numpy())
+    root, body, trans, betas = _random_pose(rng, 4)
+    out = model(root, body, trans, betas)
+    d = load_model_dict(model.path)
+    J_reg, parents = d["J_regressor"].toarray(), d["kintree_table"][0].astype(int)
+    J_rest = J_reg @ (d["v_template"] + d["shapedirs"] @ betas)
+    R = out.rot_global.double().numpy()
+    expect = np.zeros((4, 24, 3))
+    expect[:, 0] = J_rest[0] + trans
+    for j in range(1, 24):
+        p = parents[j]
+        expect[:, j] = expect[:, p] + np.einsum("bij,j->bi", R[:, p], J_rest[j] - J_rest[p])
     assert np.abs(expect - out.joints.double().numpy()).max() < 1e-5
+    on_posed = np.einsum("jv,bvc->bjc", J_reg, out.vertices.double().numpy())
+    assert np.abs(on_posed - expect).max() > 1e-3  # the two conventions differ by millimetres
 
 
 def test_rest_joints_match_designed_skeleton(model):

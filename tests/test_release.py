@@ -17,6 +17,7 @@ from emdb_core.io.errors import InputFileError
 from emdb_core.evaluation.against_reference import reference_sequence
 from emdb_core.io.release_reader import load_sequence, sequence_roots
 from emdb_core.release.splits import SequenceFeatures, SplitConfig, choose_splits
+from emdb_core.release.compatibility import float_arrays
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 
 RNG = np.random.default_rng(3)
@@ -35,7 +36,10 @@ def _record(name: str, n: int = 8, emdb1: bool = False) -> dict:
 def test_record_round_trip_and_split_filter(tmp_path):
     for seq, flag in (("a_walk", True), ("b_sit", False)):
         write_emdb_pickle(tmp_path / "P3" / seq / f"P3_{seq}_data.pkl", _record(f"P3_{seq}", emdb1=flag))
+    # a folder still being written (staged under a hidden name) is not a sequence, as for glob.glob
+    write_emdb_pickle(tmp_path / ".staging" / ".c_run.tmp" / "P3_c_run_data.pkl", _record("P3_c_run"))
     assert [p.name for p in sequence_roots(tmp_path)] == ["a_walk", "b_sit"]
+    assert all(a.dtype == np.float32 for a in float_arrays(load_sequence(tmp_path / "P3" / "a_walk")).values())
     assert [p.name for p in sequence_roots(tmp_path, "emdb1")] == ["a_walk"]
     d = load_sequence(tmp_path / "P3" / "a_walk")
     assert list(d["bboxes"]["invalid_idxs"]) == [2, 5]

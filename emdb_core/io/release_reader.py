@@ -58,6 +58,8 @@ def sequence_roots(root: Path, split: str | None = None) -> list[Path]:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     roots = []
     for pkl in sorted(root.glob("*/*/*_data.pkl")):
+        if any(part.startswith(".") for part in pkl.relative_to(root).parts):
+            continue  # as glob.glob, which the public code uses: hidden folders (in-flight writes) are not sequences
         if split is None or load_sequence(pkl.parent)[split]:
             roots.append(pkl.parent)
     return roots
