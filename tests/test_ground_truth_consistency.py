@@ -23,7 +23,7 @@ def clean(tmp_path_factory):
 
 
 def test_clean_em_equals_virtual_sensors_of_ground_truth(clean):
-    seq = next(clean.out.glob("P0/seq*"))
+    seq = next(clean.out.glob("P0/[0-9][0-9]_*"))
     gt = read_emdb_pickle(next((clean.gt_out / "P0" / seq.name).glob("*_data.pkl")))
     truth = json.loads((clean.gt_out / "P0" / "truth.json").read_text())
     seq_truth = json.loads((clean.gt_out / "P0" / seq.name / "truth.json").read_text())
@@ -48,7 +48,7 @@ def test_clean_em_equals_virtual_sensors_of_ground_truth(clean):
 
 
 def test_clean_arkit_poses_are_the_true_camera(clean):
-    seq = next(clean.out.glob("P0/seq*"))
+    seq = next(clean.out.glob("P0/[0-9][0-9]_*"))
     gt = read_emdb_pickle(next((clean.gt_out / "P0" / seq.name).glob("*_data.pkl")))
     T_world_cam = gl_to_cv_pose(R3DReader(seq / "phone.r3d").meta.T_world_cam_gl)
     assert np.abs(invert_rigid(T_world_cam) - gt["camera"]["extrinsics"]).max() < 1e-6
@@ -56,7 +56,9 @@ def test_clean_arkit_poses_are_the_true_camera(clean):
 
 
 def test_paper_arkit_error_is_centimetres(sim):
-    for truth in sim.gt_out.glob("P0/seq*/truth.json"):
+    truths = sorted(sim.gt_out.glob("P0/[0-9][0-9]_*/truth.json"))
+    assert len(truths) == 2
+    for truth in truths:
         err = json.loads(truth.read_text())["arkit_position_error_m"]
         assert 0.005 < err < 0.06
     phone = json.loads((sim.gt_out / "P0" / "phone_tag_truth.json").read_text())

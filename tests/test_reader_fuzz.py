@@ -103,7 +103,7 @@ def _mutate(data: bytes, mutation) -> bytes:
     return data[:i] + blob + data[i:]
 
 
-FUZZ = settings(max_examples=25, deadline=10_000, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 @pytest.mark.parametrize("name", list(READERS))

@@ -12,7 +12,9 @@ from emdb_core.sync.resample import resample_to_frames
 
 
 def _seq(sim):
-    return sorted(sim.out.glob("P0/seq*"))
+    seqs = sorted(sim.out.glob("P0/[0-9][0-9]_*"))
+    assert len(seqs) == 2  # a pattern that matches nothing must not pass the tests below
+    return seqs
 
 
 def test_clock_offset_within_5ms(sim):
