@@ -166,6 +166,9 @@ def test_male_and_female_only_smpl_folders(pipeline, tmp_path, capsys):
     a = _evaluate(tmp_path, roots, preds, "emdb2", "--smpl-dir", str(smpl))["emdb2", "truth"][0].per_frame
     b = _evaluate(tmp_path, roots, preds, "emdb2")["emdb2", "truth"][0].per_frame
     assert a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)  # the same files, the same numbers
+    with pytest.raises(SystemExit) as exit_:  # world-frame predictions only: nothing to score on EMDB1
+        _evaluate(tmp_path, roots, preds, "emdb1")
+    assert exit_.value.code == 2 and "no camera-frame prediction of any emdb1 sequence" in capsys.readouterr().err
     folder = preds / "P0" / MOVING / HYBRIK_FOLDER
     folder.mkdir(parents=True)
     for i in range(data["n_frames"]):

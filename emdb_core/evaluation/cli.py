@@ -18,7 +18,7 @@ from pathlib import Path
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
 from emdb_core.body.model_files import ModelFileError
 from emdb_core.evaluation.results_table import to_table
-from emdb_core.evaluation.split_evaluation import evaluate_split, folder_sources, split_report
+from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.io.artefacts import write_table
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.release_reader import SPLITS, sequence_roots
@@ -67,6 +67,10 @@ def main(argv: list[str] | None = None) -> None:
             raise InputFileError(a.predictions, "no predictions found (project .npz layout or hybrIK-out folders)")
         model_for = functools.lru_cache(maxsize=None)(lambda gender: BodyModel(gender, a.smpl_dir or None))
         results, skipped = evaluate_split(a.split, folders, sources, model_for, not a.keep_trans)
+        if not results:
+            raise InputFileError(a.predictions, f"no {FRAME_OF_SPLIT[a.split]}-frame prediction of any {a.split} "
+                                                f"sequence ({len(skipped)} skipped; {a.split} needs "
+                                                f"frame='{FRAME_OF_SPLIT[a.split]}')")
     except (InputFileError, ModelFileError, ValueError) as exc:
         print(f"emdb-evaluate: error: {exc}", file=sys.stderr)
         raise SystemExit(2) from None
