@@ -10,11 +10,11 @@ import numpy as np
 
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.partitions import sequence_partitions
-from emdb_core.ingest.naming import split_sequence_key
 from emdb_assets.resources import CaptureRoots
 from emdb_core.evaluation.smpl_sequence import SmplSequence
 from emdb_core.fitting.result import BodyFit
 from emdb_core.ingest.inventory import sequence_meta
+from emdb_core.ingest.naming import split_sequence_key
 from emdb_core.io.artefacts import read_arrays
 
 # Calibration, sync, the fits, their evaluation and the accuracy report follow their inputs on

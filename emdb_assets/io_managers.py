@@ -23,9 +23,9 @@ import dagster as dg
 import pyarrow as pa
 
 from emdb_assets.partitions import subject_partitions
-from emdb_core.ingest.naming import check_subject, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.ingest.fingerprint import file_sha256
+from emdb_core.ingest.naming import check_subject, split_sequence_key
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
 
 FOLDER_KEY = "emdb/folder"

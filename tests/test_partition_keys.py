@@ -9,9 +9,9 @@ from hypothesis import given, settings, strategies as st
 
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.partitions import discovered, register
-from emdb_core.ingest.naming import NamingError, SEQUENCE_PATTERN, SUBJECT_PATTERN, check_subject, split_sequence_key
 from emdb_assets.sensors import raw_data_sensor
 from emdb_assets.resources import CaptureRoots
+from emdb_core.ingest.naming import NamingError, SEQUENCE_PATTERN, SUBJECT_PATTERN, check_subject, split_sequence_key
 
 HOSTILE = ["../P0", "P0/../../etc", "..", ".", "", "P0\x00", "/etc", "P0 ", "P0\n", "ü", "P0/seq", "~root", "P0\\..",
            "-P0", "P" * 65]

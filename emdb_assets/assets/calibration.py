@@ -15,13 +15,13 @@ from emdb_assets.artefacts import EAGER, input_aware_version, png_md
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
-from emdb_core.ingest.naming import split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import register_shape, triangulate_keypoints
 from emdb_core.calibration.source_offsets import SourceOffsets
 from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.ingest.naming import split_sequence_key
 from emdb_core.io.artefacts import arrays_digest, cached_arrays
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras

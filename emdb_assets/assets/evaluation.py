@@ -17,7 +17,6 @@ from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions, subject_partitions
-from emdb_core.ingest.naming import check_subject, sequence_key, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.calibration.rig import read_recording_meta
@@ -30,6 +29,7 @@ from emdb_core.evaluation.results_table import Results, from_table, merge, to_ta
 from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.ingest.fingerprint import folder_fingerprint
+from emdb_core.ingest.naming import check_subject, sequence_key, split_sequence_key
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_studio_cameras

@@ -18,7 +18,6 @@ from emdb_assets.assets.refinement import PRESET_KEY, emp_fit, stage3_fit
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
-from emdb_core.ingest.naming import sequence_key, split_sequence_key
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes, atomic_write_json
 from emdb_core.evaluation.smpl_sequence import pose
@@ -27,6 +26,7 @@ from emdb_core.evaluation.against_reference import reference_sequence
 from emdb_core.geometry.camera import project
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
+from emdb_core.ingest.naming import sequence_key, split_sequence_key
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.record3d import R3DReader

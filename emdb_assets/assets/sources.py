@@ -8,9 +8,9 @@ the subject's own sequences."""
 import dagster as dg
 
 from emdb_assets.partitions import sequence_partitions, subject_partitions
-from emdb_core.ingest.naming import check_subject, split_sequence_key
 from emdb_assets.resources import CaptureRoots
 from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.ingest.naming import check_subject, split_sequence_key
 
 SUBJECT_FOLDERS = ("studio", "calibration")
 
