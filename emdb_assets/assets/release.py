@@ -33,7 +33,7 @@ from emdb_core.io.record3d import R3DReader
 from emdb_core.release.compatibility import layout_problems
 from emdb_core.release.export import export_sequence, release_record
 from emdb_core.release.provenance import code_version
-from emdb_core.io.release_reader import load_sequence, sequence_roots
+from emdb_core.io.release_reader import SPLITS, load_sequence, sequence_roots
 from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 from emdb_core.release.visibility import mask_visibility
@@ -41,7 +41,6 @@ from emdb_core.render.plots import histogram_png
 
 RELEASED_FIT = emp_fit.key.to_user_string()
 PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
-SPLITS = ("emdb1", "emdb2")
 
 
 class SplitsConfig(dg.Config):
