@@ -1,6 +1,5 @@
 """Where each partition's artefacts and inputs live, and small readers shared by the asset modules."""
 
-import base64
 import hashlib
 from pathlib import Path
 
@@ -31,10 +30,6 @@ def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
     return {"raw": roots.raw / subject / sequence,
             "ground_truth": roots.ground_truth / subject / sequence / f"{subject}_{sequence}_data.pkl",
             "release": roots.release / subject / sequence}
-
-
-def png_md(png: bytes, alt: str) -> dg.MetadataValue:
-    return dg.MetadataValue.md(f"![{alt}](data:image/png;base64,{base64.b64encode(png).decode()})")
 
 
 def as_sequence(fit: BodyFit, gender: str) -> SmplSequence:
@@ -69,15 +64,18 @@ def location(roots: CaptureRoots, key: str) -> str:
 
 def input_aware_version(context: dg.AssetExecutionContext, *raw_fingerprints: str) -> dg.DataVersion:
     """The data version of an asset that reads partitioned raw sources: its code version, the
-    current data versions of its materialised inputs (same partition, or unpartitioned) and the
-    raw inputs' fingerprints. Dagster 1.13 leaves observations of partitioned sources out of its
+    current data versions of its materialised inputs (same partition, or unpartitioned), the latest
+    observed versions of its unpartitioned sources (the body model) and the raw inputs' fingerprints. Dagster 1.13 leaves observations of partitioned sources out of its
     own input versions, so without this a raw change would not reach anything downstream."""
     key = context.asset_key
     parts = [context.assets_def.code_versions_by_key.get(key) or ""]
     graph = context.job_def.asset_layer.asset_graph
     for dep in sorted(context.assets_def.asset_deps[key]):
         node = graph.get(dep)
-        if node.is_external:
+        if node.is_external:  # partitioned raw sources come in as fingerprints; unpartitioned ones as observed
+            if node.partitions_def is None:
+                seen = context.instance.fetch_observations(dg.AssetRecordsFilter(asset_key=dep), limit=1).records
+                parts.append(seen[0].asset_observation.tags.get(DATA_VERSION_TAG, "") if seen else "unobserved")
             continue
         partitions = [context.partition_key] if node.partitions_def is not None else None
         records = context.instance.fetch_materializations(dg.AssetRecordsFilter(asset_key=dep, asset_partitions=partitions),

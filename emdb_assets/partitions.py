@@ -34,6 +34,8 @@ from pathlib import Path
 
 import dagster as dg
 
+from emdb_core.body.model import SMPL_DIR_ENV, model_version
+from emdb_core.body.model_files import ModelFileError
 from emdb_core.ingest.inventory import discover_sequences
 from emdb_core.ingest.naming import NamingError, sequence_key
 
@@ -67,10 +69,25 @@ def register(instance: dg.DagsterInstance, raw_root: Path) -> tuple[list[str], l
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``emdb-register-partitions``: register the raw root's subjects and sequences and print them."""
-    ap = argparse.ArgumentParser(description=main.__doc__)
-    ap.add_argument("--raw-root", type=Path, default=Path(os.environ.get("EMDB_RAW_ROOT", "data/raw")))
+    """``emdb-register-partitions``: check the set-up (``DAGSTER_HOME``, the raw root, the body
+    model), register the raw root's subjects and sequences and print them. A bad set-up is one
+    line on stderr and exit code 2, before anything runs."""
+    ap = argparse.ArgumentParser(description=main.__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--raw-root", type=Path, default=Path(os.environ.get("EMDB_RAW_ROOT", "data/raw")),
+                    help="raw capture root (env EMDB_RAW_ROOT)")
+    ap.add_argument("--smpl-dir", default=os.environ.get(SMPL_DIR_ENV, ""),
+                    help=f"SMPL model folder (env {SMPL_DIR_ENV}; empty: the embedded procedural model)")
     a = ap.parse_args(argv)
+    home = os.environ.get("DAGSTER_HOME", "")
+    if not home or not Path(home).is_dir():
+        ap.exit(2, f"emdb-register-partitions: DAGSTER_HOME {'is not set' if not home else home + ' is not a folder'}; "
+                   "point it at the instance folder (scripts/demo.sh uses dagster_home/)\n")
+    if not a.raw_root.is_dir():
+        ap.exit(2, f"emdb-register-partitions: raw root {a.raw_root} not found (EMDB_RAW_ROOT or --raw-root)\n")
+    try:
+        model_version(a.smpl_dir or None)
+    except ModelFileError as exc:
+        ap.exit(2, f"emdb-register-partitions: {exc}\n")
     register(dg.DagsterInstance.get(), a.raw_root)
     subjects, sequences, rejected = discovered(a.raw_root)
     print("subjects:", " ".join(subjects))

@@ -10,7 +10,7 @@ from pathlib import Path
 import dagster as dg
 import torch
 
-from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
+from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, model_version, smpl_files
 from emdb_core.fitting.stage3.config import Stage3Config, preset
 
 
@@ -59,6 +59,21 @@ class BodyModelResource(dg.ConfigurableResource):
     smpl_dir: str = os.environ.get(SMPL_DIR_ENV, "")
     device: str = os.environ.get("EMDB_DEVICE", "cpu")
     torch_threads: int = int(os.environ.get("EMDB_TORCH_THREADS", "1"))
+
+    def setup_for_execution(self, context: dg.InitResourceContext) -> None:
+        """Refuse a folder without SMPL files before the step computes anything."""
+        if self.smpl_dir:
+            smpl_files(self.smpl_dir)
+
+    def version(self) -> str:
+        """The model's identity for data versions (:func:`~emdb_core.body.model.model_version`);
+        validates the SMPL files."""
+        return model_version(self.smpl_dir or None)
+
+    def describe(self) -> str:
+        """The model's identity and what it is, for reports: "procedural-v1 (the embedded ...)"."""
+        what = f"SMPL files in {self.smpl_dir}" if self.smpl_dir else "the embedded procedural SMPL-format model"
+        return f"{self.version()} ({what})"
 
     def load(self, gender: str = "neutral") -> BodyModel:
         if self.torch_threads > 0:

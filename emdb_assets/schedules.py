@@ -2,12 +2,7 @@
 
 import dagster as dg
 
-REPORTS = ["accuracy_report", "baseline_evaluation", "global_evaluation", "dataset_statistics"]
-
-nightly_reevaluation_job = dg.define_asset_job(
-    "nightly_reevaluation", selection=dg.AssetSelection.assets(*REPORTS),
-    description="Re-run the dataset-level evaluations and statistics (e.g. after new external predictions "
-                "arrived under EMDB_PREDICTIONS_ROOT).")
+from emdb_assets.jobs import nightly_reevaluation_job
 
 nightly_reevaluation = dg.ScheduleDefinition(
     name="nightly_reevaluation", job=nightly_reevaluation_job, cron_schedule="0 3 * * *", execution_timezone="UTC",

@@ -4,13 +4,18 @@
 # each sequence's release folder, then the release and its evaluations. Arguments pick levels
 # (rig subjects sequences reports releases dataset; default: all, in that order). A sequence's
 # chain runs through stage 3 and EMP (the stage 3 preset follows EMDB_DEVICE: "cpu" or "full").
-# Resumes: each call selects only what has no materialisation yet (emdb-pending), so after a crash
-# or a kill a second run does only the rest; EMDB_FORCE=1 rematerialises everything.
+# It first observes the raw sources and the body model (jobs observe_sources, observe_subject_sources),
+# then each call selects only what Dagster says is missing or stale, with what follows it
+# (emdb-pending): after a crash or a kill a second run does only the rest, and after a change of
+# raw files, code or EMDB_SMPL_DIR exactly what depends on it. EMDB_FORCE=1 rematerialises everything.
+# A bad set-up (DAGSTER_HOME, raw root, SMPL folder) stops it before anything runs, exit code 2.
 # EMDB_PARALLEL=N runs N partitions of a level at a time (default 1), each its own Dagster run.
 # Reads DAGSTER_HOME, EMDB_RAW_ROOT, EMDB_OUTPUT_ROOT, EMDB_GT_ROOT and EMDB_EXECUTOR
 # (emdb_assets/executors.py) from the environment; scripts/demo.sh sets them for the demo data.
 set -euo pipefail
-venv="$(cd "$(dirname "$0")/.." && pwd)/.venv/bin"
+root="$(cd "$(dirname "$0")/.." && pwd)"
+venv="$root/.venv/bin"
+cd "$root"  # dg finds the project (pyproject.toml) from here
 
 materialise() {  # materialise SELECTION [PARTITION]
   local select=$1 partition=${2:-}
@@ -21,7 +26,7 @@ materialise() {  # materialise SELECTION [PARTITION]
     echo "up to date: $1 ${partition}"
     return 0
   fi
-  "$venv/dagster" asset materialize -m emdb_assets.definitions --select "$select" ${partition:+--partition "$partition"}
+  "$venv/dg" launch --assets "$select" ${partition:+--partition "$partition"}
 }
 
 each() {  # each SELECTION KEY...: materialise SELECTION for every partition KEY, EMDB_PARALLEL runs at a time
@@ -41,6 +46,7 @@ each() {  # each SELECTION KEY...: materialise SELECTION for every partition KEY
 partitions=$("$venv/emdb-register-partitions")
 subjects=$(sed -n 's/^subjects: //p' <<<"$partitions")
 sequences=$(sed -n 's/^sequences: //p' <<<"$partitions")
+for job in observe_sources observe_subject_sources; do "$venv/dg" launch --job "$job"; done
 per_sequence='subject_shape,skin_to_sensor_offsets,synced_streams,stage1_fit,stage2_fit,stage2_fit_no_rec'
 per_sequence+=',stage2_fit_no_prior,stage2_smoothed,stage3_fit,emp_fit,sequence_evaluation'
 for level in ${*:-rig subjects sequences reports releases dataset}; do

@@ -44,8 +44,8 @@ def fitted(sim, tmp_path_factory):
     out = tmp_path_factory.mktemp("fit_outputs")
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
-    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out)),
-                                   BodyModelResource(torch_threads=2))
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out),
+                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, *stage2_fits,
               stage2_smoothed]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
@@ -57,6 +57,7 @@ def fitted(sim, tmp_path_factory):
         assert result.success
         events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
                        for e in result.get_asset_materialization_events()}
+        events[seq, "checks"] = {(e.asset_key.to_user_string(), e.check_name): e for e in result.get_asset_check_evaluations()}
     return out, events
 
 

@@ -8,8 +8,8 @@ import torch
 import trimesh
 
 from emdb_core.body import procedural
-from emdb_core.body.model import BodyModel
-from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_npz
+from emdb_core.body.model import BodyModel, model_version, smpl_files
+from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_npz, write_model_pkl
 from emdb_core.body.openpose import body25_from_body
 
 
@@ -150,6 +150,29 @@ def test_bad_model_file_is_named(tmp_path):
         BodyModel("neutral", tmp_path)
     with pytest.raises(ModelFileError, match="no SMPL file for gender 'female'"):
         BodyModel("female", tmp_path)
+
+
+def test_a_model_folder_is_versioned_by_content_and_a_bad_one_refused(model, tmp_path):
+    hint = r"smpl\.is\.tue\.mpg\.de"
+    with pytest.raises(ModelFileError, match=rf"missing: SMPL folder not found .*{hint}"):
+        smpl_files(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ModelFileError, match=rf"empty: no SMPL model file \(looked for SMPL_NEUTRAL.pkl.*{hint}"):
+        model_version(tmp_path / "empty")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "SMPL_MALE.pkl").write_bytes(b"not a pickle")
+    with pytest.raises(ModelFileError, match=rf"SMPL_MALE.pkl: cannot read body model.*{hint}"):
+        model_version(bad)
+    data = load_model_dict(model.path)
+    for name in ("a", "b", "c"):  # male and female only, as some SMPL releases ship
+        for gender in ("male", "female"):
+            scale = 1.01 if name == "c" and gender == "female" else 1.0
+            write_model_pkl(tmp_path / name / f"SMPL_{gender.upper()}.pkl", {**data, "v_template": scale * data["v_template"]})
+    assert set(smpl_files(tmp_path / "a")) == {"male", "female"}
+    assert model_version(tmp_path / "a") == model_version(tmp_path / "b") != model_version(tmp_path / "c")
+    assert model_version(tmp_path / "a").startswith("smpl-") and model_version(None) == f"procedural-v{procedural.GENERATOR_VERSION}"
+    assert BodyModel("female", tmp_path / "c").describe().startswith("smpl SMPL_FEMALE.pkl (sha256 ")
 
 
 def test_body25_landmarks(model):

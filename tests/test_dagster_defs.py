@@ -17,7 +17,6 @@ def test_raw_assets_materialise_on_simulated_root(sim, tmp_path):
     assert mats["raw_capture_inventory"].metadata["sequences"].value == 2
     rows = json.loads((tmp_path / "out" / "raw_capture_inventory.json").read_text())
     assert [r["n_frames"] for r in rows] == [150, 150] and rows[0]["em_sensors"] == 12
-    assert mats["demo_frame_preview"].metadata["body_model"].value == "procedural"
     assert list((tmp_path / "out" / "previews").glob("*.png"))
 
 

@@ -48,7 +48,7 @@ def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory
             runs = instance.get_runs()
             logs = [e for r in runs for e in instance.all_logs(r.run_id)]
     assert storage == "PostgresRunStorage"
-    assert len(runs) == 6 and all(r.status == dg.DagsterRunStatus.SUCCESS for r in runs)  # scripts/materialise.sh
+    assert len(runs) == 8 and all(r.status == dg.DagsterRunStatus.SUCCESS for r in runs)  # 2 observations, 6 levels
     kinds = [e.dagster_event.event_type for e in logs if e.dagster_event]
     submitted = [e.message for e in logs if e.dagster_event and e.dagster_event.event_type ==
                  dg.DagsterEventType.STEP_WORKER_STARTING]

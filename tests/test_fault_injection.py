@@ -21,7 +21,6 @@ from conftest import run_sim
 from emdb_assets.assets.calibration import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.pending import missing_assets
 from emdb_assets.resources import CaptureRoots
 from emdb_core.io import artefacts
 from emdb_core.io.artefacts import read_arrays, write_arrays
@@ -44,6 +43,12 @@ def dying(fh, **arrays):
 artefacts.np.savez = dying
 artefacts.write_arrays(sys.argv[1], {"x": np.arange(2_000_000.0)})
 """
+
+
+def missing_assets(instance: dg.DagsterInstance, assets: list[str], partition: str) -> list[str]:
+    """The names in ``assets`` without a materialisation of ``partition``."""
+    return [name for name in assets if not instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[partition]), limit=1).records]
 
 
 def _temporaries(folder: Path) -> list[str]:
@@ -127,9 +132,10 @@ def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
     venv = REPO / ".venv" / "bin"
     subprocess.run([venv / "emdb-register-partitions"], env=env, check=True, capture_output=True)
     key = "P0_00_arm_rotations"
-    cli = [str(venv / "dagster"), "asset", "materialize", "-m", "emdb_assets.definitions"]
-    subprocess.run([*cli, "--select", "em_source_offsets"], env=env, cwd=REPO, check=True, capture_output=True)
-    run = subprocess.Popen([*cli, "--select", ",".join(CHAIN), "--partition", key], env=env, cwd=REPO,
+    cli = [str(venv / "dg"), "launch"]
+    subprocess.run([*cli, "--job", "observe_sources"], env=env, cwd=REPO, check=True, capture_output=True)
+    subprocess.run([*cli, "--assets", "em_source_offsets"], env=env, cwd=REPO, check=True, capture_output=True)
+    run = subprocess.Popen([*cli, "--assets", ",".join(CHAIN), "--partition", key], env=env, cwd=REPO,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     with dg.DagsterInstance.from_config(str(home)) as instance:
         deadline = time.monotonic() + 600

@@ -81,6 +81,27 @@ def test_fit_metadata(fitted):
     assert meta["stage2_fit"]["seconds_per_frame"].value > 0 and meta["stage1_fit"]["evaluations"].value > 0
 
 
+def test_every_fit_passes_its_checks_with_room_and_names_its_body_model(fitted):
+    _, events = fitted
+    for seq in (STUDIO, MOVING):
+        checks = {(n, c): e for (n, c), e in events[seq, "checks"].items() if n in FITS}
+        assert {n for n, _ in checks} == set(FITS)
+        assert all(e.passed for e in checks.values()), [k for k, e in checks.items() if not e.passed]
+        for name in FITS:
+            meta = events[seq][name]
+            assert meta["failed_blocking_checks"].value == "none"
+            assert meta["body_model"].value.startswith("procedural PROCEDURAL_MALE_v")
+        world = [checks[n, "near_depth_points"].metadata for n in FITS if n != "stage1_fit"]
+        assert all(m["median_distance_mm"].value < 30 and m["share_within_bound"].value == 1.0 for m in world)
+        assert "near_depth_points" not in {c for n, c in checks if n == "stage1_fit"}  # EM-local: no depth
+        if seq == STUDIO:  # with ground truth: MPJPE-PA under the paper's figure of each fit
+            accuracy = {n: checks[n, "studio_accuracy"].metadata for n in FITS}
+            assert all(m["mpjpe_pa_mm"].value < m["paper_mpjpe_pa_mm"].value for m in accuracy.values())
+            assert accuracy["stage2_fit_no_prior"]["paper_mpjpe_pa_mm"].value == 35.4
+        steps = [checks[n, "finite_and_bounded"].metadata["max_root_step_m"].value for n in FITS]
+        assert max(steps) < 0.2
+
+
 def test_offsets_of_other_sensors_are_rejected(sim, fitted, tmp_path):
     out, _ = fitted
     art = out / "P0" / STUDIO
@@ -108,7 +129,10 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
     assert s1["fast"].objective <= s1["paper"].objective
     inputs = whole.clip(0, n)
     s1_clip = BodyFit(*(getattr(s1["fast"], k)[:n] for k in ("poses_root", "poses_body", "trans")), whole.betas, "em")
-    s2 = {m: fit_stage2(sensors, inputs, s1_clip, Stage2Config(mode=m)) for m in ("paper", "fast")}
+    logged = {"paper": [], "fast": []}
+    s2 = {m: fit_stage2(sensors, inputs, s1_clip, Stage2Config(mode=m), logged[m].append) for m in ("paper", "fast")}
+    assert [line.split(" in ")[0] for line in logged["paper"]] == ["stage 2: 10/12 frames", "stage 2: 12/12 frames"]
+    assert logged["fast"][-1].startswith("stage 2: 12/12 frames in ")  # one batch of 64 frames at most
     assert s2["fast"].objective <= s2["paper"].objective * (1 + 1e-3)
     gt = read_emdb_pickle(sim.gt_out / "P0" / STUDIO / f"P0_{STUDIO}_data.pkl")
     g = numpy_forward(sensors.model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")), gt["smpl"]["betas"])

@@ -9,6 +9,8 @@ import torch
 import trimesh
 
 from emdb_core.body.model import BodyModel
+from emdb_core.body.skeleton import JOINT
+from emdb_core.fitting import checks
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
@@ -121,3 +123,50 @@ def test_smoothing_keeps_smooth_motion_and_removes_noise():
     assert residual(smooth_fit(noisy)) < 0.7 * residual(noisy)
     with pytest.raises(ValueError, match="window"):
         smooth_fit(BodyFit(root[:5], body[:5], trans[:5], np.zeros(10), "world"))
+
+
+def _still_fit(T: int = 30, **energies) -> BodyFit:
+    return BodyFit(np.zeros((T, 3)), np.zeros((T, 69)), np.zeros((T, 3)), np.zeros(10), "world",
+                   {k: np.asarray(v, float) for k, v in energies.items()})
+
+
+def test_fit_checks_pass_a_still_fit_and_name_what_diverged():
+    T = 30
+    assert checks.finite_and_bounded(_still_fit(T, pcl=np.full(T, 1.0)), "stage2").passed
+    nan = _still_fit(T)
+    nan.poses_body[4, 7] = np.nan
+    assert checks.finite_and_bounded(nan, "stage2").figures["finite"] == "False"
+    flying = _still_fit(T)
+    flying.trans[:, 2] = 0.6 * np.arange(T)  # 18 m/s
+    result = checks.finite_and_bounded(flying, "stage2")
+    assert not result.passed and result.figures["max_root_step_m"] == pytest.approx(0.6)
+    hot = checks.finite_and_bounded(_still_fit(T, rec=np.r_[np.zeros(T - 2), 0.2, 0.05]), "stage1")
+    assert not hot.passed and hot.figures["frames_over_bound"] == 1 and hot.figures["max_frame_energy"] == 0.2
+
+
+def test_joint_limit_check_counts_frames_beyond_e_bp_box():
+    fit = _still_fit(100)
+    knee = 3 * (JOINT["left_knee"] - 1)  # flexion about x, box (-0.1, 2.6)
+    fit.poses_body[:2, knee] = 2.6 + 0.15  # beyond the box by more than the tolerance
+    fit.poses_body[2, knee] = 2.6 + 0.05  # within the tolerance
+    excess = checks.joint_limit_excess_rad(fit.poses_body)
+    assert excess[:2, 0] == pytest.approx(0.15) and excess[2, 0] == pytest.approx(0.05) and excess[3:].max() == 0
+    result = checks.within_joint_limits(fit)
+    assert result.passed and result.figures["frames_violating"] == 2 and result.figures["violations_left_knee"] == 2
+    fit.poses_body[:3, 3 * (JOINT["right_elbow"] - 1) + 1] = -0.5  # elbow hyperextended, box (-0.1, 2.8) on y
+    assert not checks.within_joint_limits(fit).passed  # 3 of 100 frames > 2 %
+
+
+def test_depth_check_measures_point_to_body_distance():
+    rng = np.random.default_rng(0)
+    verts = rng.normal(size=(4, 500, 3))
+    pts = np.zeros((4, 50, 3))
+    pts[:, :40] = verts[:, :40]
+    counts = np.array([40, 40, 0, 40])
+    pts[3, :40] = verts[3, :40] + [10.0, 0.0, 0.0]  # a frame whose body left its points
+    d = checks.depth_distances_m(verts, pts, counts)
+    assert d[0] == d[1] == 0.0 and np.isnan(d[2]) and d[3] > 5.0
+    result = checks.near_depth_points(d)
+    assert not result.passed and result.figures["frames_with_points"] == 3
+    assert result.figures["share_within_bound"] == pytest.approx(2 / 3)
+    assert checks.near_depth_points(d[:3]).passed

@@ -10,6 +10,7 @@ import json
 import warnings
 
 import dagster as dg
+import numpy as np
 import pytest
 from conftest import run_sim
 from dagster._core.definitions.data_version import StaleStatus
@@ -21,13 +22,20 @@ from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_off
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import FIT_ASSETS, stage2_smoothed
 from emdb_assets.assets.refinement import REFINEMENT_ASSETS
-from emdb_assets.assets.sources import raw_ground_truth, raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.assets import fitting
+from emdb_assets.assets.fitting import stage2_fits
+from emdb_assets.assets.release import RELEASE_CHAIN
+from emdb_assets.assets.sources import body_model_files, raw_ground_truth, raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.fit_checks import release_gate
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_core.body.model import procedural_model_path
+from emdb_core.body.model_files import load_model_dict, write_model_pkl
+from emdb_core.fitting.result import BodyFit
 
 pytestmark = pytest.mark.filterwarnings("ignore:Property `OpDefinition.version` is deprecated:DeprecationWarning")
 
-SOURCES = [raw_rig_recording, raw_subject_studio, raw_sequence, raw_ground_truth]
+SOURCES = [body_model_files, raw_rig_recording, raw_subject_studio, raw_sequence, raw_ground_truth]
 PER_SEQUENCE = [subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, *REFINEMENT_ASSETS, sequence_evaluation]
 
 
@@ -118,3 +126,50 @@ def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineag
     assert waves[0] == {("stage2_smoothed", k) for k in keys}
     assert rerun == ({(n, k) for n in ("stage2_smoothed", "sequence_evaluation") for k in keys}
                      | {("accuracy_report", None)})
+
+
+def _latest(instance, name: str, key: str | None = None):
+    records = instance.fetch_materializations(dg.AssetRecordsFilter(
+        asset_key=dg.AssetKey(name), asset_partitions=[key] if key else None), limit=1).records
+    return records[0].asset_materialization.metadata
+
+
+def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_path):
+    _, instance, resources, assets, keys = lineage
+    _rerun_until_fresh(instance, resources, assets, keys)  # the code-version test above left its bump behind
+    smpl = tmp_path / "smpl"
+    for gender in ("male", "female"):  # the subjects' genders; as some SMPL releases, no neutral model
+        data = load_model_dict(procedural_model_path(gender))
+        write_model_pkl(smpl / f"SMPL_{gender.upper()}.pkl", {**data, "v_template": 1.02 * data["v_template"]})
+    switched = {**resources, "body_model": BodyModelResource(smpl_dir=str(smpl), torch_threads=2)}
+    assert observe(SOURCES, instance=instance, resources=switched).success
+    waves, rerun = _rerun_until_fresh(instance, switched, assets, keys)
+    posing = [subject_shape, skin_to_sensor_offsets, fitting.stage1_fit, *stage2_fits, sequence_evaluation]
+    assert waves[0] == {(_name(a), k) for a in posing for k in keys}  # what reads the body model itself
+    assert rerun == ({(_name(a), k) for a in PER_SEQUENCE if a is not synced_streams for k in keys}
+                     | {("accuracy_report", None)})  # and what follows them; not the sync, not the rig
+    assert _latest(instance, "emp_fit", keys[1])["body_model"].value.startswith("smpl SMPL_FEMALE.pkl (sha256 ")
+    assert _latest(instance, "accuracy_report")["body_model"].value.endswith(f"(SMPL files in {smpl})")
+
+
+def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage, monkeypatch):
+    """Runs last: it leaves a diverged stage 2 behind in the module's instance."""
+    _, instance, resources, assets, keys = lineage
+
+    def diverged(sensors, inputs, stage1, cfg) -> BodyFit:  # flies off at 30 m/s, its energy far out of bounds
+        T = stage1.n_frames
+        return BodyFit(stage1.poses_root, stage1.poses_body, stage1.trans + np.outer(np.arange(T), [0.0, 0.0, 1.0]),
+                       stage1.betas, "world", {"pcl": np.full(T, 50.0)}, {"seconds": 0.0})
+
+    monkeypatch.setattr(fitting, "fit_stage2", diverged)
+    key = keys[1]
+    result = dg.materialize(assets, selection=[stage2_fits[0], stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation],
+                            partition_key=key, resources=resources, instance=instance, raise_on_error=False)
+    assert not result.success
+    checks = {e.check_name: e.passed for e in result.get_asset_check_evaluations() if e.asset_key == stage2_fits[0].key}
+    assert checks == {"finite_and_bounded": False, "within_joint_limits": True, "near_depth_points": False,
+                      "studio_accuracy": True}  # per-frame Procrustes forgives the flight: not blocking
+    assert [e.asset_key.to_user_string() for e in result.get_asset_materialization_events()] == ["stage2_fit"]
+    with pytest.raises(dg.Failure, match=f"{key} is not released.*stage2_fit: finite_and_bounded, near_depth_points"):
+        release_gate(instance, key, RELEASE_CHAIN)
+    release_gate(instance, keys[0], RELEASE_CHAIN)  # the other sequence's fits passed theirs

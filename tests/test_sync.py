@@ -28,18 +28,13 @@ def test_clock_offset_within_5ms(sim):
     assert np.median(errs) <= 0.005 and max(errs) <= 1 / 30, errs
 
 
-def test_clap_plot_shows_both_signals(sim):
-    import cv2
-
-    from emdb_core.sync.streams import clap_plot_png, sync_sequence
+def test_clap_signals_align_on_the_phone_clock(sim):
+    from emdb_core.sync.streams import clap_signals, sync_sequence
 
     streams = sync_sequence(_seq(sim)[0])
-    img = cv2.imdecode(np.frombuffer(clap_plot_png(streams), np.uint8), cv2.IMREAD_COLOR)
-    assert img.shape == (240, 640, 3)
-    blue = (img[..., 0] > 150) & (img[..., 2] < 100)
-    red = (img[..., 2] > 150) & (img[..., 0] < 100)
-    peak_col = lambda m: np.nonzero(m[28:40].any(axis=0))[0].mean()  # noqa: E731  top rows: the peaks
-    assert abs(peak_col(blue) - peak_col(red)) < 8  # aligned within 8 px of 640 (0.8 s span)
+    (t_audio, audio), (t_em, em) = clap_signals(streams)
+    assert max(abs(t_audio - streams.sync.audio.time_s).max(), abs(t_em - streams.sync.audio.time_s).max()) < 0.4
+    assert abs(t_audio[np.argmax(audio)] - t_em[np.argmax(em)]) < 0.05  # the two peaks within 50 ms
     assert streams.keypoints.keypoints.shape == (150, 25, 3)
 
 

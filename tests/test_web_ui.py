@@ -4,7 +4,9 @@ materialisation's metadata. The server listens on loopback only."""
 
 from __future__ import annotations
 
+import base64
 import json
+import pickle
 import os
 import shutil
 import signal
@@ -78,7 +80,7 @@ def webserver(sim, tmp_path_factory) -> Iterator[str]:
 def page(webserver) -> Iterator[Page]:
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        yield browser.new_page(viewport={"width": 3000, "height": 3000})  # the whole fitting group
+        yield browser.new_page(viewport={"width": 4000, "height": 4000})  # the whole fitting group, checks included
         browser.close()
 
 
@@ -117,3 +119,26 @@ def listening_addresses(port: int) -> set[str]:
 
 def test_webserver_listens_on_loopback_only(webserver):
     assert listening_addresses(int(webserver.rsplit(":", 1)[1])) == {"127.0.0.1"}
+
+
+def test_chromium_plays_the_release_video(pipeline):
+    """The release video is H.264 that a browser's video element plays through: its duration and
+    decoded frame count read back in Chromium equal the sequence's."""
+    roots, _, _ = pipeline
+    video = roots.release / "P0" / "01_jog_circle" / "P0_01_jog_circle_video.mp4"
+    with open(roots.release / "P0" / "01_jog_circle" / "P0_01_jog_circle_data.pkl", "rb") as fh:
+        n = pickle.load(fh)["n_frames"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        page = browser.new_page()
+        page.set_content("<video id=v muted></video>")
+        assert page.evaluate("v.canPlayType('video/mp4; codecs=\"avc1.640016\"')") == "probably"
+        played = page.evaluate("""async (data) => {
+            v.src = 'data:video/mp4;base64,' + data;
+            await new Promise((ok, bad) => { v.onloadedmetadata = ok; v.onerror = () => bad(v.error.message); });
+            await new Promise(ok => { v.onended = ok; v.playbackRate = 4; v.play(); });
+            return {duration: v.duration, frames: v.getVideoPlaybackQuality().totalVideoFrames, width: v.videoWidth}; }""",
+                               base64.b64encode(video.read_bytes()).decode())
+        browser.close()
+    assert played["frames"] == n and abs(played["duration"] - n / 30.0) < 1e-6
+    assert played["width"] == 2 * 160  # the RGB beside the overlay, at the capture's width

@@ -10,23 +10,25 @@ import json
 import dagster as dg
 import numpy as np
 
-from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio, subject_fingerprint
-from emdb_assets.artefacts import EAGER, input_aware_version, png_md
+from emdb_assets.assets.sources import (body_model_files, raw_rig_recording, raw_sequence, raw_subject_studio,
+                                        subject_fingerprint)
+from emdb_assets.artefacts import EAGER, input_aware_version
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.metadata import markdown_table
+from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import register_shape, triangulate_keypoints
 from emdb_core.calibration.source_offsets import SourceOffsets
-from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.ingest.naming import split_sequence_key
 from emdb_core.io.artefacts import arrays_digest, cached_arrays
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
-from emdb_core.sync.streams import clap_plot_png, sync_sequence
+from emdb_core.render.plots import twin_plot_png
+from emdb_core.sync.streams import SyncedStreams, clap_signals, sync_sequence
 
 
 @dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording], automation_condition=EAGER,
@@ -61,7 +63,7 @@ def cache_key(*parts: str) -> str:
 
 
 @dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
-          deps=[raw_subject_studio], automation_condition=EAGER,
+          deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource):
     """β of the sequence's subject, registered to the A-pose scan (3D keypoints, then the two-sided
@@ -78,14 +80,14 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
         kp3d = triangulate_keypoints(cams, [read_openpose_frame(studio / "scan_keypoints" / c.name / frame_name(0))[0]
                                             for c in cams])
         scan = read_mesh(studio / "scan.ply")
-        fit = register_shape(model, np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d)
+        fit = register_shape(model, np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d, log=context.log.info)
         return {"betas": fit.betas, "gender": np.asarray(gender), "poses_root": fit.poses_root,
                 "poses_body": fit.poses_body, "trans": fit.trans,
                 "residuals_m": np.array([fit.keypoint_rms_m, fit.scan_to_model_m, fit.model_to_scan_m]),
                 "keypoints_used": np.asarray(fit.n_keypoints)}
 
     raw = subject_fingerprint(roots, subject)
-    key = cache_key("subject_shape", SHAPE_VERSION, raw, file_sha256(model.path))
+    key = cache_key("subject_shape", SHAPE_VERSION, raw, model.sha256)
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "subject_shape.npz", key, compute)
     kp_rms, scan_to_model, model_to_scan = (float(x) for x in a["residuals_m"])
     # bounds from the capture bench: a detector's keypoints sit 3-5 cm off SMPL's joints, and 10 betas
@@ -102,7 +104,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
-          deps=[raw_subject_studio], automation_condition=EAGER,
+          deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                            subject_shape: dict, em_source_offsets: SourceOffsets):
@@ -121,7 +123,7 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
 
     raw = subject_fingerprint(roots, subject)
     key = cache_key("skin_to_sensor_offsets", OFFSETS_VERSION, raw, arrays_digest(shape), arrays_digest(rig.arrays()),
-                    file_sha256(model.path))
+                    model.sha256)
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "skin_to_sensor_offsets.npz", key, compute)
     ok = float(np.median(a["pos_rms_m"])) < 0.03 and bool(np.all(a["n_frames"] >= 3))
     rows = [[str(n), 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(d), int(k)]
@@ -131,6 +133,13 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
         metadata={"subject": subject, "reused": reused, "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows)},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=ok, metadata={
             "median_position_residual_mm": 1000 * float(np.median(a["pos_rms_m"]))})])
+
+
+def clap_png(streams: SyncedStreams) -> bytes:
+    """The audio envelope and the EM kink score around the clap on the phone clock."""
+    (t_audio, audio), (t_em, em) = clap_signals(streams)
+    return twin_plot_png((t_audio, audio, "audio envelope"), (t_em, em, "EM wrist kink score"),
+                         "clap, EM shifted by the clock offset", "phone clock [s]", "audio envelope", "EM kink score")
 
 
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
@@ -151,6 +160,6 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
                   "keypoint_frames_with_several_people": streams.keypoints.choices,
                   "keypoint_frames_without_detection": streams.keypoints.empty,
                   "frames": len(streams.em.frame_times_s),
-                  "clap_alignment": png_md(clap_plot_png(streams), "clap")},
+                  "clap_alignment": png_md(clap_png(streams), "clap")},
         check_results=[dg.AssetCheckResult(check_name="clap_and_packets", passed=bool(ok), metadata={
             "clap_confidence": streams.sync.confidence, "missing_fraction": missing})])

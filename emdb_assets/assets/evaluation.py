@@ -10,12 +10,12 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.artefacts import EAGER, fit_exists, fit_sequence, input_aware_version, location, png_md, sequence_paths
+from emdb_assets.artefacts import EAGER, fit_exists, fit_sequence, input_aware_version, location, sequence_paths
 from emdb_assets.assets.refinement import EVALUATED_FITS, FIT_NAMES
 from emdb_assets.assets.release import RELEASED_FIT, split_members
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.assets.sources import raw_ground_truth, raw_phone_tag
-from emdb_assets.metadata import markdown_table
+from emdb_assets.assets.sources import body_model_files, raw_ground_truth, raw_phone_tag
+from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
@@ -26,7 +26,7 @@ from emdb_core.evaluation.phone_alignment import align_phone_to_tag
 from emdb_core.evaluation.protocols import pooled
 from emdb_core.evaluation.report import TABLE1_METRICS, TABLE1_PAPER, paper_table
 from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
-from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
+from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.ingest.naming import check_subject, sequence_key, split_sequence_key
@@ -34,10 +34,8 @@ from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_studio_cameras
 from emdb_core.io.release_reader import load_sequence
-from emdb_core.render.plots import line_plot_png, top_down_png
+from emdb_core.render.plots import GROUND_TRUTH, line_plot_png, top_down_png
 
-COLOURS = [(0, 120, 220), (0, 0, 200), (160, 0, 160), (0, 140, 140), (0, 150, 0), (200, 80, 0), (220, 0, 0), (120, 120, 120)]
-GT_COLOUR = (0, 0, 0)
 
 
 def summary_rows(results: Results, methods: list[str]) -> list[list]:
@@ -57,7 +55,7 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
 
 
 @dg.asset(group_name="evaluation", code_version="3", partitions_def=sequence_partitions,
-          deps=[raw_ground_truth, *EVALUATED_FITS], automation_condition=EAGER, io_manager_key="table_io_manager")
+          deps=[raw_ground_truth, body_model_files, *EVALUATED_FITS], automation_condition=EAGER, io_manager_key="table_io_manager")
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                         subject_shape: dict) -> dg.MaterializeResult:
     """Every fit of the sequence that exists (stages 1 and 2, the ablations, stage 2 smoothed,
@@ -79,17 +77,17 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, 
     context.log.info(f"{key}: evaluated {len(fits)} fits on {int(ref['good_frames_mask'].sum())} good frames")
     good = ref["good_frames_mask"]
     curves = []
-    for k, name in enumerate(fits):
+    for name in fits:
         err = results["accuracy", name][0].per_frame["mpjpe_pa_mm"]
-        curves.append((np.arange(len(err)), err, COLOURS[k], name))
+        curves.append((np.arange(len(err)), err, name))
     ground_xz = lambda seq: pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]  # noqa: E731
-    paths = [(ground_xz(reference_sequence(ref)[0]), GT_COLOUR, "ground truth")]
-    paths += [(ground_xz(fits[name]), COLOURS[k + 1], name) for k, name in enumerate(("stage2_fit", RELEASED_FIT))
+    paths = [(ground_xz(reference_sequence(ref)[0]), GROUND_TRUTH)]
+    paths += [(ground_xz(fits[name]), name) for name in ("stage2_fit", RELEASED_FIT)
               if name in fits]
     return dg.MaterializeResult(value=to_table(results), data_version=version, metadata={
-        "good_frames": int(good.sum()),
+        "good_frames": int(good.sum()), "body_model": body_model.describe(),
         "fits": ", ".join(fits), "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
-        "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame [mm]", "frame", shared_y=True),
+        "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame", "good frame", "MPJPE-PA [mm]"),
                                      "MPJPE-PA per frame"),
         "root_trajectory_top_down": png_md(top_down_png(paths, "root, world x-z"), "trajectories")})
 
@@ -99,7 +97,7 @@ REPORTS = {FOLDER_KEY: "reports"}
 
 @dg.asset(group_name="evaluation", code_version="1", automation_condition=EAGER, io_manager_key="table_io_manager",
           metadata=REPORTS)
-def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots,
+def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                     sequence_evaluation: dict[str, pa.Table]) -> dg.MaterializeResult:
     """Paper Table 1: MPJPE-PA, MPJAE-PA and jitter of every stage on all studio (MVS) sequences
     with ground truth, pooled over their good frames, with the paper's figures beside. The table
@@ -110,13 +108,12 @@ def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots,
     frames = sum(len(r.per_frame["mpjpe_pa_mm"]) for r in results.get(("accuracy", FIT_NAMES[0]), []))
     md = paper_table("Accuracy against the studio ground truth (paper Table 1)", TABLE1_METRICS, ours, TABLE1_PAPER,
                      f"{n_seq} studio sequences, {frames} frames. Ground truth: the capture simulator's, in the role "
-                     "of the paper's multi-view studio. Body model: the embedded procedural SMPL-format model "
-                     "unless real SMPL files are configured.")
+                     f"of the paper's multi-view studio. Body model: {body_model.describe()}.")
     out = roots.reports / "accuracy_report.md"
     atomic_write_bytes(out, md.encode())
     context.log.info("\n" + md)
     return dg.MaterializeResult(value=to_table(results), metadata={
-        "report": dg.MetadataValue.md(md), "sequences": n_seq, "frames": frames,
+        "report": dg.MetadataValue.md(md), "sequences": n_seq, "frames": frames, "body_model": body_model.describe(),
         "markdown": dg.MetadataValue.path(str(out))})
 
 
@@ -129,11 +126,12 @@ class SplitEvaluationConfig(dg.Config):
     ignore_trans: bool = True
 
 
-def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, model_for: ModelFor,
+def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                       config: SplitEvaluationConfig, split: str, members: list[str]) -> dg.MaterializeResult:
     """:func:`emdb_core.evaluation.split_evaluation.evaluate_split` on the ``members`` of ``split``
     for our world fits (moved into the phone's cameras for EMDB1) and every external method under
     ``roots.predictions``; the report goes to ``reports/`` and the metadata."""
+    model_for = body_model.loader()
     if config.reference not in ("release", "ground_truth"):
         raise ValueError(f"reference must be 'release' or 'ground_truth', got {config.reference!r}")
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
@@ -158,27 +156,27 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, mo
     context.log.info("\n" + md)
     return dg.MaterializeResult(value=to_table(results), metadata={
         "report": dg.MetadataValue.md(md), "reference": config.reference, "methods": sorted({m for _, m in results}),
-        "skipped": len(skipped), "markdown": dg.MetadataValue.path(str(report))})
+        "skipped": len(skipped), "body_model": body_model.describe(), "markdown": dg.MetadataValue.path(str(report))})
 
 
-@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", body_model_files, *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                         body_model: BodyModelResource, emdb1_split: pa.Table) -> dg.MaterializeResult:
     """Paper Table 3: camera-relative MPJPE, MVE, MPJAE (each also PA) and jitter on EMDB1 for our
     fits and any external method's camera-frame predictions (project ``.npz`` or HybrIK layout);
     the same code as ``emdb-evaluate --split emdb1``."""
-    return _split_evaluation(context, roots, body_model.loader(), config, "emdb1", split_members(emdb1_split))
+    return _split_evaluation(context, roots, body_model, config, "emdb1", split_members(emdb1_split))
 
 
-@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", body_model_files, *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                       body_model: BodyModelResource, emdb2_split: pa.Table) -> dg.MaterializeResult:
     """Global trajectories on EMDB2, both protocols (GLAMR 10 s windows; WHAM-style 100-frame
     chunks with RTE and foot sliding), root-trajectory error and loop drift; the same code as
     ``emdb-evaluate --split emdb2``."""
-    return _split_evaluation(context, roots, body_model.loader(), config, "emdb2", split_members(emdb2_split))
+    return _split_evaluation(context, roots, body_model, config, "emdb2", split_members(emdb2_split))
 
 
 @dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_phone_tag])
@@ -208,6 +206,6 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
         "position_error_cm": f"{100 * a.pos_err_m.mean():.2f} ± {100 * a.pos_err_m.std():.2f} (paper 1.8 ± 0.9)",
         "rotation_error_deg": f"{a.rot_err_deg.mean():.2f} ± {a.rot_err_deg.std():.2f} (paper 0.4 ± 0.2)",
         "position_error_mean_m": float(a.pos_err_m.mean()), "rotation_error_mean_deg": float(a.rot_err_deg.mean()),
-        "tracks_top_down": png_md(top_down_png([(tag_world[:, [0, 2]], GT_COLOUR, "Apriltag (studio)"),
-                                                (phone_world[:, [0, 2]], COLOURS[1], "ARKit, aligned")],
+        "tracks_top_down": png_md(top_down_png([(tag_world[:, [0, 2]], GROUND_TRUTH + " (studio's Apriltag)"),
+                                                (phone_world[:, [0, 2]], "ARKit, aligned")],
                                                "phone, studio x-z"), "phone tracks")})

@@ -7,10 +7,13 @@ and stage 1 come in as inputs.
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import EAGER, png_md, sequence_paths
-from emdb_assets.metadata import markdown_table
+from emdb_assets.artefacts import EAGER, sequence_paths
+from emdb_assets.assets.sources import body_model_files
+from emdb_assets.fit_checks import FAILED_KEY, check_outputs, fit_check_specs, fit_checks
+from emdb_assets.metadata import markdown_table, overlay_md, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.body.model import BodyModel
 from emdb_core.fitting.inputs import sequence_inputs
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
@@ -19,7 +22,6 @@ from emdb_core.fitting.stage2 import Stage2Config, ablation, fit_stage2
 from emdb_core.render.plots import line_plot_png
 from emdb_core.sensors.body_sensors import BodySensors
 
-TERM_COLOURS = {"rec": (200, 80, 0), "bp": (0, 140, 0), "2d": (0, 0, 200), "pcl": (160, 0, 160), "prior": (0, 140, 140)}
 
 
 class FitConfig(dg.Config):
@@ -30,28 +32,51 @@ class FitConfig(dg.Config):
 
 
 def _fit_metadata(fit: BodyFit, title: str) -> dict:
-    """Energies per term, solver facts and a plot of the per-frame terms."""
+    """Energies per term, solver facts and a plot of the per-frame terms (fits with energies)."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
     frames = np.arange(fit.n_frames)
-    series = [(frames, v, TERM_COLOURS[k], k) for k, v in fit.energies.items() if np.ptp(v) > 0]
+    series = [(frames, v, k) for k, v in fit.energies.items() if np.ptp(v) > 0]
     meta = {"frames": fit.n_frames, "objective": fit.objective,
             "energies": markdown_table(["term", "sum", "mean per frame", "max"], rows),
             **{k: float(v) for k, v in fit.stats.items()}}
     if series:
-        meta["residuals_per_frame"] = png_md(line_plot_png(series, f"{title}: weighted terms per frame (each scaled "
-                                                           "to its range)", "frame"), "residuals")
+        meta["residuals_per_frame"] = png_md(line_plot_png(series, f"{title}: weighted terms per frame", "frame",
+                                                           "weighted energy", log_y=True), "residuals")
     return meta
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
+def checked_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, fit: BodyFit, stage: str, model: BodyModel,
+                metadata: dict, points: tuple[np.ndarray, np.ndarray] | None = None) -> dg.MaterializeResult[BodyFit]:
+    """A fit asset's result: the fit, its metadata with the body model, and its checks
+    (:mod:`emdb_assets.fit_checks`; ``points`` the depth points the fit loaded, if any)."""
+    name = context.asset_key.to_user_string()
+    checks = fit_checks(roots, context.partition_key, name, fit, stage, model, points)
+    results, failed = check_outputs(name, checks)
+    if failed[FAILED_KEY] != "none":
+        context.log.error(f"{name} {context.partition_key}: blocking checks failed: {failed[FAILED_KEY]}")
+    return dg.MaterializeResult(value=fit, metadata={**metadata, **fit_pictures(roots, context.partition_key, fit, model),
+                                                     "body_model": model.describe(), **failed}, check_results=results)
+
+
+def fit_pictures(roots: CaptureRoots, key: str, fit: BodyFit, model: BodyModel) -> dict:
+    """The middle frame's overlay of a finite world-frame fit (an EM-local one has no camera)."""
+    if fit.frame != "world" or not all(np.isfinite(a).all() for a in (fit.poses_root, fit.poses_body, fit.trans)):
+        return {}
+    return {"overlay": overlay_md(sequence_paths(roots, key)["raw"], model, fit.poses_root, fit.poses_body, fit.trans,
+                                  fit.betas)}
+
+
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[body_model_files],
+          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
-               synced_streams: dict, subject_shape: dict, skin_to_sensor_offsets: dict) -> dg.MaterializeResult:
+               synced_streams: dict, subject_shape: dict, skin_to_sensor_offsets: dict):
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
     raw = sequence_paths(roots, context.partition_key)["raw"]
     inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, max_points=0)  # no depth
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
-    fit = fit_stage1(BodySensors(body_model.load(inputs.gender)), inputs, Stage1Config(mode=config.mode))
-    return dg.MaterializeResult(value=fit, metadata={**_fit_metadata(fit, "stage 1"), "mode": config.mode})
+    model = body_model.load(inputs.gender)
+    fit = fit_stage1(BodySensors(model), inputs, Stage1Config(mode=config.mode), context.log.info)
+    return checked_fit(context, roots, fit, "stage1", model, {**_fit_metadata(fit, "stage 1"), "mode": config.mode})
 
 
 def stage2_asset(variant: str) -> dg.AssetsDefinition:
@@ -59,18 +84,20 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
     @dg.asset(name=name, group_name="fitting", code_version="2", partitions_def=sequence_partitions,
-              automation_condition=EAGER,
+              deps=[body_model_files], automation_condition=EAGER, check_specs=fit_check_specs(name, world=True),
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                 body_model: BodyModelResource, stage1_fit: BodyFit, synced_streams: dict, subject_shape: dict,
-                skin_to_sensor_offsets: dict) -> dg.MaterializeResult:
+                skin_to_sensor_offsets: dict):
         raw = sequence_paths(roots, context.partition_key)["raw"]
         inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, config.max_points)
         cfg = ablation(Stage2Config(mode=config.mode), variant)
         context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")
-        fit = fit_stage2(BodySensors(body_model.load(inputs.gender)), inputs, stage1_fit, cfg)
+        model = body_model.load(inputs.gender)
+        fit = fit_stage2(BodySensors(model), inputs, stage1_fit, cfg, context.log.info)
         context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
-        return dg.MaterializeResult(value=fit, metadata={**_fit_metadata(fit, name), "mode": config.mode})
+        return checked_fit(context, roots, fit, "stage2", model, {**_fit_metadata(fit, name), "mode": config.mode},
+                           (inputs.points_world, inputs.n_points))
 
     return _stage2
 
@@ -78,18 +105,25 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
 stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
-def stage2_smoothed(stage2_fit: BodyFit) -> dg.MaterializeResult:
-    """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    fit = stage2_fit
+def smoothed_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                 fit: BodyFit, gender: str) -> dg.MaterializeResult[BodyFit]:
+    """The light Savitzky-Golay smoothing (window 7, order 2) of ``fit``, checked."""
     smoothed = smooth_fit(fit)
     step = np.linalg.norm(np.diff(smoothed.trans, axis=0), axis=1)
     raw_step = np.linalg.norm(np.diff(fit.trans, axis=0), axis=1)
-    return dg.MaterializeResult(value=smoothed, metadata={
+    return checked_fit(context, roots, smoothed, "smoothed", body_model.load(gender), {
         "frames": smoothed.n_frames,
         "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - fit.trans).mean()),
         "frame_to_frame_step_mm_before": 1000 * float(raw_step.mean()),
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})
+
+
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER,
+          check_specs=fit_check_specs("stage2_smoothed", world=True))
+def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                    stage2_fit: BodyFit, subject_shape: dict):
+    """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
+    return smoothed_fit(context, roots, body_model, stage2_fit, str(subject_shape["gender"]))
 
 
 FIT_ASSETS = [stage1_fit, *stage2_fits, stage2_smoothed]  # with stage 3 and EMP: refinement.EVALUATED_FITS

@@ -5,9 +5,8 @@ import json
 
 import dagster as dg
 
-from emdb_assets.artefacts import png_md
-from emdb_assets.metadata import markdown_table
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.metadata import markdown_table, png_md
+from emdb_assets.resources import CaptureRoots
 from emdb_core.atomic import atomic_write_json
 from emdb_core.ingest.inventory import inventory
 from emdb_core.io.images import write_image
@@ -21,8 +20,6 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
     """Every sequence of the raw root, each file opened and validated by its reader."""
     rows = inventory(roots.raw)
     context.log.info(f"{len(rows)} sequences validated under {roots.raw}")
-
-
     atomic_write_json(roots.outputs / INVENTORY_FILE, rows)
     return dg.MaterializeResult(metadata={
         "sequences": len(rows),
@@ -33,8 +30,7 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
 
 
 @dg.asset(group_name="ingest", deps=[raw_capture_inventory], code_version="1")
-def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
-                       body_model: BodyModelResource) -> dg.MaterializeResult:
+def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """RGB (with OpenPose keypoints) | depth | mask of frame 60 of the first sequence, as PNG."""
     rows = json.loads((roots.outputs / INVENTORY_FILE).read_text())
     if not rows:
@@ -45,10 +41,8 @@ def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots,
     panel = preview_frame(seq_dir, None, frame)
     out = roots.outputs / "previews" / f"{first['subject']}_{first['sequence']}_{frame:05d}.png"
     write_image(out, panel)
-    model = body_model.load()
-    context.log.info(f"preview written to {out}; body model source: {model.source} ({model.path})")
+    context.log.info(f"preview written to {out}")
     return dg.MaterializeResult(metadata={
         "preview": dg.MetadataValue.path(str(out)),
         "image": png_md(out.read_bytes(), "preview"),
-        "body_model": model.source,
     })

@@ -7,22 +7,23 @@ inputs like the other fits; the stage 3 preset follows the device (``Stage3Resou
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import EAGER, png_md, sequence_paths
-from emdb_assets.assets.fitting import FIT_ASSETS
-from emdb_assets.metadata import markdown_table
+from emdb_assets.artefacts import EAGER, sequence_paths
+from emdb_assets.assets.fitting import FIT_ASSETS, fit_pictures, smoothed_fit
+from emdb_assets.fit_checks import SILHOUETTE, check_outputs, fit_check_specs, fit_checks, silhouette_check
+from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.fitting.result import BodyFit
-from emdb_core.fitting.smoothing import smooth_fit
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.optimise import TERMS, ChunkResult, fit_chunk
 from emdb_core.io.images import encode_image
 from emdb_core.render.plots import line_plot_png
 
-TERM_COLOURS = {"rgb": (200, 80, 0), "eik": (0, 140, 0), "mask": (0, 0, 200), "bce": (160, 0, 160), "reg": (0, 140, 140),
-                "total": (0, 0, 0)}
 IOU_KINDS = ("iou_stage2", "iou_mesh", "iou_render")
 PRESET_KEY = "preset"  # stage3_fit's metadata entry naming the preset that made it
+NAME = "stage3_fit"
+CHECKS = fit_check_specs(NAME, world=True, extra=(SILHOUETTE,))
+CHECK_OUTS = [spec.get_python_identifier() for spec in CHECKS]  # the graph's outputs of its checks
 
 
 @dg.op(out=dg.DynamicOut(dict, io_manager_key="step_io_manager"))
@@ -51,19 +52,20 @@ def stage3_chunk(context: dg.OpExecutionContext, roots: CaptureRoots, body_model
 
 
 def _curves_png(results: list[ChunkResult]) -> bytes:
-    series = []
-    for r in results:
-        epochs = np.arange(1, len(r.curves["total"]) + 1)
-        series += [(epochs, r.curves[k], TERM_COLOURS[k], k if r is results[0] else "") for k in TERMS
-                   if np.ptp(r.curves[k]) > 0]
-    return line_plot_png(series, f"E_S3 terms per epoch ({len(results)} chunks, each scaled to its range)", "epoch")
+    """Each weighted E_S3 term per epoch, the mean over the chunks, on one log scale."""
+    mean = {k: np.mean([r.curves[k] for r in results], axis=0) for k in TERMS}
+    epochs = np.arange(1, len(mean["total"]) + 1)
+    series = [(epochs, v, k) for k, v in mean.items() if np.ptp(v) > 0]
+    return line_plot_png(series, f"E_S3 terms per epoch (mean of {len(results)} chunks)", "epoch", "weighted loss",
+                         log_y=True)
 
 
-@dg.op
-def stage3_merge(context: dg.OpExecutionContext, stage3: Stage3Resource, body_model: BodyModelResource,
-                 chunks: list[dict], stage2_fit: BodyFit):
+@dg.op(out={"result": dg.Out(), **{name: dg.Out(is_required=False) for name in CHECK_OUTS}})
+def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: Stage3Resource,
+                 body_model: BodyModelResource, chunks: list[dict], stage2_fit: BodyFit, subject_shape: dict):
     """The chunks cross-faded into one fit of the sequence, with the preset, the IoU of every
-    evaluated frame, the loss curves and the middle chunk's rendered frame in the metadata."""
+    evaluated frame, the loss curves and the middle chunk's rendered frame in the metadata, and
+    the fit's checks (:mod:`emdb_assets.fit_checks`, with stage 3's silhouette against stage 2's)."""
     results = sorted((ChunkResult.from_arrays(c) for c in chunks), key=lambda r: r.start)
     fit = merge_chunks([(r.start, r.fit) for r in results], stage2_fit.n_frames)
     ious = {k: np.concatenate([getattr(r, k) for r in results]) for k in IOU_KINDS}
@@ -71,31 +73,39 @@ def stage3_merge(context: dg.OpExecutionContext, stage3: Stage3Resource, body_mo
     preview = results[len(results) // 2]
     rows = [[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
             zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))]
-    yield dg.Output(value, metadata={
+    model = body_model.load(str(subject_shape["gender"]))
+    checks = fit_checks(roots, context.partition_key, NAME, fit, "stage3", model,
+                        extra={SILHOUETTE: silhouette_check(ious["iou_stage2"], ious["iou_mesh"])})
+    check_results, failed = check_outputs(NAME, checks)
+    yield dg.Output(value, output_name="result", metadata={
         "frames": fit.n_frames, "chunks": len(results), PRESET_KEY: stage3.describe(body_model.device),
+        "body_model": model.describe(), **failed, **fit_pictures(roots, context.partition_key, fit, model),
         "silhouette_iou": markdown_table(["silhouette vs person mask", "mean IoU", "min IoU"], rows),
         "loss_curves": png_md(_curves_png(results), "E_S3 per epoch"),
         "rendered_frame": png_md(encode_image(preview.preview),
                                  f"frame {preview.preview_frame}: input, human, background, composite"),
         "seconds": float(sum(r.fit.stats.get("seconds", 0.0) for r in results)),
         **{f"final_{k}": float(np.mean([r.curves[k][-1] for r in results])) for k in TERMS}})
+    yield from check_results
 
 
-@dg.graph_asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER)
+@dg.graph_asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
+                check_specs=CHECKS)
 def stage3_fit(stage2_fit, subject_shape):
     """Ω^S3: the neural implicit human and background fitted to the phone's RGB frames and person
-    masks jointly with the SMPL poses, chunk by chunk (one step each), merged."""
+    masks jointly with the SMPL poses, chunk by chunk (one step each), merged. Follows the body
+    model through stage 2 (a graph asset takes no plain dependencies)."""
     fits = stage3_plan(stage2_fit).map(lambda chunk: stage3_chunk(chunk, stage2_fit, subject_shape))
-    return stage3_merge(fits.collect(), stage2_fit)
+    merged = stage3_merge(fits.collect(), stage2_fit, subject_shape)
+    return {"result": merged.result, **{name: getattr(merged, name) for name in CHECK_OUTS}}
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER)
-def emp_fit(stage3_fit: BodyFit) -> dg.MaterializeResult:
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER,
+          check_specs=fit_check_specs("emp_fit", world=True))
+def emp_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+            stage3_fit: BodyFit, subject_shape: dict):
     """The final EMP fit: stage 3 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    smoothed = smooth_fit(stage3_fit)
-    return dg.MaterializeResult(value=smoothed, metadata={
-        "frames": smoothed.n_frames,
-        "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - stage3_fit.trans).mean())})
+    return smoothed_fit(context, roots, body_model, stage3_fit, str(subject_shape["gender"]))
 
 
 REFINEMENT_ASSETS = [stage3_fit, emp_fit]

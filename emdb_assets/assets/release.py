@@ -13,10 +13,12 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.artefacts import as_sequence, location, png_md, sequence_keys, sequence_paths
+from emdb_assets.artefacts import as_sequence, location, sequence_keys, sequence_paths
 from emdb_assets.assets.refinement import PRESET_KEY, emp_fit, stage3_fit
+from emdb_assets.assets.sources import body_model_files
+from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.metadata import markdown_table
+from emdb_assets.metadata import markdown_table, overlay_md, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes, atomic_write_json
@@ -28,7 +30,6 @@ from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.ingest.naming import sequence_key, split_sequence_key
 from emdb_core.io.errors import InputFileError
-from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.record3d import R3DReader
 from emdb_core.release.compatibility import layout_problems
 from emdb_core.release.export import export_sequence, release_record
@@ -40,6 +41,7 @@ from emdb_core.release.visibility import mask_visibility
 from emdb_core.render.plots import histogram_png
 
 RELEASED_FIT = emp_fit.key.to_user_string()
+RELEASE_CHAIN = ["stage1_fit", "stage2_fit", stage3_fit.key.to_user_string(), RELEASED_FIT]  # the fits EMP is made from
 PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
 
 
@@ -63,7 +65,7 @@ SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequence
 @dg.multi_asset(group_name="release", outs={
     f"{split}_split": dg.AssetOut(code_version="3", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
                                   description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS},
-                ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
+                ins={"released_fit": dg.AssetIn(RELEASED_FIT)}, deps=[body_model_files])
 def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
                 body_model: BodyModelResource, released_fit: dict[str, BodyFit], subject_shape: dict[str, dict],
                 synced_streams: dict[str, dict]):
@@ -89,15 +91,17 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
             "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
 
 
-@dg.asset(group_name="release", code_version="3", partitions_def=sequence_partitions,
-          ins={"released_fit": dg.AssetIn(RELEASED_FIT)})
+@dg.asset(group_name="release", code_version="4", partitions_def=sequence_partitions,
+          ins={"released_fit": dg.AssetIn(RELEASED_FIT)}, deps=[body_model_files])
 def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                      released_fit: BodyFit, subject_shape: dict, emdb1_split: pa.Table,
                      emdb2_split: pa.Table) -> dg.MaterializeResult:
     """The sequence's EMDB release folder: ``images/%05d.jpg``, ``{name}_data.pkl`` (the released
     fit in the phone's world, ARKit cameras, kp2d from its joints, visibility from the masks, the
-    split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it)."""
+    split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it). Refused while a fit
+    EMP is made from failed a blocking check (:func:`~emdb_assets.fit_checks.release_gate`)."""
     key = context.partition_key
+    release_gate(context.instance, key, RELEASE_CHAIN)
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
     seq = as_sequence(released_fit, str(subject_shape["gender"]))
@@ -124,7 +128,7 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
         PROVENANCE_KEY: dg.MetadataValue.json(provenance),
         "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
         **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
-        "middle_frame": png_md(encode_image(read_image(folder / "images" / f"{mid:05d}.jpg")), "release frame")})
+        "middle_frame": overlay_md(p["raw"], model, seq.poses_root, seq.poses_body, seq.trans, seq.betas, mid)})
 
 
 def kp2d_reprojection_px(data: dict, model_for) -> float:
@@ -150,7 +154,7 @@ def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> li
     return out
 
 
-@dg.asset(group_name="release", code_version="3", deps=[release_sequence],
+@dg.asset(group_name="release", code_version="3", deps=[release_sequence, body_model_files],
           check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True),
                        dg.AssetCheckSpec("public_tools_layout", asset="emdb_release", blocking=True,
                                          description="folder names, files and float32 arrays as the public "
@@ -187,7 +191,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   **{f"{s}_sequences": len(v) for s, v in splits.items()},
                   **{f"{s}_frames": sum(r["n_frames"] for r in v) for s, v in splits.items()},
                   "index": markdown_table(list(index[0]) if index else [], [list(r.values()) for r in index]),
-                  "path": dg.MetadataValue.path(str(roots.release))},
+                  "body_model": body_model.version(), "path": dg.MetadataValue.path(str(roots.release))},
         check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < 0.5,
                                            metadata={"max_error_px": worst}),
                        dg.AssetCheckResult(check_name="public_tools_layout", passed=not problems,
@@ -209,7 +213,8 @@ def dataset_statistics(context: dg.AssetExecutionContext, roots: CaptureRoots) -
     md = statistics_markdown(infos, stats)
     atomic_write_json(roots.reports / "dataset_statistics.json", stats)
     atomic_write_bytes(roots.reports / "dataset_statistics.md", md.encode())
-    hist = histogram_png(np.array([i.seconds for i in infos]), min(10, max(len(infos), 1)), "sequence lengths", "s")
+    hist = histogram_png(np.array([i.seconds for i in infos]), min(10, max(len(infos), 1)), "sequence lengths",
+                         "length [s]")
     return dg.MaterializeResult(metadata={
         "statistics": dg.MetadataValue.md(md), "subjects": stats["subjects"], "sequences": stats["sequences"],
         "minutes": stats["minutes"], "sequence_length_histogram": png_md(hist, "sequence lengths"),

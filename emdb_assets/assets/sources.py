@@ -1,5 +1,6 @@
 """Raw inputs as observable source assets: their data version is the content hash of their files,
-so changing one subject's raw files marks exactly that subject's downstream partitions stale.
+so changing one subject's raw files marks exactly that subject's downstream partitions stale, and
+switching the body model (``EMDB_SMPL_DIR``) exactly the assets that pose a body.
 
 ``raw_subject_studio`` is keyed by sequence (see :mod:`emdb_assets.partitions`): every sequence
 of a subject carries that subject's fingerprint, so the subject-level calibration feeds exactly
@@ -8,7 +9,7 @@ the subject's own sequences."""
 import dagster as dg
 
 from emdb_assets.partitions import sequence_partitions, subject_partitions
-from emdb_assets.resources import CaptureRoots
+from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
 from emdb_core.ingest.naming import check_subject, split_sequence_key
 
@@ -19,6 +20,14 @@ def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
     """Content hash of a subject's studio scan, body-calibration recording and ``subject.json``."""
     parts = [folder_fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
     return "-".join(parts + [file_sha256(roots.raw / subject / "subject.json")[:16]])
+
+
+@dg.observable_source_asset(group_name="raw")
+def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
+    """The body model's files: real SMPL from ``EMDB_SMPL_DIR``, else the embedded procedural model.
+    Version: the SMPL files' content hash (the generator version for the procedural model); a bad
+    SMPL folder fails the observation with what was looked for and where SMPL is obtained."""
+    return dg.DataVersion(body_model.version())
 
 
 @dg.observable_source_asset(group_name="raw")

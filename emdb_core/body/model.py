@@ -15,6 +15,7 @@ joints of the public EMDB evaluation code, WHAM and TRAM, and of every metric he
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 from dataclasses import dataclass
@@ -49,17 +50,63 @@ def procedural_model_path(gender: str) -> Path:
     return path
 
 
+SMPL_HINT = ("SMPL is obtained from https://smpl.is.tue.mpg.de (register, accept the licence, download "
+             "'SMPL for Python'); unset EMDB_SMPL_DIR to use the embedded procedural model")
+
+
+def _smpl_names(gender: str) -> list[str]:
+    short = {"neutral": "neutral", "male": "m", "female": "f"}[gender]
+    return [f"SMPL_{gender.upper()}.pkl", f"SMPL_{gender.upper()}.npz",
+            f"basicModel_{short}_lbs_10_207_0_v1.0.0.pkl", f"basicmodel_{short}_lbs_10_207_0_v1.1.0.pkl"]
+
+
 def find_smpl_file(model_dir: str | os.PathLike, gender: str) -> Path:
     """Locate ``SMPL_{GENDER}.pkl|npz`` (also SMPL's original ``basicModel_*`` names) in a folder."""
     model_dir = Path(model_dir)
-    short = {"neutral": "neutral", "male": "m", "female": "f"}[gender]
-    names = [f"SMPL_{gender.upper()}.pkl", f"SMPL_{gender.upper()}.npz",
-             f"basicModel_{short}_lbs_10_207_0_v1.0.0.pkl", f"basicmodel_{short}_lbs_10_207_0_v1.1.0.pkl"]
     for folder in (model_dir, model_dir / "smpl"):
-        for name in names:
+        for name in _smpl_names(gender):
             if (folder / name).is_file():
                 return folder / name
-    raise ModelFileError(f"{model_dir}: no SMPL file for gender '{gender}' (looked for {', '.join(names)})")
+    raise ModelFileError(f"{model_dir}: no SMPL file for gender '{gender}' (looked for "
+                         f"{', '.join(_smpl_names(gender))}, in it and in smpl/). {SMPL_HINT}")
+
+
+def smpl_files(model_dir: str | os.PathLike, validate: bool = False) -> dict[str, Path]:
+    """The SMPL file of each gender present in ``model_dir`` (releases may hold male and female
+    only); ``validate`` also reads each one (keys, shapes). Raises :class:`ModelFileError` naming
+    the folder, what was looked for and where SMPL is obtained when the folder is missing, holds
+    no SMPL file, or (``validate``) holds a bad one."""
+    model_dir = Path(model_dir)
+    if not model_dir.is_dir():
+        raise ModelFileError(f"{model_dir}: SMPL folder not found ({SMPL_DIR_ENV}). {SMPL_HINT}")
+    found = {}
+    for gender in GENDERS:
+        try:
+            found[gender] = find_smpl_file(model_dir, gender)
+        except ModelFileError:
+            continue
+    if not found:
+        names = ", ".join(n for g in GENDERS for n in _smpl_names(g)[:2])
+        raise ModelFileError(f"{model_dir}: no SMPL model file (looked for {names} and SMPL's basicModel_* "
+                             f"names, in it and in smpl/). {SMPL_HINT}")
+    if validate:
+        for path in found.values():
+            try:
+                load_model_dict(path)
+            except ModelFileError as exc:
+                raise ModelFileError(f"{exc}. {SMPL_HINT}") from None
+    return found
+
+
+def model_version(model_dir: str | os.PathLike | None) -> str:
+    """The identity of the body model that ``model_dir`` gives (None or "": the embedded procedural
+    model), for data versions: ``procedural-v{generator version}``, or ``smpl-`` and the SHA-256 of
+    the folder's SMPL files (each gender's content hash). Validates the files."""
+    if not model_dir:
+        return f"procedural-v{procedural.GENERATOR_VERSION}"
+    files = smpl_files(model_dir, validate=True)
+    digest = hashlib.sha256("|".join(f"{g}:{file_sha256(p)}" for g, p in sorted(files.items())).encode())
+    return "smpl-" + digest.hexdigest()[:32]
 
 
 @dataclass
@@ -74,7 +121,8 @@ class BodyOutput:
 class BodyModel(torch.nn.Module):
     """SMPL-layout body model loaded through ``smplx.SMPL``.
 
-    ``source`` says what was loaded: ``"smpl"`` for real SMPL files, ``"procedural"`` otherwise."""
+    ``source`` says what was loaded: ``"smpl"`` for real SMPL files, ``"procedural"`` otherwise;
+    ``path`` the file and ``sha256`` its content hash."""
 
     def __init__(self, gender: str = "neutral", model_dir: str | os.PathLike | None = None,
                  device: str | torch.device = "cpu") -> None:
@@ -85,6 +133,7 @@ class BodyModel(torch.nn.Module):
         self.path = find_smpl_file(model_dir, gender) if model_dir else procedural_model_path(gender)
         self.source = "smpl" if model_dir else "procedural"
         self.gender = gender
+        self.sha256 = file_sha256(self.path)
         data = load_model_dict(self.path)
         with contextlib.redirect_stdout(io.StringIO()):  # smplx prints a warning about 10 betas
             self.smpl = smplx.SMPL(model_path=None, data_struct=smplx.utils.Struct(**data), num_betas=10,
@@ -97,7 +146,11 @@ class BodyModel(torch.nn.Module):
     def identity(self) -> dict[str, str]:
         """What was loaded: source ("smpl" or "procedural"), gender, file name and the file's
         SHA-256, as recorded with fits and releases."""
-        return {"source": self.source, "gender": self.gender, "file": self.path.name, "sha256": file_sha256(self.path)}
+        return {"source": self.source, "gender": self.gender, "file": self.path.name, "sha256": self.sha256}
+
+    def describe(self) -> str:
+        """One line for metadata: source, file and the first 12 hex digits of its SHA-256."""
+        return f"{self.source} {self.path.name} (sha256 {self.sha256[:12]})"
 
     @property
     def device(self) -> torch.device:

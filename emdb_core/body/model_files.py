@@ -115,7 +115,8 @@ def _check_shapes(path: Path, data: dict[str, Any]) -> None:
 def write_model_pkl(path: str | os.PathLike, data: dict[str, Any]) -> None:
     """Write an SMPL-layout model dict as a plain pickle (J_regressor as scipy CSC), atomically."""
     data = dict(data)
-    data["J_regressor"] = scipy.sparse.csc_matrix(np.asarray(data["J_regressor"]))
+    J = data["J_regressor"]
+    data["J_regressor"] = scipy.sparse.csc_matrix(J if scipy.sparse.issparse(J) else np.asarray(J))
     atomic_write(path, lambda fh: pickle.dump(data, fh, protocol=2))
 
 

@@ -14,6 +14,7 @@ to Multi-View Data"), in two stages:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,8 +67,9 @@ def _signed_plane_distance(points: np.ndarray, surface: np.ndarray, normals: np.
 
 def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np.ndarray, kp3d: np.ndarray,
                    clothing_m: float = 0.004, inside_weight: float = 5.0, iters: tuple[int, int] = (150, 250),
-                   n_scan_points: int = 20000, seed: int = 0) -> ShapeFit:
-    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3)."""
+                   n_scan_points: int = 20000, seed: int = 0, log: Callable[[str], None] = lambda _: None) -> ShapeFit:
+    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3);
+    ``log`` gets a line after the keypoint phase and every 50 steps of the surface phase."""
     dt = torch.float32
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(scan_vertices), min(n_scan_points, len(scan_vertices)), replace=False)
@@ -116,6 +118,7 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+    log(f"shape registration: keypoint phase done ({iters[0]} steps, loss {losses[-1]:.4g})")
     opt = torch.optim.Adam(params.values(), lr=0.005)
     sp = torch.as_tensor(scan_p, dtype=dt)
     scan_v_t = torch.tensor(scan_vertices, dtype=dt)
@@ -138,6 +141,8 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
+        if (it + 1) % 50 == 0 or it + 1 == iters[1]:
+            log(f"shape registration: surface step {it + 1}/{iters[1]}, loss {losses[-1]:.4g}")
     with torch.no_grad():
         v, kp = posed()
         v_np = v.double().numpy()

@@ -15,6 +15,7 @@ evaluations for the two passes).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -98,8 +99,10 @@ def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: 
     return calls
 
 
-def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config()) -> BodyFit:
-    """Ω^S1 in EM-local space for all frames of ``inputs``."""
+def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config(),
+               log: Callable[[str], None] = lambda _: None) -> BodyFit:
+    """Ω^S1 in EM-local space for all frames of ``inputs`` (all frames at once); ``log`` gets a line
+    after each phase (root only, then all parameters)."""
     start = time.perf_counter()
     root0, trans0 = rest_alignment(sensors, inputs)
     dt = sensors.model.smpl.v_template.dtype
@@ -112,18 +115,21 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         body = x[:, 3:72].clone().requires_grad_(True)
         total = lambda: per_frame(torch.cat([root, body, trans], 1)).sum()  # noqa: E731
         calls = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
+        log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({calls} evaluations)")
         calls += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
         x = torch.cat([root, body, trans], 1).detach()
     else:
         body0 = x[:, 3:72]
         xr, calls, _ = batched_lbfgs(lambda r: per_frame(torch.cat([r[:, :3], body0, r[:, 3:]], 1)),
                                      x[:, [0, 1, 2, 72, 73, 74]], cfg.fast_root_iterations)
+        log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({calls} evaluations)")
         x = torch.cat([xr[:, :3], body0, xr[:, 3:]], 1)
         x, n, _ = batched_lbfgs(per_frame, x, cfg.fast_iterations)
         calls += n
     with torch.no_grad():
         result = {k: v.double().numpy() for k, v in energies(x).items()}
     seconds = time.perf_counter() - start
+    log(f"stage 1: {T} frames done in {seconds:.0f} s ({calls} evaluations)")
     x = x.double().numpy()
     return BodyFit(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, "em", result,
                    {"evaluations": calls, "seconds": seconds, "seconds_per_frame": seconds / T})

@@ -31,6 +31,7 @@ Modes:
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -228,8 +229,13 @@ def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tup
     return root, trans
 
 
-def _fit_fast(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
-    cfg, T = problem.cfg, problem.inputs.n_frames
+def _progress(log: Callable[[str], None], done: int, total: int, start: float) -> None:
+    elapsed = time.perf_counter() - start
+    log(f"stage 2: {done}/{total} frames in {elapsed:.0f} s (about {elapsed * (total - done) / max(done, 1):.0f} s left)")
+
+
+def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.ndarray, ...]:
+    cfg, T, start = problem.cfg, problem.inputs.n_frames, time.perf_counter()
     root0, trans0 = lifted_initialisation(problem)
     x_all = np.concatenate([root0, problem.s1_body.double().cpu().numpy(), trans0], axis=1)
     evaluations = 0
@@ -246,11 +252,12 @@ def _fit_fast(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
             x, n, history = batched_lbfgs(per_frame, x, cfg.max_iter, state=history)
             evaluations += n
         x_all[sl] = x.double().cpu().numpy()
+        _progress(log, sl.stop, T, start)
     return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations
 
 
-def _fit_paper(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
-    cfg, T = problem.cfg, problem.inputs.n_frames
+def _fit_paper(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.ndarray, ...]:
+    cfg, T, start = problem.cfg, problem.inputs.n_frames, time.perf_counter()
     root0, trans0 = problem.initial_frame()
     root, body, trans = problem.t(root0[None]), problem.s1_body[:1].clone(), problem.t(trans0[None])
     out = [np.zeros((T, 3)), np.zeros((T, 69)), np.zeros((T, 3))]
@@ -265,6 +272,8 @@ def _fit_paper(problem: Stage2Problem) -> tuple[np.ndarray, ...]:
         root, body, trans = (p.detach() for p in params)
         for o, p in zip(out, (root, body, trans)):
             o[f] = p[0].double().cpu().numpy()
+        if (f + 1) % 10 == 0 or f + 1 == T:
+            _progress(log, f + 1, T, start)
     return tuple(out) + (T * cfg.iterations,)
 
 
@@ -281,14 +290,16 @@ def evaluate_stage2(problem: Stage2Problem, root: np.ndarray, body: np.ndarray, 
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config = Stage2Config()) -> BodyFit:
-    """Ω^S2 in the world frame for all frames of ``inputs`` from stage 1's ``s1``."""
+def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config = Stage2Config(),
+               log: Callable[[str], None] = lambda _: None) -> BodyFit:
+    """Ω^S2 in the world frame for all frames of ``inputs`` from stage 1's ``s1``; ``log`` gets the
+    progress (every batch in fast mode, every 10 frames in the paper recipe)."""
     if s1.n_frames != inputs.n_frames:
         raise ValueError(f"{inputs.name}: stage 1 has {s1.n_frames} frames, the inputs {inputs.n_frames}")
     start = time.perf_counter()
     problem = Stage2Problem(sensors, inputs, s1, cfg)
     solve = _fit_paper if cfg.mode == "paper" else _fit_fast
-    root, body, trans, evaluations = solve(problem)
+    root, body, trans, evaluations = solve(problem, log)
     seconds = time.perf_counter() - start
     energies = evaluate_stage2(problem, root, body, trans)
     stats = {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / inputs.n_frames}

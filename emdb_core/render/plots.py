@@ -1,82 +1,83 @@
-"""Small line plots rendered with OpenCV (PNG bytes), for materialisation metadata."""
+"""Plots for materialisation metadata and the README (PNG bytes), drawn with matplotlib (figures
+made directly, no pyplot state, so any thread or process may draw): every axis labelled with its
+unit, the series of one plot on one shared scale (a log scale where they span orders of magnitude)."""
 
 from __future__ import annotations
 
-import cv2
+import io
+
 import numpy as np
+from matplotlib.figure import Figure
+
+Series = tuple[np.ndarray, np.ndarray, str]  # x, y, label
+GROUND_TRUTH = "ground truth"  # labels starting with it are drawn in black
+DPI = 100
 
 
-def line_plot_png(series: list[tuple[np.ndarray, np.ndarray, tuple[int, int, int], str]], title: str,
-                  x_label: str, width: int = 640, height: int = 240, shared_y: bool = False) -> bytes:
-    """Plot (x, y, BGR colour, label) series on a shared x axis; each y scaled to its own range, or
-    with ``shared_y`` all on one y axis whose range is printed."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    left, right, top, bottom = 40, 10, 28, 30
-    xs = np.concatenate([s[0] for s in series])
-    x0, x1 = float(xs.min()), float(xs.max())
-    span = max(x1 - x0, 1e-12)
-    to_px = lambda x, y: np.stack([left + (x - x0) / span * (width - left - right),  # noqa: E731
-                                   height - bottom - y * (height - top - bottom)], axis=1).astype(np.int32)
-    cv2.rectangle(img, (left, top), (width - right, height - bottom), (180, 180, 180), 1)
-    ys = np.concatenate([np.asarray(s[1], float) for s in series])
-    y_lo, y_hi = float(ys.min()), float(ys.max())
-    for k, (x, y, colour, label) in enumerate(series):
-        y = np.asarray(y, float)
-        lo, span_y = (y_lo, y_hi - y_lo) if shared_y else (float(y.min()), float(np.ptp(y)))
-        y = (y - lo) / max(span_y, 1e-12)
-        cv2.polylines(img, [to_px(np.asarray(x, float), y)], False, colour, 1, cv2.LINE_AA)
-        step = (width - left - right) // max(len(series), 1)
-        cv2.putText(img, label, (left + 4 + step * k, top - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4 if len(series) < 4 else 0.33,
-                    colour, 1, cv2.LINE_AA)
-    for frac in (0.0, 0.5, 1.0):
-        xv = x0 + frac * span
-        px = int(left + frac * (width - left - right))
-        cv2.putText(img, f"{xv:.2f}", (max(px - 15, 0), height - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (60, 60, 60), 1)
-    if shared_y:
-        cv2.putText(img, f"{y_hi:.3g}", (2, top + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
-        cv2.putText(img, f"{y_lo:.3g}", (2, height - bottom), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
-    cv2.putText(img, f"{title}  [{x_label}]", (width // 2 - 120, height - 2), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
-                (0, 0, 0), 1, cv2.LINE_AA)
-    return _png(img)
+def _axes(size: tuple[float, float]):
+    fig = Figure(figsize=size)
+    return fig, fig.subplots()
 
 
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    return buf.tobytes()
+def _png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    return buf.getvalue()
 
 
-def histogram_png(values: np.ndarray, bins: int, title: str, x_label: str, width: int = 480, height: int = 240) -> bytes:
-    """Histogram of ``values`` as bars with counts on top."""
-    img = np.full((height, width, 3), 255, np.uint8)
-    left, right, top, bottom = 30, 10, 28, 34
-    counts, edges = np.histogram(values, bins=bins)
-    bw = (width - left - right) / max(len(counts), 1)
-    peak = max(int(counts.max()) if len(counts) else 1, 1)
-    for k, c in enumerate(counts):
-        x0, x1 = int(left + k * bw + 2), int(left + (k + 1) * bw - 2)
-        y0 = int(height - bottom - c / peak * (height - top - bottom))
-        cv2.rectangle(img, (x0, y0), (x1, height - bottom), (200, 120, 40), -1)
-        cv2.putText(img, str(int(c)), (x0, y0 - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{edges[k]:.0f}", (x0, height - bottom + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (60, 60, 60), 1)
-    cv2.putText(img, f"{title}  [{x_label}]", (left, height - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return _png(img)
+def _colour(label: str, k: int) -> str:
+    return "black" if label.startswith(GROUND_TRUTH) else f"C{k}"
 
 
-def top_down_png(paths: list[tuple[np.ndarray, tuple[int, int, int], str]], title: str, size: int = 360) -> bytes:
-    """Top-down view (x right, z down the image) of (T, 2) ground-plane trajectories [m], on one
-    equal-aspect scale; each path starts with a dot."""
-    img = np.full((size, size, 3), 255, np.uint8)
-    margin = 30
-    pts = np.concatenate([p for p, _, _ in paths])
-    lo, hi = pts.min(0), pts.max(0)
-    scale = (size - 2 * margin) / max(float((hi - lo).max()), 1e-6)
-    centre = (lo + hi) / 2
-    to_px = lambda p: ((p - centre) * scale + size / 2).astype(np.int32)  # noqa: E731
-    for k, (p, colour, label) in enumerate(paths):
-        px = to_px(np.asarray(p, float))
-        cv2.polylines(img, [px], False, colour, 1, cv2.LINE_AA)
-        cv2.circle(img, tuple(int(v) for v in px[0]), 3, colour, -1)
-        cv2.putText(img, label, (8, 16 + 14 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1, cv2.LINE_AA)
-    cv2.putText(img, f"{title}  (1 m = {scale:.0f} px)", (8, size - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    return _png(img)
+def line_plot_png(series: list[Series], title: str, x_label: str, y_label: str, log_y: bool = False,
+                  size: tuple[float, float] = (6.4, 2.6)) -> bytes:
+    """Series on shared axes; ``log_y`` puts y on a log scale (symmetric-log where a value is
+    not positive)."""
+    fig, ax = _axes(size)
+    for k, (x, y, label) in enumerate(series):
+        ax.plot(x, y, lw=1.0, label=label, color=_colour(label, k))
+    if log_y:
+        positive = all(np.all(np.asarray(y) > 0) for _, y, _ in series)
+        ax.set_yscale("log" if positive else "symlog")
+    ax.set(title=title, xlabel=x_label, ylabel=y_label)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, ncol=min(len(series), 4), loc="best")
+    return _png(fig)
+
+
+def twin_plot_png(left: Series, right: Series, title: str, x_label: str, left_label: str, right_label: str,
+                  size: tuple[float, float] = (6.4, 2.6)) -> bytes:
+    """Two signals of different units on one x axis, each with its own labelled y axis."""
+    fig, ax = _axes(size)
+    other = ax.twinx()
+    for k, (axis, (x, y, label), unit) in enumerate(((ax, left, left_label), (other, right, right_label))):
+        axis.plot(x, y, lw=1.0, color=f"C{k}", label=label)
+        axis.set_ylabel(unit, color=f"C{k}")
+    ax.set(title=title, xlabel=x_label)
+    ax.grid(alpha=0.3)
+    fig.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0, 1), bbox_transform=ax.transAxes)
+    return _png(fig)
+
+
+def histogram_png(values: np.ndarray, bins: int, title: str, x_label: str) -> bytes:
+    """Histogram of ``values`` with the count on each bar."""
+    fig, ax = _axes((4.8, 2.6))
+    counts, _, bars = ax.hist(values, bins=bins, color="C0", edgecolor="white")
+    ax.bar_label(bars, labels=[str(int(c)) for c in counts], fontsize=7)
+    ax.set(title=title, xlabel=x_label, ylabel="count")
+    return _png(fig)
+
+
+def top_down_png(paths: list[tuple[np.ndarray, str]], title: str, axes: tuple[str, str] = ("x [m]", "z [m]")) -> bytes:
+    """Ground-plane trajectories (T, 2) [m] seen from above on one equal-aspect scale; each path
+    starts with a dot."""
+    fig, ax = _axes((4.0, 4.0))
+    for k, (p, label) in enumerate(paths):
+        p = np.asarray(p, float)
+        ax.plot(p[:, 0], p[:, 1], lw=1.0, label=label, color=_colour(label, k))
+        ax.plot(p[0, 0], p[0, 1], "o", ms=3, color=_colour(label, k))
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set(title=title, xlabel=axes[0], ylabel=axes[1])
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return _png(fig)

@@ -13,7 +13,6 @@ from emdb_core.io.em_log import read_em_log
 from emdb_core.io.images import read_mask
 from emdb_core.io.openpose import read_openpose_folder
 from emdb_core.io.record3d import R3DReader
-from emdb_core.render.plots import line_plot_png
 from emdb_core.sync.clap import ClockSync, clock_offset
 from emdb_core.sync.resample import SyncedEM, resample_to_frames
 
@@ -50,15 +49,13 @@ def sync_sequence(seq_dir: Path, max_gap_s: float = 0.1) -> SyncedStreams:
     return SyncedStreams(sync, resample_to_frames(log, sync.offset_s, frames, max_gap_s), r3d.meta.fps, keypoints)
 
 
-def clap_plot_png(streams: SyncedStreams, half_window_s: float = 0.4) -> bytes:
-    """The audio envelope and the EM kink score around the clap, both on the phone clock: aligned
-    when the clock offset is right."""
+def clap_signals(streams: SyncedStreams, half_window_s: float = 0.4) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """(phone time [s], audio envelope) and (phone time [s], EM wrist kink score) within
+    ``half_window_s`` of the clap, the EM shifted by the clock offset: they align when it is right."""
     a, e = streams.sync.audio, streams.sync.em
     t_clap = a.time_s
     sel_a = np.abs(a.signal_t - t_clap) < half_window_s
     t_em = e.signal_t - streams.sync.offset_s
     sel_e = np.abs(t_em - t_clap) < half_window_s
     step = max(1, int(sel_a.sum() // 2000))
-    return line_plot_png([(a.signal_t[sel_a][::step], a.signal[sel_a][::step], (200, 80, 0), "audio envelope"),
-                          (t_em[sel_e], e.signal[sel_e], (0, 0, 200), "EM wrist kink score")],
-                         "clap, EM shifted by the clock offset", "phone clock, s")
+    return (a.signal_t[sel_a][::step], a.signal[sel_a][::step]), (t_em[sel_e], e.signal[sel_e])

@@ -1,0 +1,106 @@
+"""Asset checks of every fit (stage 1, stage 2 and its ablations, stage 2 smoothed, stage 3, EMP),
+run inside the fit's own step (:mod:`emdb_core.fitting.checks` holds the checks and their bounds).
+
+Blocking: finite and bounded parameters and energies, the body near its depth points (world-frame
+fits), the joints within their range, and for stage 3 a silhouette IoU not below stage 2's. A
+failed blocking check stops everything downstream in the same run, and :func:`release_gate`
+refuses to release a sequence whose fits' latest materialisations failed one, whichever run made
+them. Not blocking: MPJPE-PA against the studio ground truth where the sequence has one, with the
+paper's Table 1 figure of that fit as the threshold.
+"""
+
+from __future__ import annotations
+
+import dagster as dg
+import numpy as np
+
+from emdb_assets.artefacts import as_sequence, sequence_paths
+from emdb_assets.resources import CaptureRoots
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.evaluation.against_reference import evaluate_accuracy
+from emdb_core.evaluation.report import TABLE1_PAPER
+from emdb_core.fitting.checks import Check, depth_distances_m, finite_and_bounded, near_depth_points, within_joint_limits
+from emdb_core.fitting.inputs import phone_point_clouds
+from emdb_core.fitting.result import BodyFit
+from emdb_core.io.release_reader import load_sequence
+
+FINITE, JOINTS, DEPTH, STUDIO, SILHOUETTE = ("finite_and_bounded", "within_joint_limits", "near_depth_points",
+                                             "studio_accuracy", "silhouette_not_worse")
+DESCRIPTIONS = {
+    FINITE: "parameters and energies finite, each frame's weighted energy and root step within the bench's bounds",
+    JOINTS: "at most 2 % of the frames with a knee or elbow beyond E_bp's box by more than 0.1 rad",
+    DEPTH: "on 95 % of the frames the person's depth points lie within 60 mm (median) of the body",
+    STUDIO: "MPJPE-PA against the studio ground truth at most the paper's Table 1 figure (sequences with one)",
+    SILHOUETTE: "stage 3's mean silhouette IoU with the person masks not below stage 2's (0.01 tolerance)",
+}
+FAILED_KEY = "failed_blocking_checks"  # fit metadata entry that release_gate reads
+CHECK_POINTS = 100  # depth points per frame for the depth check (fits that did not load their own)
+SILHOUETTE_TOLERANCE = 0.01
+
+
+def fit_check_specs(name: str, world: bool, extra: tuple[str, ...] = ()) -> list[dg.AssetCheckSpec]:
+    """The checks of fit asset ``name`` (the depth check for world-frame fits; ``extra`` ones)."""
+    names = [FINITE, JOINTS, *([DEPTH] if world else []), *extra, STUDIO]
+    return [dg.AssetCheckSpec(n, asset=name, blocking=n != STUDIO, description=DESCRIPTIONS[n]) for n in names]
+
+
+def _studio(roots: CaptureRoots, key: str, name: str, fit: BodyFit, model: BodyModel, finite: bool) -> Check:
+    truth = sequence_paths(roots, key)["ground_truth"]
+    if not truth.is_file():
+        return Check(True, {"evaluated": "no: the sequence has no studio ground truth"})
+    if not finite:
+        return Check(False, {"evaluated": "no: the fit is not finite"})
+    threshold = TABLE1_PAPER.get(name, TABLE1_PAPER["stage2_fit"])[0][0]
+    metrics = evaluate_accuracy(load_sequence(truth.parent), as_sequence(fit, model.gender), lambda gender: model)
+    mpjpe_pa = float(np.mean(metrics.per_frame["mpjpe_pa_mm"]))
+    return Check(mpjpe_pa <= threshold, {"mpjpe_pa_mm": mpjpe_pa, "paper_mpjpe_pa_mm": threshold})
+
+
+def fit_checks(roots: CaptureRoots, key: str, name: str, fit: BodyFit, stage: str, model: BodyModel,
+               points: tuple[np.ndarray, np.ndarray] | None = None,
+               extra: dict[str, Check] | None = None) -> dict[str, Check]:
+    """Every check of :func:`fit_check_specs` on ``fit`` of sequence ``key``; ``points`` the depth
+    points (T, N, 3) [m, world] and their counts (T,) if the fit loaded them; ``extra`` checks
+    computed by the asset itself. ``model`` is the subject's body model."""
+    checks = {FINITE: finite_and_bounded(fit, stage), JOINTS: within_joint_limits(fit)}
+    finite = checks[FINITE].figures["finite"] == "True"
+    if fit.frame == "world":
+        pts, counts = points if points is not None else phone_point_clouds(sequence_paths(roots, key)["raw"],
+                                                                           CHECK_POINTS)[:2]
+        vertices = numpy_forward(model, *(np.nan_to_num(a, nan=1e6) for a in (fit.poses_root, fit.poses_body,
+                                                                               fit.trans)), fit.betas)["vertices"]
+        checks[DEPTH] = near_depth_points(depth_distances_m(vertices, pts, counts))
+    checks |= extra or {}
+    checks[STUDIO] = _studio(roots, key, name, fit, model, finite)
+    return checks
+
+
+def check_outputs(name: str, checks: dict[str, Check]) -> tuple[list[dg.AssetCheckResult], dict]:
+    """The check results of asset ``name`` and its metadata entry naming the failed blocking ones."""
+    results = [dg.AssetCheckResult(asset_key=name, check_name=n, passed=c.passed, metadata=c.figures)
+               for n, c in checks.items()]
+    failed = [n for n, c in checks.items() if not c.passed and n != STUDIO]
+    return results, {FAILED_KEY: ", ".join(failed) or "none"}
+
+
+def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
+    """Stage 3's mean mesh-silhouette IoU not below stage 2's by more than the tolerance."""
+    s2, s3 = float(np.mean(iou_stage2)), float(np.mean(iou_stage3))
+    return Check(s3 >= s2 - SILHOUETTE_TOLERANCE, {"iou_stage2": s2, "iou_stage3": s3})
+
+
+def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> None:
+    """Raise :class:`dagster.Failure` when the latest materialisation of any of ``fits`` for
+    sequence ``key`` failed a blocking check. Fits this instance has no record of (artefacts made
+    by another instance) are not judged: their checks ran there."""
+    problems = []
+    for name in fits:
+        records = instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[key]), limit=1).records
+        entry = records[0].asset_materialization.metadata.get(FAILED_KEY) if records else None
+        if entry is not None and entry.value != "none":
+            problems.append(f"{name}: {entry.value}")
+    if problems:
+        raise dg.Failure(f"{key} is not released: its fits failed blocking checks ({'; '.join(problems)}); "
+                         "see the checks in the UI and rematerialise the fits",
+                         metadata={"failed": dg.MetadataValue.json(problems)})
