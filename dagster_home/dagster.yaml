@@ -4,3 +4,9 @@
 # are ignored by git.
 telemetry:
   enabled: false
+# Runs started from the UI, schedules, sensors and eager automation wait in Dagster's run queue and
+# start one at a time: each run's multiprocess executor already gives its steps every core
+# (EMDB_MAX_CONCURRENT), so a second run beside it would only oversubscribe the machine.
+concurrency:
+  runs:
+    max_concurrent_runs: 1

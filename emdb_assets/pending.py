@@ -42,7 +42,7 @@ def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: lis
 
 def main(argv: list[str] | None = None) -> None:
     """Print the comma-separated assets of ``--select`` that ``--partition`` still needs."""
-    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap = argparse.ArgumentParser(description=main.__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--select", required=True, help="comma-separated asset names")
     ap.add_argument("--partition", default=None, help="partition key (default: none, for unpartitioned assets)")
     a = ap.parse_args(argv)

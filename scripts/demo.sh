@@ -13,6 +13,7 @@ fi
 bash scripts/materialise.sh
 .venv/bin/emdb-render-frame data/raw/P0/01_jog_circle \
   --gt data/ground_truth/P0/01_jog_circle/P0_01_jog_circle_data.pkl --frame 180 --out docs/demo_frame.png
+.venv/bin/emdb-gallery --partition P0_00_arm_rotations --out docs/gallery  # the README's pictures
 cat data/outputs/reports/accuracy_report.md
 echo "demo done: artefacts under data/outputs (release in data/outputs/release, reports in data/outputs/reports),"
 echo "Dagster instance under dagster_home"

@@ -1,10 +1,13 @@
 import json
+from pathlib import Path
 
 import dagster as dg
 
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.raw import demo_frame_preview, raw_capture_inventory
 from emdb_assets.resources import CaptureRoots
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_raw_assets_materialise_on_simulated_root(sim, tmp_path):
@@ -39,3 +42,11 @@ def test_code_location_levels_versions_and_schedule():
     assert schedule.cron_schedule == "0 3 * * *" and schedule.default_status == dg.DefaultScheduleStatus.STOPPED
     with dg.build_schedule_context() as context:
         assert len(schedule.evaluate_tick(context).run_requests) == 1
+
+
+def test_the_instance_queues_runs_one_at_a_time(tmp_path):
+    """Eager automation and the UI cannot start runs beside each other on a laptop."""
+    (tmp_path / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
+    with dg.DagsterInstance.from_config(str(tmp_path)) as instance:
+        assert type(instance.run_coordinator).__name__ == "QueuedRunCoordinator"
+        assert instance.get_concurrency_config().run_queue_config.max_concurrent_runs == 1

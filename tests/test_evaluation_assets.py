@@ -15,6 +15,7 @@ from conftest import KEYS, MOVING, STUDIO
 
 import emdb_core
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation, phone_pose_accuracy
+from emdb_assets.gallery import PICTURES, metadata_png
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
@@ -177,3 +178,19 @@ def test_phone_pose_accuracy_on_the_simulated_recording(sim, pipeline):
     expected = np.linalg.inv(np.array(truth["T_arkit_studio"]))
     assert np.abs(T_world_arkit[:3, 3] - expected[:3, 3]).max() < 0.05  # ARKit noise is 2 cm
     assert 0.005 < meta["position_error_mean_m"].value < 0.04 and meta["rotation_error_mean_deg"].value < 1.5
+
+
+def test_metadata_pictures_for_the_gallery(pipeline, fitted, sim):
+    """Every gallery picture is in its asset's metadata; the overlays draw the body over the frame."""
+    _, _, events = pipeline
+    key = f"P0_{STUDIO}"
+    images = {}
+    for name, asset, entry in PICTURES:
+        meta = events.get((asset, key)) or fitted[1][STUDIO][asset]
+        images[name] = cv2.imdecode(np.frombuffer(metadata_png(meta, entry, asset), np.uint8), cv2.IMREAD_COLOR)
+        assert images[name].shape[0] > 100 and images[name].shape[1] > 150, name
+    r3d = R3DReader(sim.out / "P0" / STUDIO / "phone.r3d")
+    frame = r3d.rgb(r3d.n_frames // 2)[..., ::-1]
+    for name in ("release_overlay.png", "emp_overlay.png"):
+        changed = (np.abs(images[name].astype(int) - frame).max(axis=-1) > 30).mean()
+        assert images[name].shape == frame.shape and 0.03 < changed < 0.6, (name, changed)

@@ -128,12 +128,6 @@ def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineag
                      | {("accuracy_report", None)})
 
 
-def _latest(instance, name: str, key: str | None = None):
-    records = instance.fetch_materializations(dg.AssetRecordsFilter(
-        asset_key=dg.AssetKey(name), asset_partitions=[key] if key else None), limit=1).records
-    return records[0].asset_materialization.metadata
-
-
 def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_path):
     _, instance, resources, assets, keys = lineage
     _rerun_until_fresh(instance, resources, assets, keys)  # the code-version test above left its bump behind
@@ -152,11 +146,17 @@ def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_
     assert _latest(instance, "accuracy_report")["body_model"].value.endswith(f"(SMPL files in {smpl})")
 
 
+def _latest(instance, name: str, key: str | None = None):
+    records = instance.fetch_materializations(dg.AssetRecordsFilter(
+        asset_key=dg.AssetKey(name), asset_partitions=[key] if key else None), limit=1).records
+    return records[0].asset_materialization.metadata
+
+
 def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage, monkeypatch):
     """Runs last: it leaves a diverged stage 2 behind in the module's instance."""
     _, instance, resources, assets, keys = lineage
 
-    def diverged(sensors, inputs, stage1, cfg) -> BodyFit:  # flies off at 30 m/s, its energy far out of bounds
+    def diverged(sensors, inputs, stage1, cfg, log) -> BodyFit:  # flies off at 30 m/s, its energy far out of bounds
         T = stage1.n_frames
         return BodyFit(stage1.poses_root, stage1.poses_body, stage1.trans + np.outer(np.arange(T), [0.0, 0.0, 1.0]),
                        stage1.betas, "world", {"pcl": np.full(T, 50.0)}, {"seconds": 0.0})

@@ -121,24 +121,20 @@ def test_webserver_listens_on_loopback_only(webserver):
     assert listening_addresses(int(webserver.rsplit(":", 1)[1])) == {"127.0.0.1"}
 
 
-def test_chromium_plays_the_release_video(pipeline):
+def test_chromium_plays_the_release_video(pipeline, page):
     """The release video is H.264 that a browser's video element plays through: its duration and
     decoded frame count read back in Chromium equal the sequence's."""
     roots, _, _ = pipeline
-    video = roots.release / "P0" / "01_jog_circle" / "P0_01_jog_circle_video.mp4"
-    with open(roots.release / "P0" / "01_jog_circle" / "P0_01_jog_circle_data.pkl", "rb") as fh:
+    folder = roots.release / "P0" / "01_jog_circle"
+    with open(folder / "P0_01_jog_circle_data.pkl", "rb") as fh:
         n = pickle.load(fh)["n_frames"]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
-        page = browser.new_page()
-        page.set_content("<video id=v muted></video>")
-        assert page.evaluate("v.canPlayType('video/mp4; codecs=\"avc1.640016\"')") == "probably"
-        played = page.evaluate("""async (data) => {
-            v.src = 'data:video/mp4;base64,' + data;
-            await new Promise((ok, bad) => { v.onloadedmetadata = ok; v.onerror = () => bad(v.error.message); });
-            await new Promise(ok => { v.onended = ok; v.playbackRate = 4; v.play(); });
-            return {duration: v.duration, frames: v.getVideoPlaybackQuality().totalVideoFrames, width: v.videoWidth}; }""",
-                               base64.b64encode(video.read_bytes()).decode())
-        browser.close()
+    page.set_content("<video id=v muted></video>")
+    assert page.evaluate("v.canPlayType('video/mp4; codecs=\"avc1.640016\"')") == "probably"
+    played = page.evaluate("""async (data) => {
+        v.src = 'data:video/mp4;base64,' + data;
+        await new Promise((ok, bad) => { v.onloadedmetadata = ok; v.onerror = () => bad(v.error.message); });
+        await new Promise(ok => { v.onended = ok; v.playbackRate = 4; v.play(); });
+        return {duration: v.duration, frames: v.getVideoPlaybackQuality().totalVideoFrames, width: v.videoWidth}; }""",
+                           base64.b64encode((folder / "P0_01_jog_circle_video.mp4").read_bytes()).decode())
     assert played["frames"] == n and abs(played["duration"] - n / 30.0) < 1e-6
     assert played["width"] == 2 * 160  # the RGB beside the overlay, at the capture's width

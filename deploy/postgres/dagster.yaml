@@ -9,3 +9,8 @@ storage:
       env: EMDB_POSTGRES_URL
 telemetry:
   enabled: false
+# Run queue: on a shared server with the Dask executor several runs may share the workers; raise
+# or lower this to the machine (one run per few cores).
+concurrency:
+  runs:
+    max_concurrent_runs: 4

@@ -104,7 +104,8 @@ def write_side_by_side_video(path: str | os.PathLike, frames: Iterable[tuple[np.
                              max_height: int = VIDEO_MAX_HEIGHT) -> int:
     """Write (left, right) RGB frame pairs side by side as an H.264 MP4 (yuv420p, ``faststart``:
     browsers play it), scaled to at most ``max_height`` rows and even sides, atomically; returns
-    the frame count. Equal frames give equal bytes on every machine (two encoder threads)."""
+    the frame count. Unlike the other artefacts, the bytes are not reproducible: x264's output
+    varied with the machine's load in our runs (the decoded frames agree to a few grey levels)."""
     path = Path(path)
     n = 0
     with atomic_path(path) as tmp:
@@ -115,13 +116,18 @@ def write_side_by_side_video(path: str | os.PathLike, frames: Iterable[tuple[np.
                 if stream is None:
                     scale = min(1.0, max_height / pair.shape[0])
                     size = (2 * round(pair.shape[1] * scale / 2), 2 * round(pair.shape[0] * scale / 2))
-                    stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+                    rate = Fraction(fps).limit_denominator(1001)
+                    stream = container.add_stream("libx264", rate=rate)
+                    stream.time_base = 1 / rate
                     stream.width, stream.height, stream.pix_fmt = size[0], size[1], "yuv420p"
-                    stream.thread_count = 2  # fixed: the bitstream depends on the thread count
                     stream.options = {"preset": "veryfast", "crf": "23"}
                 if pair.shape[1::-1] != size:
                     pair = cv2.resize(pair, size, interpolation=cv2.INTER_AREA)
-                container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(pair), format="rgb24")))
+                # BT.601 limited range, as players assume
+                frame = av.VideoFrame.from_ndarray(cv2.cvtColor(np.ascontiguousarray(pair), cv2.COLOR_RGB2YUV_I420),
+                                                   format="yuv420p")
+                frame.pts = n  # in frames: the stream's time base is 1/rate
+                container.mux(stream.encode(frame))
                 n += 1
             if stream is None:
                 raise ValueError(f"{path}: no frames to write")

@@ -36,11 +36,11 @@ def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("sequence", type=Path, help="raw sequence folder (holds phone.r3d)")
     ap.add_argument("--gt", type=Path, default=None, help="ground-truth EMDB pickle for the kp2d overlay")
-    ap.add_argument("--frame", type=int, default=60)
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--frame", type=int, default=60, help="frame index")
+    ap.add_argument("--out", type=Path, required=True, help="PNG to write")
     a = ap.parse_args(argv)
     write_image(a.out, preview_frame(a.sequence, a.gt, a.frame))
     print(a.out)

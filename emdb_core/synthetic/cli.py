@@ -28,14 +28,14 @@ def _override(text: str) -> tuple[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", type=Path, required=True, help="raw capture root to write")
     ap.add_argument("--gt-out", type=Path, default=None, help="ground-truth root (default: OUT/../ground_truth)")
-    ap.add_argument("--subjects", type=int, default=2)
+    ap.add_argument("--subjects", type=int, default=2, help="subjects to simulate")
     ap.add_argument("--sequences", type=int, default=2, help="per subject; the first is a studio (MVS) sequence")
-    ap.add_argument("--seconds", type=float, default=10.0)
-    ap.add_argument("--resolution", type=_resolution, default=(320, 240))
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each sequence")
+    ap.add_argument("--resolution", type=_resolution, default=(320, 240), help="phone RGB WIDTHxHEIGHT")
+    ap.add_argument("--seed", type=int, default=0, help="random seed of the whole capture")
     ap.add_argument("--profile", default="paper", choices=sorted(PROFILES),
                     help="noise profile: paper (physical EM errors, model mismatch), white (the old white EM noise), clean")
     ap.add_argument("--motion", type=Path, nargs="+", default=[], metavar="PATH",
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--studio-cameras", type=int, default=8, help="calibrated studio cameras around the stage")
     ap.add_argument("--studio-fps", type=float, default=10.0, help="frame rate of the 15 s Apriltag recordings")
     ap.add_argument("--calibration-fps", type=float, default=30.0, help="frame rate of the 3 s body calibration")
-    ap.add_argument("--apriltag-seconds", type=float, default=15.0)
+    ap.add_argument("--apriltag-seconds", type=float, default=15.0, help="length of the Apriltag recordings")
     ap.add_argument("--set", type=_override, action="append", default=[], metavar="PARAM=VALUE",
                     help="override a noise-profile parameter, e.g. --set em_rot_sigma_deg=3")
     a = ap.parse_args(argv)

@@ -1,0 +1,75 @@
+"""``emdb-gallery``: the pictures of the latest materialisations written out as PNG files, for the
+README's gallery: the clap alignment, an overlay of the released fit, the root trajectories against
+the ground truth and the per-frame MPJPE-PA. They are the very images the Dagster UI shows in the
+assets' metadata (decoded from it), so the README shows what the pipeline drew."""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import os
+import re
+import sys
+from pathlib import Path
+
+import dagster as dg
+
+from emdb_core.atomic import atomic_write_bytes
+
+# (file name, asset, metadata entry) of the gallery
+PICTURES = [("clap_alignment.png", "synced_streams", "clap_alignment"),
+            ("release_overlay.png", "release_sequence", "middle_frame"),
+            ("emp_overlay.png", "emp_fit", "overlay"),
+            ("root_trajectories.png", "sequence_evaluation", "root_trajectory_top_down"),
+            ("mpjpe_pa_per_frame.png", "sequence_evaluation", "mpjpe_pa_per_frame"),
+            ("stage2_terms_per_frame.png", "stage2_fit", "residuals_per_frame")]
+PNG_MD = re.compile(r"!\[[^\]]*\]\(data:image/png;base64,([A-Za-z0-9+/=]+)\)")
+
+
+def picture(instance: dg.DagsterInstance, asset: str, entry: str, partition: str) -> bytes:
+    """The PNG in metadata ``entry`` of the latest materialisation of ``asset`` / ``partition``."""
+    records = instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey(asset), asset_partitions=[partition]), limit=1).records
+    if not records:
+        raise LookupError(f"{asset} has no materialisation of {partition}")
+    return metadata_png(records[0].asset_materialization.metadata, entry, f"{asset} {partition}")
+
+
+def metadata_png(metadata: dict, entry: str, what: str) -> bytes:
+    """The PNG bytes of metadata ``entry`` (an inline Markdown image) of ``what``."""
+    value = metadata.get(entry)
+    found = PNG_MD.search(str(value.value)) if value is not None else None
+    if found is None:
+        raise LookupError(f"{what}: metadata entry '{entry}' holds no PNG")
+    return base64.b64decode(found.group(1))
+
+
+def write_gallery(instance: dg.DagsterInstance, partition: str, out: Path) -> list[Path]:
+    """Every picture of :data:`PICTURES` for sequence ``partition`` into ``out``; the paths."""
+    paths = []
+    for name, asset, entry in PICTURES:
+        atomic_write_bytes(out / name, picture(instance, asset, entry, partition))
+        paths.append(out / name)
+    return paths
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Write the gallery of one sequence's pictures from the Dagster instance at ``DAGSTER_HOME``."""
+    ap = argparse.ArgumentParser(description=main.__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--partition", default="P0_00_arm_rotations", help="sequence key (a studio sequence: it has "
+                                                                          "ground truth)")
+    ap.add_argument("--out", type=Path, default=Path("docs/gallery"), help="output folder")
+    a = ap.parse_args(argv)
+    if not os.environ.get("DAGSTER_HOME"):
+        ap.exit(2, "emdb-gallery: DAGSTER_HOME is not set; point it at the instance that materialised the pipeline\n")
+    with dg.DagsterInstance.get() as instance:
+        try:
+            for path in write_gallery(instance, a.partition, a.out):
+                print(path)
+        except LookupError as exc:
+            print(f"emdb-gallery: {exc}; materialise the pipeline first (scripts/materialise.sh)", file=sys.stderr)
+            raise SystemExit(2) from None
+
+
+if __name__ == "__main__":
+    main()
