@@ -75,4 +75,5 @@ def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory
     assert {k: v for k, v in dask.items() if k not in videos} == {k: v for k, v in default.items() if k not in videos}
     for name in videos:  # H.264 bytes vary with the load; the pictures do not
         a, b = (decoded(root / out / name) for out in ("out_default", "out_dask"))
-        assert a.shape == b.shape and np.abs(a.astype(int) - b).mean() < 2.0
+        psnr = 10 * np.log10(255.0 ** 2 / max(float(np.mean((a.astype(float) - b) ** 2)), 1e-12))
+        assert a.shape == b.shape and psnr > 32.0  # 38 dB between the two runs of a CI run

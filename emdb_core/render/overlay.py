@@ -82,7 +82,10 @@ def overlay_body(rgb: np.ndarray, vertices_cam: np.ndarray, faces: np.ndarray, K
         out[y0:y1, x0:x1] = cv2.blendLinear(crop, cv2.warpAffine(colour, to_layer, size, flags=flags), 1.0 - weight, weight)
     if keypoints_px is not None:
         radius = max(2, round(max(H, W) / 200))
-        for x, y in np.asarray(keypoints_px)[np.all(np.isfinite(keypoints_px), axis=1)]:
+        kp = np.asarray(keypoints_px, dtype=np.float64)
+        inside = np.all(np.isfinite(kp), axis=1) & (kp[:, 0] > -0.5) & (kp[:, 0] < W - 0.5) & (kp[:, 1] > -0.5) \
+            & (kp[:, 1] < H - 0.5)
+        for x, y in kp[inside]:
             cv2.circle(out, (int(round(x)), int(round(y))), radius, KEYPOINT_RGB, -1, cv2.LINE_AA)
     return out
 
@@ -105,7 +108,7 @@ def write_side_by_side_video(path: str | os.PathLike, frames: Iterable[tuple[np.
     """Write (left, right) RGB frame pairs side by side as an H.264 MP4 (yuv420p, ``faststart``:
     browsers play it), scaled to at most ``max_height`` rows and even sides, atomically; returns
     the frame count. Unlike the other artefacts, the bytes are not reproducible: x264's output
-    varied with the machine's load in our runs (the decoded frames agree to a few grey levels)."""
+    varied with the machine's load in our runs (the decoded frames agreed at 38 dB PSNR)."""
     path = Path(path)
     n = 0
     with atomic_path(path) as tmp:
