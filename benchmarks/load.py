@@ -1,4 +1,4 @@
-"""Load test: the demo pipeline (``scripts/materialise.sh``) on a simulated dataset of many
+"""Load test: the demo pipeline (``emdb-run``) on a simulated dataset of many
 sequences, run once sequentially (in-process executor, one partition at a time) and once at full
 concurrency (multiprocess executor, ``EMDB_PARALLEL`` partitions at a time); every file under the
 two output roots must be byte-identical. Prints a table (wall time, runs, files, equality) and
@@ -39,7 +39,7 @@ def run(sim: SimConfig, work: Path, name: str, **env: str) -> dict:
     full_env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
                 "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(work / "none"), **env}
     start = time.perf_counter()
-    done = subprocess.run(["bash", "scripts/materialise.sh"], cwd=REPO, env=full_env, capture_output=True, text=True)
+    done = subprocess.run([REPO / ".venv" / "bin" / "emdb-run"], cwd=REPO, env=full_env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if done.returncode != 0:
         raise SystemExit(f"{name} run failed:\n{done.stderr[-4000:]}")

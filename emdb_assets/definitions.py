@@ -12,20 +12,20 @@ import os
 import dagster as dg
 from threadpoolctl import threadpool_limits
 
-from emdb_assets.assets import calibration, evaluation, fitting, raw, refinement, release, sources
+from emdb_assets.assets import ASSETS
 from emdb_assets.executors import pipeline_executor
 from emdb_assets.io_managers import pipeline_resources
-from emdb_assets.jobs import nightly_reevaluation_job, observe_sources_job, observe_subject_sources_job
+from emdb_assets.jobs import JOBS
 from emdb_assets.schedules import nightly_reevaluation
-from emdb_assets.sensors import raw_data_sensor
+from emdb_assets.sensors import raw_data_sensor, run_plan_sensor
 
 threadpool_limits(int(os.environ.get("EMDB_BLAS_THREADS", "1")))
 
 defs = dg.Definitions(
-    assets=dg.load_assets_from_modules([sources, raw, calibration, fitting, refinement, evaluation, release]),
-    sensors=[raw_data_sensor],
+    assets=ASSETS,
+    sensors=[raw_data_sensor, run_plan_sensor],
     schedules=[nightly_reevaluation],
-    jobs=[nightly_reevaluation_job, observe_sources_job, observe_subject_sources_job],
+    jobs=JOBS,
     resources=pipeline_resources(),
     executor=pipeline_executor(),
 )

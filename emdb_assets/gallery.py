@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> None:
             for path in write_gallery(instance, a.partition, a.out):
                 print(path)
         except LookupError as exc:
-            print(f"emdb-gallery: {exc}; materialise the pipeline first (scripts/materialise.sh)", file=sys.stderr)
+            print(f"emdb-gallery: {exc}; materialise the pipeline first (emdb-run)", file=sys.stderr)
             raise SystemExit(2) from None
 
 

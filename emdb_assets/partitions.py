@@ -34,8 +34,8 @@ from pathlib import Path
 
 import dagster as dg
 
-from emdb_core.body.model import SMPL_DIR_ENV, model_version
-from emdb_core.body.model_files import ModelFileError
+from emdb_assets.setup_check import setup_problem
+from emdb_core.body.model import SMPL_DIR_ENV
 from emdb_core.ingest.inventory import discover_sequences
 from emdb_core.ingest.naming import NamingError, sequence_key
 
@@ -78,16 +78,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--smpl-dir", default=os.environ.get(SMPL_DIR_ENV, ""),
                     help=f"SMPL model folder (env {SMPL_DIR_ENV}; empty: the embedded procedural model)")
     a = ap.parse_args(argv)
-    home = os.environ.get("DAGSTER_HOME", "")
-    if not home or not Path(home).is_dir():
-        ap.exit(2, f"emdb-register-partitions: DAGSTER_HOME {'is not set' if not home else home + ' is not a folder'}; "
-                   "point it at the instance folder (scripts/demo.sh uses dagster_home/)\n")
-    if not a.raw_root.is_dir():
-        ap.exit(2, f"emdb-register-partitions: raw root {a.raw_root} not found (EMDB_RAW_ROOT or --raw-root)\n")
-    try:
-        model_version(a.smpl_dir or None)
-    except ModelFileError as exc:
-        ap.exit(2, f"emdb-register-partitions: {exc}\n")
+    problem = setup_problem(a.raw_root, None, a.smpl_dir)
+    if problem:
+        ap.exit(2, f"emdb-register-partitions: {problem}\n")
     register(dg.DagsterInstance.get(), a.raw_root)
     subjects, sequences, rejected = discovered(a.raw_root)
     print("subjects:", " ".join(subjects))

@@ -10,7 +10,7 @@ if [ ! -f data/raw/.complete ]; then
     --resolution 320x240 --seed 0 --profile paper
   touch data/raw/.complete
 fi
-bash scripts/materialise.sh
+.venv/bin/emdb-run  # the run plan: every level's job, for what Dagster says is missing or stale
 .venv/bin/emdb-render-frame data/raw/P0/01_jog_circle \
   --gt data/ground_truth/P0/01_jog_circle/P0_01_jog_circle_data.pkl --frame 180 --out docs/demo_frame.png
 .venv/bin/emdb-gallery --partition P0_00_arm_rotations --out docs/gallery  # the README's pictures

@@ -2,6 +2,7 @@ import json
 from pathlib import Path
 
 import dagster as dg
+import pytest
 
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.assets.raw import demo_frame_preview, raw_capture_inventory
@@ -50,3 +51,67 @@ def test_the_instance_queues_runs_one_at_a_time(tmp_path):
     with dg.DagsterInstance.from_config(str(tmp_path)) as instance:
         assert type(instance.run_coordinator).__name__ == "QueuedRunCoordinator"
         assert instance.get_concurrency_config().run_queue_config.max_concurrent_runs == 1
+
+
+def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
+    from emdb_assets.definitions import defs
+    from emdb_assets.jobs import LEVELS
+
+    repo = defs.get_repository_def()
+    graph = repo.asset_graph
+    level_of = {}
+    for i, level in enumerate(LEVELS):
+        for key in repo.get_job(level.name).asset_layer.executable_asset_keys:
+            assert key not in level_of and graph.get(key).partitions_def == level.partitions
+            level_of[key] = i
+    assert set(level_of) == {k for k in graph.get_all_asset_keys() if graph.get(k).is_materializable}
+    for key, i in level_of.items():  # a level needs only the levels before it (sources: none)
+        assert all(level_of.get(parent, -1) <= i for parent in graph.get(key).parent_keys), key
+    assert [level.name for level in LEVELS] == ["rig", "subjects", "sequences", "reports", "releases", "dataset"]
+    assert {k.to_user_string() for k, i in level_of.items() if i == 3} == {"accuracy_report", "emdb1_split",
+                                                                          "emdb2_split"}
+
+
+def test_the_run_plan_sensor_observes_then_requests_the_first_level_with_work(sim):
+    from emdb_assets.definitions import defs
+    from emdb_assets.partitions import register
+    from emdb_assets.sensors import run_plan_sensor
+
+    with dg.DagsterInstance.ephemeral() as instance:
+        register(instance, sim.out)
+        ticks = []
+        cursor = None
+        for _ in range(2):
+            context = dg.build_sensor_context(instance=instance, cursor=cursor, definitions=defs)
+            ticks.append(run_plan_sensor.evaluate_tick(context))
+            cursor = ticks[-1].cursor
+        observe, plan = ticks
+        assert [r.job_name for r in observe.run_requests] == ["observe_sources", "observe_subject_sources"]
+        assert [(r.job_name, r.partition_key, sorted(k.to_user_string() for k in r.asset_selection))
+                for r in plan.run_requests] == [("rig", None, ["demo_frame_preview", "em_source_offsets",
+                                                                "raw_capture_inventory"])]
+        assert plan.cursor == "planned" and plan.run_requests[0].tags["emdb/run_plan"] == "run_plan_sensor"
+
+
+def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys):
+    from emdb_assets import run_plan
+
+    def refusal(raw: Path, out: Path, *argv: str) -> str:
+        monkeypatch.setattr(run_plan, "CaptureRoots", lambda: CaptureRoots(raw_root=str(raw), output_root=str(out)))
+        with pytest.raises(SystemExit) as exit_:
+            run_plan.main(list(argv))
+        assert exit_.value.code == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("emdb-run: ")
+        return lines[0]
+
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    monkeypatch.delenv("DAGSTER_HOME", raising=False)
+    assert "DAGSTER_HOME is not set" in refusal(raw, tmp_path / "out")
+    monkeypatch.setenv("DAGSTER_HOME", str(tmp_path))
+    assert f"raw root {tmp_path / 'nowhere'} not found" in refusal(tmp_path / "nowhere", tmp_path / "out")
+    assert "its parent folder does not exist" in refusal(raw, tmp_path / "no" / "out")
+    assert "unknown level stage9" in refusal(raw, tmp_path / "out", "stage9")
+    monkeypatch.setenv("EMDB_SMPL_DIR", str(tmp_path))  # no SMPL files there
+    assert "smpl.is.tue.mpg.de" in refusal(raw, tmp_path / "out")

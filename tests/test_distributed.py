@@ -1,7 +1,7 @@
-"""The demo's CLI materialisation (``scripts/materialise.sh``) on the Dask executor, with the
-Dagster instance on a real PostgreSQL server, writes artefacts byte-identical to the default run
-(multiprocess executor, sqlite instance); the H.264 release video, whose bytes x264 does not keep
-under varying load, decodes to the same pictures."""
+"""The demo's CLI materialisation (``emdb-run``) on the Dask executor, with the Dagster instance
+on a real PostgreSQL server, writes artefacts byte-identical to a run on the default sqlite
+instance with every step in one process (in-process executor); the H.264 release video, whose
+bytes x264 does not keep under varying load, decodes to the same pictures."""
 
 from __future__ import annotations
 
@@ -19,16 +19,19 @@ from conftest import run_sim
 from postgres_server import postgres_server
 
 REPO = Path(__file__).resolve().parents[1]
+OBSERVATIONS = ("observe_sources", "observe_subject_sources")  # in the run's own process: hashing files
 
 
-def materialise(sim, out: Path, home: Path, instance_yaml: Path, **env: str) -> None:
-    home.mkdir(parents=True)
+def materialise(sim, out: Path, home: Path, instance_yaml: Path, **env: str) -> str:
+    """Run ``emdb-run`` on a new instance at ``home``; its standard output."""
+    home.mkdir(parents=True, exist_ok=True)
     shutil.copy(instance_yaml, home / "dagster.yaml")
     env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
            "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(out / "no_predictions"), **env}
-    result = subprocess.run(["bash", "scripts/materialise.sh"], cwd=REPO, env=env, capture_output=True, text=True,
+    result = subprocess.run([REPO / ".venv" / "bin" / "emdb-run"], cwd=REPO, env=env, capture_output=True, text=True,
                             timeout=1200)
     assert result.returncode == 0, result.stderr[-4000:]
+    return result.stdout
 
 
 def decoded(path: Path) -> np.ndarray:
@@ -47,7 +50,11 @@ def file_hashes(root: Path) -> dict[str, str]:
 def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory, monkeypatch):
     root = tmp_path_factory.mktemp("distributed")
     sim = run_sim(root, subjects=1, sequences=1, seconds=2.0)
-    materialise(sim, root / "out_default", root / "home_default", REPO / "dagster_home" / "dagster.yaml")
+    default_yaml = REPO / "dagster_home" / "dagster.yaml"  # every step in the run's process: no step start-ups
+    materialise(sim, root / "out_default", root / "home_default", default_yaml, EMDB_EXECUTOR="in_process")
+    again = materialise(sim, root / "out_default", root / "home_default", default_yaml)  # Dagster's state: no work
+    assert again.splitlines() == [f"emdb-run: {level}: up to date" for level in
+                                  ("rig", "subjects", "sequences", "reports", "releases", "dataset")]
     with postgres_server() as url:
         materialise(sim, root / "out_dask", root / "home_dask", REPO / "deploy" / "postgres" / "dagster.yaml",
                     EMDB_EXECUTOR="dask", EMDB_DASK_WORKERS="2", EMDB_POSTGRES_URL=url)
@@ -55,14 +62,14 @@ def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory
         with dg.DagsterInstance.from_config(str(root / "home_dask")) as instance:
             storage = type(instance.run_storage).__name__
             runs = instance.get_runs()
-            logs = [e for r in runs for e in instance.all_logs(r.run_id)]
+            logs = [e for r in runs if r.job_name not in OBSERVATIONS for e in instance.all_logs(r.run_id)]
     assert storage == "PostgresRunStorage"
     assert len(runs) == 8 and all(r.status == dg.DagsterRunStatus.SUCCESS for r in runs)  # 2 observations, 6 levels
     kinds = [e.dagster_event.event_type for e in logs if e.dagster_event]
     submitted = [e.message for e in logs if e.dagster_event and e.dagster_event.event_type ==
                  dg.DagsterEventType.STEP_WORKER_STARTING]
     assert len(submitted) == kinds.count(dg.DagsterEventType.STEP_SUCCESS) > 15
-    assert all("Dask scheduler tcp://127.0.0.1:" in m for m in submitted)  # every step ran on a Dask worker
+    assert all("Dask scheduler tcp://127.0.0.1:" in m for m in submitted)  # every level's step ran on a Dask worker
     default, dask = file_hashes(root / "out_default"), file_hashes(root / "out_dask")
     seq = "P0/00_arm_rotations"
     expected = {f"{seq}/{name}.npz" for name in ("synced_streams", "subject_shape", "skin_to_sensor_offsets",

@@ -134,8 +134,8 @@ def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
     key = "P0_00_arm_rotations"
     cli = [str(venv / "dg"), "launch"]
     subprocess.run([*cli, "--job", "observe_sources"], env=env, cwd=REPO, check=True, capture_output=True)
-    subprocess.run([*cli, "--assets", "em_source_offsets"], env=env, cwd=REPO, check=True, capture_output=True)
-    run = subprocess.Popen([*cli, "--assets", ",".join(CHAIN), "--partition", key], env=env, cwd=REPO,
+    subprocess.run([*cli, "--job", "rig"], env=env, cwd=REPO, check=True, capture_output=True)
+    run = subprocess.Popen([*cli, "--job", "sequences", "--partition", key], env=env, cwd=REPO,
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     with dg.DagsterInstance.from_config(str(home)) as instance:
         deadline = time.monotonic() + 600
@@ -152,9 +152,10 @@ def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
     kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
     for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
         read_arrays(artefact)
-    resumed = subprocess.run(["bash", "scripts/materialise.sh", "sequences"], env=env, cwd=REPO,
-                             capture_output=True, text=True)
+    resumed = subprocess.run([venv / "emdb-run", "sequences"], env=env, cwd=REPO, capture_output=True, text=True)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
+    planned = next(line for line in resumed.stdout.splitlines() if line.startswith(f"emdb-run: sequences {key}: "))
+    assert set(planned.split(": ")[2].split(", ")) == set(pending) | {"stage3_fit", "emp_fit"}
     with dg.DagsterInstance.from_config(str(home)) as instance:
         counts = {a: len(instance.fetch_materializations(
             dg.AssetRecordsFilter(asset_key=dg.AssetKey(a), asset_partitions=[key]), limit=10).records) for a in CHAIN}
