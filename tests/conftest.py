@@ -33,6 +33,12 @@ def run_sim(root: Path, **kw) -> SimConfig:
     return cfg
 
 
+def missing_assets(instance: dg.DagsterInstance, assets: list[str], partition: str) -> list[str]:
+    """The names in ``assets`` without a materialisation of ``partition``."""
+    return [name for name in assets if not instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[partition]), limit=1).records]
+
+
 @pytest.fixture(scope="session")
 def sim(tmp_path_factory) -> SimConfig:
     return run_sim(tmp_path_factory.mktemp("sim"))

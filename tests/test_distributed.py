@@ -1,37 +1,71 @@
-"""The demo's CLI materialisation (``emdb-run``) on the Dask executor, with the Dagster instance
-on a real PostgreSQL server, writes artefacts byte-identical to a run on the default sqlite
-instance with every step in one process (in-process executor); the H.264 release video, whose
-bytes x264 does not keep under varying load, decodes to the same pictures."""
+"""The command line end to end (``emdb-run``, the default multiprocess executor, sqlite): a run
+killed mid-chain, resumed by Dagster's state with only what is missing, then nothing left to do;
+and the same capture on the Dask executor with the instance on a real PostgreSQL server writes
+byte-identical artefacts (the H.264 release video, whose bytes x264 does not keep under varying
+load, decodes to the same pictures)."""
 
 from __future__ import annotations
 
 import hashlib
 import os
 import shutil
+import signal
 import subprocess
+import time
 from pathlib import Path
 
 import av
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import run_sim
+from conftest import missing_assets, run_sim
 from postgres_server import postgres_server
 
+from emdb_core.io.artefacts import read_arrays
+
 REPO = Path(__file__).resolve().parents[1]
+VENV = REPO / ".venv" / "bin"
 OBSERVATIONS = ("observe_sources", "observe_subject_sources")  # in the run's own process: hashing files
+KEY = "P0_00_arm_rotations"
+CHAIN = ["subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit", "stage2_fit", "stage2_fit_no_rec",
+         "stage2_fit_no_prior", "stage2_smoothed", "stage3_fit", "emp_fit", "sequence_evaluation"]
 
 
-def materialise(sim, out: Path, home: Path, instance_yaml: Path, **env: str) -> str:
-    """Run ``emdb-run`` on a new instance at ``home``; its standard output."""
+def cli_env(sim, out: Path, home: Path, instance_yaml: Path, **env: str) -> dict[str, str]:
+    """The environment of a command on the instance at ``home`` (created from ``instance_yaml``).
+    Stage 3 runs 2 epochs: what it achieves is test_stage3.py's."""
     home.mkdir(parents=True, exist_ok=True)
     shutil.copy(instance_yaml, home / "dagster.yaml")
-    env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
-           "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(out / "no_predictions"), **env}
-    result = subprocess.run([REPO / ".venv" / "bin" / "emdb-run"], cwd=REPO, env=env, capture_output=True, text=True,
+    return {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
+            "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(out / "no_predictions"),
+            "EMDB_STAGE3_EPOCHS": "2", **env}
+
+
+def emdb_run(env: dict[str, str], *levels: str) -> str:
+    """Run ``emdb-run``; its standard output."""
+    result = subprocess.run([VENV / "emdb-run", *levels], cwd=REPO, env=env, capture_output=True, text=True,
                             timeout=1200)
     assert result.returncode == 0, result.stderr[-4000:]
     return result.stdout
+
+
+def kill_the_chain_after_stage1(env: dict[str, str], home: Path) -> list[str]:
+    """Launch the ``sequences`` job as a user would (``dg launch``) and SIGKILL it once stage 1 is
+    recorded, while stage 2 runs; the chain's assets that got materialised."""
+    subprocess.run([VENV / "emdb-register-partitions"], env=env, check=True, capture_output=True)
+    for job in ("observe_sources", "rig"):
+        subprocess.run([VENV / "dg", "launch", "--job", job], env=env, cwd=REPO, check=True, capture_output=True)
+    run = subprocess.Popen([VENV / "dg", "launch", "--job", "sequences", "--partition", KEY], env=env, cwd=REPO,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        deadline = time.monotonic() + 600
+        while missing_assets(instance, ["stage1_fit"], KEY):
+            assert run.poll() is None and time.monotonic() < deadline, "the run ended before stage 1"
+            time.sleep(0.5)
+        os.killpg(run.pid, signal.SIGKILL)
+        run.wait()
+        pending = missing_assets(instance, CHAIN, KEY)
+    return [a for a in CHAIN if a not in pending]
 
 
 def decoded(path: Path) -> np.ndarray:
@@ -41,23 +75,37 @@ def decoded(path: Path) -> np.ndarray:
 
 
 def file_hashes(root: Path) -> dict[str, str]:
-    """SHA-256 of every file under ``root`` except lock files."""
+    """SHA-256 of every file under ``root`` except lock files and the temporaries of killed writes."""
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file() and not p.name.endswith(".lock")}
+            for p in sorted(root.rglob("*")) if p.is_file() and not p.name.endswith((".lock", ".tmp"))}
 
 
 @pytest.mark.slow
-def test_dask_executor_on_postgres_writes_the_default_artefacts(tmp_path_factory, monkeypatch):
+def test_a_killed_run_resumes_with_only_the_missing_steps_and_equals_dask_on_postgres(tmp_path_factory, monkeypatch):
     root = tmp_path_factory.mktemp("distributed")
     sim = run_sim(root, subjects=1, sequences=1, seconds=2.0)
-    default_yaml = REPO / "dagster_home" / "dagster.yaml"  # every step in the run's process: no step start-ups
-    materialise(sim, root / "out_default", root / "home_default", default_yaml, EMDB_EXECUTOR="in_process")
-    again = materialise(sim, root / "out_default", root / "home_default", default_yaml)  # Dagster's state: no work
-    assert again.splitlines() == [f"emdb-run: {level}: up to date" for level in
-                                  ("rig", "subjects", "sequences", "reports", "releases", "dataset")]
+    home, out = root / "home_default", root / "out_default"
+    env = cli_env(sim, out, home, REPO / "dagster_home" / "dagster.yaml")
+    done = kill_the_chain_after_stage1(env, home)
+    assert {"subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit"} <= set(done)
+    assert "sequence_evaluation" not in done
+    folder = out / "P0" / "00_arm_rotations"
+    kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
+    for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
+        read_arrays(artefact)
+    resumed = emdb_run(env)
+    planned = next(line for line in resumed.splitlines() if line.startswith(f"emdb-run: sequences {KEY}: "))
+    assert set(planned.split(": ")[2].split(", ")) == set(CHAIN) - set(done)
+    with dg.DagsterInstance.from_config(str(home)) as instance:
+        counts = {a: len(instance.fetch_materializations(
+            dg.AssetRecordsFilter(asset_key=dg.AssetKey(a), asset_partitions=[KEY]), limit=10).records) for a in CHAIN}
+    assert counts == {a: 1 for a in CHAIN}  # what was done is not run again; what was missing ran once
+    assert {a: (folder / f"{a}.npz").read_bytes() for a in done} == kept
+    assert emdb_run(env).splitlines() == [f"emdb-run: {level}: up to date" for level in  # Dagster's state: no work
+                                          ("rig", "subjects", "sequences", "reports", "releases", "dataset")]
     with postgres_server() as url:
-        materialise(sim, root / "out_dask", root / "home_dask", REPO / "deploy" / "postgres" / "dagster.yaml",
-                    EMDB_EXECUTOR="dask", EMDB_DASK_WORKERS="2", EMDB_POSTGRES_URL=url)
+        emdb_run(cli_env(sim, root / "out_dask", root / "home_dask", REPO / "deploy" / "postgres" / "dagster.yaml",
+                         EMDB_EXECUTOR="dask", EMDB_DASK_WORKERS="2", EMDB_POSTGRES_URL=url))
         monkeypatch.setenv("EMDB_POSTGRES_URL", url)
         with dg.DagsterInstance.from_config(str(root / "home_dask")) as instance:
             storage = type(instance.run_storage).__name__

@@ -1,22 +1,20 @@
 """Fault injection: a process killed (SIGKILL) while writing an artefact, a write failing because
-the disk is full, and a run killed between and during steps. Afterwards no artefact is
-half-written or silently wrong (each is validated on read), and a re-run does only what is
-missing."""
+the disk is full (a run killed between and during steps: ``test_distributed.py``). Afterwards no
+artefact is half-written or silently wrong (each is validated on read), and a re-run does only what
+is missing."""
 
 from __future__ import annotations
 
 import errno
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import run_sim
+from conftest import missing_assets
 
 from emdb_assets.assets.calibration import synced_streams
 from emdb_assets.io_managers import pipeline_resources
@@ -43,12 +41,6 @@ def dying(fh, **arrays):
 artefacts.np.savez = dying
 artefacts.write_arrays(sys.argv[1], {"x": np.arange(2_000_000.0)})
 """
-
-
-def missing_assets(instance: dg.DagsterInstance, assets: list[str], partition: str) -> list[str]:
-    """The names in ``assets`` without a materialisation of ``partition``."""
-    return [name for name in assets if not instance.fetch_materializations(
-        dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[partition]), limit=1).records]
 
 
 def _temporaries(folder: Path) -> list[str]:
@@ -115,51 +107,3 @@ def test_disk_full_fails_the_step_and_the_rerun_materialises(sim, tmp_path, monk
     monkeypatch.undo()
     assert dg.materialize([synced_streams], partition_key=key, resources=resources, instance=instance).success
     assert read_arrays(path)["p_em"].shape == (150, 12, 3) and missing_assets(instance, ["synced_streams"], key) == []
-
-
-CHAIN = ["subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit", "stage2_fit", "stage2_fit_no_rec",
-         "stage2_fit_no_prior", "stage2_smoothed", "sequence_evaluation"]
-
-
-@pytest.mark.slow
-def test_a_run_killed_mid_chain_resumes_with_only_the_missing_steps(tmp_path):
-    sim = run_sim(tmp_path, subjects=1, sequences=1, seconds=2.0)
-    home, out = tmp_path / "home", tmp_path / "out"
-    home.mkdir()
-    (home / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
-    env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
-           "EMDB_GT_ROOT": str(sim.gt_out)}
-    venv = REPO / ".venv" / "bin"
-    subprocess.run([venv / "emdb-register-partitions"], env=env, check=True, capture_output=True)
-    key = "P0_00_arm_rotations"
-    cli = [str(venv / "dg"), "launch"]
-    subprocess.run([*cli, "--job", "observe_sources"], env=env, cwd=REPO, check=True, capture_output=True)
-    subprocess.run([*cli, "--job", "rig"], env=env, cwd=REPO, check=True, capture_output=True)
-    run = subprocess.Popen([*cli, "--job", "sequences", "--partition", key], env=env, cwd=REPO,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    with dg.DagsterInstance.from_config(str(home)) as instance:
-        deadline = time.monotonic() + 600
-        while missing_assets(instance, ["stage1_fit"], key):  # kill once stage 1 is recorded, stage 2 running
-            assert run.poll() is None and time.monotonic() < deadline, "the run ended before stage 1"
-            time.sleep(0.5)
-        os.killpg(run.pid, signal.SIGKILL)
-        run.wait()
-        done = [a for a in CHAIN if a not in missing_assets(instance, CHAIN, key)]
-        pending = missing_assets(instance, CHAIN, key)
-    assert {"subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit"} <= set(done)
-    assert "sequence_evaluation" in pending
-    folder = out / "P0" / "00_arm_rotations"
-    kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
-    for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
-        read_arrays(artefact)
-    resumed = subprocess.run([venv / "emdb-run", "sequences"], env=env, cwd=REPO, capture_output=True, text=True)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    planned = next(line for line in resumed.stdout.splitlines() if line.startswith(f"emdb-run: sequences {key}: "))
-    assert set(planned.split(": ")[2].split(", ")) == set(pending) | {"stage3_fit", "emp_fit"}
-    with dg.DagsterInstance.from_config(str(home)) as instance:
-        counts = {a: len(instance.fetch_materializations(
-            dg.AssetRecordsFilter(asset_key=dg.AssetKey(a), asset_partitions=[key]), limit=10).records) for a in CHAIN}
-    assert counts == {a: 1 for a in CHAIN}  # what was done is not run again; what was missing ran once
-    assert {a: (folder / f"{a}.npz").read_bytes() for a in done} == kept
-    for artefact in folder.glob("*.npz"):
-        read_arrays(artefact)

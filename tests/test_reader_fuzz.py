@@ -184,3 +184,14 @@ def test_unicode_and_path_like_file_names(samples, name, tmp_path):
     READERS[name](path)
     with pytest.raises(InputFileError, match="☃"):
         READERS[name](folder / f"missing {name}")
+
+
+def test_a_corrupt_memo_index_is_refused_without_allocating_its_table(samples, tmp_path):
+    """Found by the fuzz above (CI's derandomised examples): six bytes spliced into a release pickle
+    made a LONG_BINPUT of a huge index, and the unpickler spent 92 s and 8 GB sizing its memo table
+    before failing."""
+    original = (samples / "data.pkl").read_bytes()
+    path = tmp_path / "data.pkl"
+    path.write_bytes(_mutate(original, ("splice", (1 / 3, b"r!9\x15\xca\x9c"))))
+    with pytest.raises(InputFileError, match=r"memo index \d+ at byte \d+ exceeds the pickle's \d+ bytes"):
+        read_emdb_pickle(path)

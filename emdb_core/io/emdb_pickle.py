@@ -7,8 +7,10 @@ code. Keys, dtypes and shapes follow ``formats.md``.
 from __future__ import annotations
 
 import _compat_pickle
+import io
 import os
 import pickle
+import pickletools
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,7 @@ import numpy as np
 from emdb_core.atomic import atomic_write
 from emdb_core.io.errors import InputFileError
 
+MEMO_OPCODES = {"PUT", "BINPUT", "LONG_BINPUT", "GET", "BINGET", "LONG_BINGET"}
 F32 = np.float32  # the dtype of every float array in a release record
 
 _ALLOWED = {
@@ -53,10 +56,20 @@ def read_restricted_pickle(path: str | os.PathLike) -> Any:
     if not path.is_file():
         raise InputFileError(path, "file not found")
     try:
-        with open(path, "rb") as fh:
-            return RestrictedUnpickler(fh, encoding="latin1").load()
+        data = path.read_bytes()
+        _check_memo_indices(data)
+        return RestrictedUnpickler(io.BytesIO(data), encoding="latin1").load()
     except Exception as exc:  # noqa: BLE001
         raise InputFileError(path, f"cannot load pickle ({type(exc).__name__}: {exc})") from None
+
+
+def _check_memo_indices(data: bytes) -> None:
+    """Refuse a memo index larger than the pickle itself: a pickle of n bytes stores fewer than n
+    objects, and the C unpickler sizes its memo table by the largest index it is given (a corrupt
+    4-byte index asks for gigabytes and minutes). Scans the opcodes without running them."""
+    for op, arg, pos in pickletools.genops(data):
+        if op.name in MEMO_OPCODES and int(arg) > len(data):
+            raise pickle.UnpicklingError(f"memo index {arg} at byte {pos} exceeds the pickle's {len(data)} bytes")
 
 
 def read_emdb_pickle(path: str | os.PathLike) -> dict[str, Any]:
