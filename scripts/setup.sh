@@ -11,3 +11,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ] || \
   .venv/bin/pip install -q -e '.[test]'
   echo "$want" > "$stamp"
 fi
+# Byte-compile the project (up-to-date files are skipped): where PYTHONDONTWRITEBYTECODE is set, as on
+# this project's machines, every process (each Dagster step is one) would otherwise compile it again on
+# import, about 3 s of each step's start.
+.venv/bin/python -m compileall -q -j 0 emdb_core emdb_assets > /dev/null
