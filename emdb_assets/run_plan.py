@@ -87,9 +87,14 @@ def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, leve
     return runs
 
 
+def partition_tags(run: PlannedRun) -> dict[str, str]:
+    """Dagster's partition tag of ``run`` (none when unpartitioned)."""
+    return {"dagster/partition": run.partition} if run.partition else {}
+
+
 def run_tags(run: PlannedRun, launched_by: str) -> dict[str, str]:
     """The tags of a planned run: its partition and who planned it."""
-    return {PLAN_TAG: launched_by, **({"dagster/partition": run.partition} if run.partition else {})}
+    return {PLAN_TAG: launched_by, **partition_tags(run)}
 
 
 def execute(run: PlannedRun) -> tuple[bool, str]:

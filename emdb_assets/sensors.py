@@ -5,7 +5,7 @@ import dagster as dg
 from emdb_assets.jobs import LEVELS, OBSERVATIONS
 from emdb_assets.partitions import discovered, register
 from emdb_assets.resources import CaptureRoots
-from emdb_assets.run_plan import PLAN_TAG, PlannedRun, level_runs, run_tags
+from emdb_assets.run_plan import PLAN_TAG, PlannedRun, level_runs, partition_tags, run_tags
 
 SENSOR = "run_plan_sensor"
 
@@ -28,7 +28,7 @@ IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.Dag
 
 def _failed_last_time(instance: dg.DagsterInstance, run: PlannedRun) -> bool:
     """Whether the latest run of ``run``'s level and partition failed."""
-    tags = {"emdb/level": run.job, **({"dagster/partition": run.partition} if run.partition else {})}
+    tags = {"emdb/level": run.job, **partition_tags(run)}
     latest = instance.get_runs(dg.RunsFilter(tags=tags), limit=1)
     return bool(latest) and latest[0].status == dg.DagsterRunStatus.FAILURE
 
