@@ -71,11 +71,13 @@ OBSERVE = "Observe the {}: a changed file or another EMDB_SMPL_DIR shows as a ne
 
 # a job holds one partitioning (plus unpartitioned assets): the subject-level source has its own
 observe_sources_job = dg.define_asset_job(
-    "observe_sources", executor_def=dg.in_process_executor,  # hashing files: a step process costs more description=OBSERVE.format("body model, the rig and every sequence's raw files"),
+    "observe_sources", executor_def=dg.in_process_executor,  # hashing files: a step process costs more
+    description=OBSERVE.format("body model, the rig and every sequence's raw files"),
     selection=dg.AssetSelection.assets(*(s.key for s in (body_model_files, raw_rig_recording, raw_subject_studio,
                                                          raw_sequence, raw_ground_truth))))
 observe_subject_sources_job = dg.define_asset_job(
-    "observe_subject_sources", executor_def=dg.in_process_executor, description=OBSERVE.format("subjects' phone-with-tag recordings"),
+    "observe_subject_sources", executor_def=dg.in_process_executor,
+    description=OBSERVE.format("subjects' phone-with-tag recordings"),
     selection=dg.AssetSelection.assets(raw_phone_tag.key))
 OBSERVATIONS = (observe_sources_job, observe_subject_sources_job)
 
