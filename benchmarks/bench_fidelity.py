@@ -26,9 +26,10 @@ from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_off
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import FIT_ASSETS
 from emdb_assets.assets.refinement import FIT_NAMES
-from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.io_managers import artefact_path, pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.evaluation.metrics import jitter
 from emdb_core.evaluation.protocols import pooled
@@ -73,12 +74,20 @@ def run(data: Path, args: argparse.Namespace) -> dict[str, dict[str, tuple[float
     fit_config = {"ops": {a.key.to_user_string(): {"config": {"mode": args.stage2_mode}}
                           for a in FIT_ASSETS if a.key.to_user_string() not in ("stage2_smoothed", "stage1_fit")}}
     fit_config["ops"]["stage1_fit"] = {"config": {"mode": args.stage1_mode}}
-    assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
+    outputs = data / "out"
+
+    def missing(chosen: list, key: str | None) -> list:  # --reuse: what is not on disk yet
+        return [a for a in chosen if not args.reuse or not artefact_path(
+            outputs, a.key.path[-1], key, "sequence" if key else "dataset", "npz", "rig" if key is None else "").is_file()]
+
+    if missing([em_source_offsets], None):
+        assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
     for key in sequences:
         t0 = time.time()
-        assert dg.materialize(assets, selection=[subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,
-                                                 sequence_evaluation], partition_key=key, resources=resources,
-                              instance=instance, run_config=fit_config).success
+        chosen = missing([subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS], key)
+        assert dg.materialize(assets, selection=[*chosen, sequence_evaluation], partition_key=key, resources=resources,
+                              instance=instance, run_config={"ops": {
+                                  k: v for k, v in fit_config["ops"].items() if k in {a.key.path[-1] for a in chosen}}}).success
         print(f"{key}: {time.time() - t0:.0f} s", flush=True)
     result = dg.materialize(assets, selection=[accuracy_report], resources=resources, instance=instance)
     results = from_table(result.output_for_node("accuracy_report"))
@@ -114,7 +123,7 @@ def targets(ours: dict[str, dict[str, tuple[float, float]]]) -> list[tuple[str, 
     ]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--subjects", type=int, default=2)
     ap.add_argument("--sequences", type=int, default=3, help="studio sequences per subject")
@@ -127,10 +136,14 @@ def main() -> None:
     ap.add_argument("--set", type=lambda s: (s.split("=")[0], float(s.split("=")[1])), action="append", default=[],
                     metavar="PARAM=VALUE")
     ap.add_argument("--motion", type=Path, nargs="+", default=[])
+    ap.add_argument("--activity-seconds", type=float, default=12.0, help="length of each activity's jitter probe")
     ap.add_argument("--data", type=Path, default=Path("data/bench_fidelity"), help="work folder (replaced)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="keep the work folder: its simulation, and the artefacts under its out/ not fitted again")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "bench_fidelity.md")
-    args = ap.parse_args()
-    shutil.rmtree(args.data, ignore_errors=True)
+    args = ap.parse_args(argv)
+    if not args.reuse:
+        shutil.rmtree(args.data, ignore_errors=True)
     t0 = time.time()
     ours = run(args.data, args)
     motion = (f"{len(args.motion)} recorded motion path(s)" if args.motion else
@@ -139,15 +152,15 @@ def main() -> None:
                      f"{motion}, {args.seconds:g} s, profile {args.profile}, stage 1 {args.stage1_mode}, "
                      f"stage 2 {args.stage2_mode}")
     md += "\n| target | met |\n|---|---|\n" + "".join(f"| {t} | {'yes' if ok else 'no'} |\n" for t, ok in targets(ours))
-    acts = activity_jitter()
-    md += ("\n### Ground-truth jitter of the procedural activities [10 m/s³] (12 s each; everyday ≤ 5, impact ≤ 15)\n\n"
+    acts = activity_jitter(args.activity_seconds)
+    md += (f"\n### Ground-truth jitter of the procedural activities [10 m/s³] ({args.activity_seconds:g} s each; "
+           "everyday ≤ 5, impact ≤ 15)\n\n"
            "| activity | kind | jitter |\n|---|---|---|\n"
            + "".join(f"| {a} | {'everyday' if a in EVERYDAY else 'impact'} | {v:.2f} |\n" for a, v in acts.items()))
     overrides = ", ".join(f"{k}={v:g}" for k, v in args.set) or "none"
     md += f"\nOverrides: {overrides}. Wall time {time.time() - t0:.0f} s on this machine.\n"
     print(md)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(md)
+    atomic_write_bytes(args.out, (md).encode())
 
 
 if __name__ == "__main__":

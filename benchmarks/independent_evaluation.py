@@ -22,6 +22,7 @@ import smplx
 import torch
 from scipy.spatial.transform import Rotation
 
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import SMPL_DIR_ENV, find_smpl_file, procedural_model_path
 from emdb_core.evaluation.predictions import load_method
 from emdb_core.evaluation.results_table import read_results
@@ -190,8 +191,7 @@ def main(argv: list[str] | None = None) -> None:
     md = "\n".join(["### Stored EMDB1/EMDB2 figures against an independent smplx recomputation", "",
                     f"Outputs: `{a.outputs}`; differences in the metric's unit (mm, deg, %, 10 m/s³).", "",
                     *lines]) + "\n"
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(md)
+    atomic_write_bytes(a.out, (md).encode())
     print(md)
 
 

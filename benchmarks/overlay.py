@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.render.overlay import RASTER_PX, overlay_body, write_side_by_side_video
 
@@ -70,8 +71,7 @@ def main(argv: list[str] | None = None) -> None:
                        "| step | s/frame | ratio |", "|---|---|---|"]
                       + [f"| {name} | {sec:.4f} | {full / sec:.1f}× |" for name, sec in rows])
     print(table)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(table + "\n")
+    atomic_write_bytes(a.out, (table + "\n").encode())
 
 
 if __name__ == "__main__":

@@ -3,13 +3,14 @@ jitter of stage 2, stage 3 (after E_S3) and EMP (stage 3 smoothed) against the g
 where a step's time goes.
 
 Simulates (once, cached under ``--data``) one subject with one studio sequence, materialises the
-calibration, stages 1 and 2 and the stage 3 assets with the chosen preset on the chosen device,
+calibration, stages 1 and 2 (unless their artefacts are in the output folder already) and the stage 3
+assets with the chosen preset on the chosen device,
 scores them with ``sequence_evaluation``, then profiles ``--profile-epochs`` epochs of the first
 chunk (torch.profiler, by the ``stage3.*`` labels of the code) and prints Markdown tables, also
 written to ``benchmarks/results/stage3_{preset}_{device}.md``. On a GPU (the device machine):
 ``--preset full --device cuda``; on the CPU: ``--preset cpu --seconds 10`` (300 frames).
 
-    .venv/bin/python benchmarks/stage3.py [--preset cpu] [--device cpu] [--seconds 2] [--width 320] [--epochs N]
+    .venv/bin/python benchmarks/stage3.py [--preset cpu] [--device cpu] [--seconds 2] [--width 320] [--epochs N] [--out FILE]
 """
 
 from __future__ import annotations
@@ -29,19 +30,20 @@ from emdb_assets.assets.refinement import REFINEMENT_ASSETS
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.evaluation.results_table import from_table
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage3.chunks import chunk_ranges
 from emdb_core.fitting.stage3.config import Stage3Config
 from emdb_core.fitting.stage3.optimise import STEP_LABEL, fit_chunk
 from emdb_core.io.artefacts import read_arrays, read_table
-from emdb_core.synthetic.simulate import SimConfig, simulate
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 HERE = Path(__file__).resolve().parent
 KEY = "P0_00_arm_rotations"
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--device", default="cpu")
@@ -51,11 +53,11 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=0, help="0: the preset's")
     ap.add_argument("--profile-epochs", type=int, default=2)
     ap.add_argument("--data", type=Path, default=None, help="default: data/bench_stage3_{seconds}s_{width}px")
-    a = ap.parse_args()
+    ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/stage3_{preset}_{device}.md")
+    a = ap.parse_args(argv)
     a.data = a.data or HERE.parent / "data" / f"bench_stage3_{a.seconds:g}s_{a.width}px"
     sim = SimConfig(out=a.data / "raw", gt_out=a.data / "ground_truth", subjects=1, sequences=1, seconds=a.seconds,
-                    width=a.width, height=a.width * 3 // 4, studio_cameras=4, apriltag_seconds=3.0, studio_fps=10.0,
-                    calibration_fps=10.0)
+                    **dict(SMALL_CAPTURE, width=a.width, height=a.width * 3 // 4))
     if not (sim.out / ".complete").is_file():
         for step in simulate(sim):
             print(f"simulated {step}", flush=True)
@@ -69,15 +71,18 @@ def main() -> None:
     upstream = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
                 stage2_smoothed]
     assets = upstream + REFINEMENT_ASSETS + [sequence_evaluation]
-    assert dg.materialize(assets, selection=upstream[:1], resources=resources, instance=instance).success
-    assert dg.materialize(assets, selection=upstream[1:], partition_key=KEY, resources=resources, instance=instance).success
+    folder = out / "P0" / "00_arm_rotations"
+    if not (out / "rig" / "em_source_offsets.npz").is_file():  # the upstream of stage 3, unless there already
+        assert dg.materialize(assets, selection=upstream[:1], resources=resources, instance=instance).success
+    todo = [a for a in upstream[1:] if not (folder / f"{a.key.path[-1]}.npz").is_file()]
+    if todo:
+        assert dg.materialize(assets, selection=todo, partition_key=KEY, resources=resources, instance=instance).success
     start = time.perf_counter()
     assert dg.materialize(assets, selection=REFINEMENT_ASSETS, partition_key=KEY, resources=resources,
                           instance=instance).success
     wall = time.perf_counter() - start
     assert dg.materialize(assets, selection=[sequence_evaluation], partition_key=KEY, resources=resources,
                           instance=instance).success
-    folder = out / "P0" / "00_arm_rotations"
     s3 = read_arrays(folder / "stage3_fit.npz")
     n = len(s3["trans"])
     acc = {m: r[0] for (p, m), r in from_table(read_table(folder / "sequence_evaluation.parquet")).items() if p == "accuracy"}
@@ -103,8 +108,7 @@ def main() -> None:
                                  start, stop, cfg)]
     table = "\n".join(lines)
     print(table)
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / f"stage3_{a.preset}_{a.device}.md").write_text(table + "\n")
+    atomic_write_bytes(a.out or HERE / "results" / f"stage3_{a.preset}_{a.device}.md", (table + "\n").encode())
 
 
 def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, cfg: Stage3Config) -> list[str]:

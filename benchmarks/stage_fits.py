@@ -3,10 +3,10 @@
 Simulates (once, cached) a capture with one subject and one studio sequence of ``--seconds``
 (default 34 s = 1020 frames at 30 fps, paper noise), runs the pipeline's calibration and sync
 assets on it, then fits stage 1 and stage 2 in both modes, each in its own process so the peak
-memory (max RSS) is the mode's own. Prints one Markdown table and writes it to
-``benchmarks/results/stage_fits.md``.
+memory (max RSS) is the mode's own; ``--frames N`` fits only the first N frames. Prints one
+Markdown table and writes it to ``--out`` (default ``benchmarks/results/stage_fits.md``).
 
-    .venv/bin/python benchmarks/stage_fits.py [--seconds 34] [--threads 2] [--data DIR]
+    .venv/bin/python benchmarks/stage_fits.py [--seconds 34] [--frames 0] [--threads 2] [--data DIR] [--out FILE]
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import dagster as dg
-import numpy as np
 import torch
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
@@ -31,19 +30,23 @@ from emdb_core.fitting.inputs import load_sequence_inputs
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
+from emdb_core.atomic import atomic_write_bytes
+from emdb_core.io.artefacts import write_arrays
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.sensors.body_sensors import BodySensors
-from emdb_core.synthetic.simulate import SimConfig, simulate
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 HERE = Path(__file__).resolve().parent
 SEQ = "00_arm_rotations"
 
 
-def prepare(data: Path, seconds: float) -> Path:
-    """Simulate and calibrate once; returns the output root holding the calibration and sync."""
+def prepare(data: Path, seconds: float, small: bool) -> Path:
+    """Simulate and calibrate once (``small``: the studio and phone at the test suite's sizes);
+    returns the output root holding the calibration and sync."""
     raw, outputs = data / "raw", data / "outputs"
     if not (data / ".complete").is_file():
-        cfg = SimConfig(out=raw, gt_out=data / "ground_truth", subjects=1, sequences=1, seconds=seconds)
+        cfg = SimConfig(out=raw, gt_out=data / "ground_truth", subjects=1, sequences=1, seconds=seconds,
+                        **(SMALL_CAPTURE if small else {}))
         for step in simulate(cfg):
             print(f"simulated {step}", flush=True)
         instance = dg.DagsterInstance.ephemeral()
@@ -59,23 +62,25 @@ def prepare(data: Path, seconds: float) -> Path:
 
 def run_mode(args: tuple) -> dict:
     """One (stage, mode) in a fresh process: fit, evaluate, report its time and peak memory."""
-    data, stage, mode, threads = args
+    data, stage, mode, threads, frames = args
     torch.set_num_threads(threads)
     out = data / "outputs" / "P0" / SEQ
     inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / "synced_streams.npz", out / "subject_shape.npz",
                                   out / "skin_to_sensor_offsets.npz")
+    inputs = inputs.clip(0, frames or inputs.n_frames)
     gt = read_emdb_pickle(data / "ground_truth" / "P0" / SEQ / f"P0_{SEQ}_data.pkl")
     sensors = BodySensors(BodyModel(inputs.gender))
     start = time.perf_counter()
     if stage == 1:
         fit = fit_stage1(sensors, inputs, Stage1Config(mode=mode))
     else:
-        s1 = BodyFit.load(out / SEQ / "stage1_fast.npz")
+        s1 = BodyFit.load(data / "stage1_fast.npz")
         fit = fit_stage2(sensors, inputs, s1, Stage2Config(mode=mode))
     seconds = time.perf_counter() - start
     if stage == 1 and mode == "fast":
-        np.savez(out / SEQ / "stage1_fast.npz", **fit.arrays())
-    g = numpy_forward(sensors.model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"], gt["smpl"]["betas"])
+        write_arrays(data / "stage1_fast.npz", fit.arrays())
+    g = numpy_forward(sensors.model, *(gt["smpl"][k][:fit.n_frames] for k in ("poses_root", "poses_body", "trans")),
+                      gt["smpl"]["betas"])
     p = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
     return {"stage": stage, "mode": mode, "frames": fit.n_frames, "s_per_frame": seconds / fit.n_frames,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "objective": fit.objective,
@@ -98,24 +103,26 @@ def table(rows: list[dict], device: str) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=34.0, help="sequence length (34 s = 1020 frames)")
+    ap.add_argument("--frames", type=int, default=0, help="fit the first N frames (0: all)")
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads per run")
+    ap.add_argument("--small", action="store_true", help="the studio and phone at the test suite's sizes")
     ap.add_argument("--data", type=Path, default=HERE / ".cache" / "stage_fits", help="simulated capture (cached)")
-    args = ap.parse_args()
-    prepare(args.data, args.seconds)
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "stage_fits.md")
+    args = ap.parse_args(argv)
+    prepare(args.data, args.seconds, args.small)
     device = f"CPU, {args.threads} torch threads"
     rows = []
     ctx = mp.get_context("spawn")
     for stage, mode in ((1, "fast"), (1, "paper"), (2, "fast"), (2, "paper")):  # stage 2 starts from fast stage 1
         with ctx.Pool(1) as pool:
-            rows.append(pool.apply(run_mode, ((args.data, stage, mode, args.threads),)))
+            rows.append(pool.apply(run_mode, ((args.data, stage, mode, args.threads, args.frames),)))
         print(f"stage {stage} {mode}: {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
     text = table(rows, device)
     print(text)
-    (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "stage_fits.md").write_text(text + "\n")
+    atomic_write_bytes(args.out, (text + "\n").encode())
 
 
 if __name__ == "__main__":

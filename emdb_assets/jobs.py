@@ -57,8 +57,8 @@ LEVELS = (
     _level("subjects", partitioned_by(subject_partitions), subject_partitions,
            "Per subject: the phone-pose accuracy from the phone-with-tag recording."),
     _level("sequences", _sequence_assets - dg.AssetSelection.groups("release"), sequence_partitions,
-           "A sequence's chain: shape, sensor offsets, sync, stages 1 and 2 with the ablations, smoothing, "
-           "stage 3, EMP and the evaluation of every fit."),
+           "A sequence's chain: shape, sensor offsets, sync, stages 1 and 2 (with the ablations on studio "
+           "sequences), smoothing, stage 3, EMP and the evaluation of every fit."),
     _level("reports", partitioned_by(None) - _rig - _dataset, None,
            "The accuracy report (Table 1) and the EMDB1/EMDB2 splits, from every sequence's evaluation."),
     _level("releases", _releases, sequence_partitions, "A sequence's folder of the release, from EMP's fit."),

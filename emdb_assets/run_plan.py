@@ -30,6 +30,7 @@ from dagster._core.definitions.reconstruct import ReconstructableRepository
 from dagster._core.definitions.temporal_context import TemporalContext
 from dagster._time import get_current_datetime
 
+from emdb_assets.executors import in_process_config
 from emdb_assets.jobs import LEVELS, OBSERVATIONS, Level
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots
@@ -97,22 +98,33 @@ def run_tags(run: PlannedRun, launched_by: str) -> dict[str, str]:
     return {PLAN_TAG: launched_by, **partition_tags(run)}
 
 
-def execute(run: PlannedRun) -> tuple[bool, str]:
-    """Execute ``run`` in this process as Dagster's CLI does (the job's executor runs the steps)
-    on the instance of ``DAGSTER_HOME``; returns success and the run id."""
+def execute(run: PlannedRun, run_config: dict | None = None) -> tuple[bool, str]:
+    """Execute ``run`` with ``run_config`` in this process as Dagster's CLI does (the job's
+    executor runs the steps) on the instance of ``DAGSTER_HOME``; returns success and the run id."""
     job = ReconstructableRepository.for_module(*DEFINITIONS, working_directory=os.getcwd()) \
         .get_reconstructable_job(run.job)
     with dg.DagsterInstance.get() as instance:
         selection = [dg.AssetKey.from_user_string(a) for a in run.assets]
-        with dg.execute_job(job, instance, tags=run_tags(run, "emdb-run"), asset_selection=selection or None,
-                            raise_on_error=False) as result:
+        with dg.execute_job(job, instance, run_config=run_config, tags=run_tags(run, "emdb-run"),
+                            asset_selection=selection or None, raise_on_error=False) as result:
             return result.success, result.run_id
 
 
+def steps_in_process(runs: list[PlannedRun]) -> bool:
+    """Whether a level's ``runs`` each run their steps in their own process
+    (:func:`emdb_assets.executors.in_process_config`): yes, unless the level is one sequence's or
+    subject's run alone. Partitions side by side fill the cores and no step pays a process start
+    (seconds of imports and resources each); an unpartitioned level is a short chain. A lone
+    partition spreads its steps over the executor's processes: stage 2 beside its ablations,
+    stage 3's chunks side by side."""
+    return len(runs) > 1 or runs[0].partition is None
+
+
 def _execute_all(runs: list[PlannedRun], parallel: int) -> list[PlannedRun]:
-    """Execute ``runs``, ``parallel`` at a time (each in a process of its own when more than one);
-    returns the failed ones."""
+    """Execute ``runs``, ``parallel`` at a time in processes of their own (one at a time: in this
+    process); returns the failed ones."""
     start = time.monotonic()
+    config = in_process_config() if steps_in_process(runs) else {}
 
     def finished(run: PlannedRun, ok: bool, run_id: str) -> bool:
         print(f"emdb-run: {run}: {'done' if ok else 'FAILED'} after {time.monotonic() - start:.0f} s (run {run_id})",
@@ -122,9 +134,9 @@ def _execute_all(runs: list[PlannedRun], parallel: int) -> list[PlannedRun]:
     for run in runs:
         print(f"emdb-run: {run}: {', '.join(run.assets)}", flush=True)
     if parallel <= 1 or len(runs) <= 1:
-        return [run for run in runs if not finished(run, *execute(run))]
+        return [run for run in runs if not finished(run, *execute(run, config))]
     with ProcessPoolExecutor(max_workers=parallel, mp_context=get_context("spawn")) as pool:
-        futures = [(run, pool.submit(execute, run)) for run in runs]
+        futures = [(run, pool.submit(execute, run, config)) for run in runs]
         return [run for run, future in futures if not finished(run, *future.result())]
 
 
@@ -166,8 +178,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("levels", nargs="*", metavar="LEVEL", help=f"levels to run, in this order: {' '.join(names)} "
                     "(default: all)")
     ap.add_argument("--force", action="store_true", help="rematerialise every asset of the levels")
-    ap.add_argument("--parallel", type=int, default=int(os.environ.get("EMDB_PARALLEL", "1")),
-                    help="partitions of a level run at a time, each its own Dagster run (env EMDB_PARALLEL)")
+    ap.add_argument("--parallel", type=int, default=int(os.environ.get("EMDB_PARALLEL", "0")) or os.cpu_count(),
+                    help="runs of a level at a time, each in one process (env EMDB_PARALLEL; default: the CPUs)")
     a = ap.parse_args(argv)
     unknown = [n for n in a.levels if n not in names]
     if unknown:

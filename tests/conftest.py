@@ -17,10 +17,9 @@ from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_sp
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
-from emdb_core.synthetic.simulate import SimConfig, simulate
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
-SMALL = dict(studio_cameras=4, subjects=1, sequences=2, seconds=5.0, width=160, height=120, apriltag_seconds=3.0, studio_fps=10.0,
-             calibration_fps=10.0)
+SMALL = dict(SMALL_CAPTURE, subjects=1, sequences=2, seconds=5.0)
 
 
 STUDIO, MOVING = "00_arm_rotations", "01_jog_circle"
@@ -37,6 +36,20 @@ def missing_assets(instance: dg.DagsterInstance, assets: list[str], partition: s
     """The names in ``assets`` without a materialisation of ``partition``."""
     return [name for name in assets if not instance.fetch_materializations(
         dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[partition]), limit=1).records]
+
+
+def table_rows(path: Path) -> list[str]:
+    """The rows of the Markdown tables in ``path``, each table's header and separator left out."""
+    lines = path.read_text().splitlines() + [""]
+    rows, header = [], True
+    for line in lines:
+        if not line.startswith("|"):
+            header = True
+        elif header or set(line) <= set("|-: "):
+            header = not set(line) <= set("|-: ")
+        else:
+            rows.append(line)
+    return rows
 
 
 @pytest.fixture(scope="session")

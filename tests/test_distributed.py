@@ -1,7 +1,7 @@
-"""The command line end to end (``emdb-run``, the default multiprocess executor, sqlite): a run
-killed mid-chain, resumed by Dagster's state with only what is missing, then nothing left to do;
-and the same capture on the Dask executor with the instance on a real PostgreSQL server writes
-byte-identical artefacts (the H.264 release video, whose bytes x264 does not keep under varying
+"""The command line end to end (``emdb-run``, sqlite): a run killed mid-chain (``dg launch``, the
+multiprocess executor), resumed by Dagster's state with only what is missing (in-process), then
+nothing left to do; and the same capture on the Dask executor with the instance on a real
+PostgreSQL server writes byte-identical artefacts (the H.264 release video, whose bytes x264 does not keep under varying
 load, decodes to the same pictures)."""
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def test_a_killed_run_resumes_with_only_the_missing_steps_and_equals_dask_on_pos
     kept = {a: (folder / f"{a}.npz").read_bytes() for a in done}
     for artefact in folder.glob("*.npz"):  # whatever is on disk is whole
         read_arrays(artefact)
-    resumed = emdb_run(env)
+    resumed = emdb_run({**env, "EMDB_EXECUTOR": "in_process"})  # the rest in one process: no step starts
     planned = next(line for line in resumed.splitlines() if line.startswith(f"emdb-run: sequences {KEY}: "))
     assert set(planned.split(": ")[2].split(", ")) == set(CHAIN) - set(done)
     with dg.DagsterInstance.from_config(str(home)) as instance:

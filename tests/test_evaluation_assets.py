@@ -26,6 +26,7 @@ from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.record3d import R3DReader
+from emdb_core.render.plots import line_plot_png
 
 
 def _gt(sim, seq):
@@ -194,3 +195,10 @@ def test_metadata_pictures_for_the_gallery(pipeline, fitted, sim):
     for name in ("release_overlay.png", "emp_overlay.png"):
         changed = (np.abs(images[name].astype(int) - frame).max(axis=-1) > 30).mean()
         assert images[name].shape == frame.shape and 0.03 < changed < 0.6, (name, changed)
+
+
+def test_a_plot_with_nothing_that_varies_is_a_picture_that_says_so():
+    """Stage 3 run for one epoch has flat loss curves: the plot of its terms must not fail."""
+    png = line_plot_png([], "E_S3 terms per epoch", "epoch", "weighted loss", log_y=True)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.ndim == 3 and img.std() > 0

@@ -20,7 +20,9 @@ from emdb_core.io.errors import InputFileError
 from emdb_core.sensors.body_sensors import BodySensors
 
 from conftest import MOVING, STUDIO
-FITS = ("stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "stage2_smoothed")
+ABLATIONS = ("stage2_fit_no_rec", "stage2_fit_no_prior")
+FITS = {STUDIO: ("stage1_fit", "stage2_fit", *ABLATIONS, "stage2_smoothed"),  # ablations: studio sequences only
+        MOVING: ("stage1_fit", "stage2_fit", "stage2_smoothed")}
 
 
 def _joints(model, fit):
@@ -37,7 +39,7 @@ def evaluated(sim, fitted):
         gt = read_emdb_pickle(sim.gt_out / "P0" / seq / f"P0_{seq}_data.pkl")
         g = numpy_forward(model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"],
                           gt["smpl"]["betas"])
-        for name in FITS:
+        for name in FITS[seq]:
             p = _joints(model, np.load(out / "P0" / seq / f"{name}.npz"))
             table[seq, name] = {
                 "mpjpe_pa": M.mpjpe_pa_mm(p["joints"], g["joints"]).mean(),
@@ -61,11 +63,20 @@ def test_stage2_tracks_the_root_better_than_stage1(evaluated):
     assert s2["root_aligned"] < 100.0
 
 
-@pytest.mark.parametrize("seq", [STUDIO, MOVING])
-def test_each_ablation_is_worse_than_full_stage2(evaluated, seq):
-    full = evaluated[seq, "stage2_fit"]["mpjpe_pa"]
-    assert evaluated[seq, "stage2_fit_no_rec"]["mpjpe_pa"] > full
-    assert evaluated[seq, "stage2_fit_no_prior"]["mpjpe_pa"] > full
+def test_each_ablation_is_worse_than_full_stage2(evaluated):
+    full = evaluated[STUDIO, "stage2_fit"]["mpjpe_pa"]
+    assert evaluated[STUDIO, "stage2_fit_no_rec"]["mpjpe_pa"] > full
+    assert evaluated[STUDIO, "stage2_fit_no_prior"]["mpjpe_pa"] > full
+
+
+def test_ablations_are_not_fitted_outside_the_studio_by_default(fitted):
+    out, events = fitted
+    for name in ABLATIONS:
+        assert events[MOVING][name]["fitted"].value.startswith("no: an ablation, fitted only on studio (MVS)")
+        assert not (out / "P0" / MOVING / f"{name}.npz").exists()
+        checks = [e for (n, _), e in events[MOVING, "checks"].items() if n == name]
+        assert len(checks) == 4 and all(e.passed and e.metadata["evaluated"].value.startswith("no: not fitted")
+                                        for e in checks)
 
 
 def test_smoothing_reduces_jitter(evaluated):
@@ -84,21 +95,21 @@ def test_fit_metadata(fitted):
 def test_every_fit_passes_its_checks_with_room_and_names_its_body_model(fitted):
     _, events = fitted
     for seq in (STUDIO, MOVING):
-        checks = {(n, c): e for (n, c), e in events[seq, "checks"].items() if n in FITS}
-        assert {n for n, _ in checks} == set(FITS)
+        checks = {(n, c): e for (n, c), e in events[seq, "checks"].items() if n in FITS[seq]}
+        assert {n for n, _ in checks} == set(FITS[seq])
         assert all(e.passed for e in checks.values()), [k for k, e in checks.items() if not e.passed]
-        for name in FITS:
+        for name in FITS[seq]:
             meta = events[seq][name]
             assert meta["failed_blocking_checks"].value == "none"
             assert meta["body_model"].value.startswith("procedural PROCEDURAL_MALE_v")
-        world = [checks[n, "near_depth_points"].metadata for n in FITS if n != "stage1_fit"]
+        world = [checks[n, "near_depth_points"].metadata for n in FITS[seq] if n != "stage1_fit"]
         assert all(m["median_distance_mm"].value < 30 and m["share_within_bound"].value == 1.0 for m in world)
         assert "near_depth_points" not in {c for n, c in checks if n == "stage1_fit"}  # EM-local: no depth
         if seq == STUDIO:  # with ground truth: MPJPE-PA under the paper's figure of each fit
-            accuracy = {n: checks[n, "studio_accuracy"].metadata for n in FITS}
+            accuracy = {n: checks[n, "studio_accuracy"].metadata for n in FITS[seq]}
             assert all(m["mpjpe_pa_mm"].value < m["paper_mpjpe_pa_mm"].value for m in accuracy.values())
             assert accuracy["stage2_fit_no_prior"]["paper_mpjpe_pa_mm"].value == 35.4
-        steps = [checks[n, "finite_and_bounded"].metadata["max_root_step_m"].value for n in FITS]
+        steps = [checks[n, "finite_and_bounded"].metadata["max_root_step_m"].value for n in FITS[seq]]
         assert max(steps) < 0.2
 
 

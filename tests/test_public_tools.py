@@ -17,6 +17,7 @@ from conftest import KEYS, MOVING
 from scipy.spatial.transform import Rotation
 
 from benchmarks.independent_evaluation import CAMERA, GLOBAL, Recompute, compare
+from benchmarks.independent_evaluation import main as independent_evaluation
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation
 from emdb_core.body.model import BodyModel, procedural_model_path
 from emdb_core.evaluation.cli import main as emdb_evaluate
@@ -105,10 +106,11 @@ def _known_predictions(roots, data, model_for):
     write_prediction(prediction_path(roots.predictions, "turned", "P0", MOVING), turned)
 
 
-def test_stored_figures_equal_an_independent_smplx_computation(sim, pipeline):
+def test_stored_figures_equal_an_independent_smplx_computation(sim, pipeline, tmp_path):
     """baseline_evaluation (EMDB1) and global_evaluation (EMDB2), which run emdb-evaluate's code,
     against benchmarks/independent_evaluation.py's per-frame recomputation with smplx's own layer:
-    our world fits moved into the phone's cameras and two known external predictions."""
+    our world fits moved into the phone's cameras and two known external predictions; then the
+    script itself writes its table."""
     roots, run, _ = pipeline
     models: dict = {}
     data = read_emdb_pickle(roots.release / "P0" / MOVING / f"P0_{MOVING}_data.pkl")
@@ -124,6 +126,9 @@ def test_stored_figures_equal_an_independent_smplx_computation(sim, pipeline):
     assert {("emdb2", "stage2_fit", k) for k in GLOBAL} <= set(checked)
     assert 20 < checked["emdb1", "noisy", "mpjpe_mm"][1] < 200 and 3 < checked["emdb1", "noisy", "mpjae_deg"][1] < 20
     assert checked["emdb2", "turned", "wa_mpjpe100_mm"][1] > 10  # real errors, measured both ways
+    independent_evaluation(["--outputs", str(roots.outputs), "--raw", str(sim.out), "--predictions",
+                            str(roots.predictions), "--out", str(tmp_path / "independent.md")])
+    assert len(table_rows(tmp_path / "independent.md")) == len(rows)
 
 
 def test_a_perfect_prediction_scores_zero(pipeline, tmp_path):

@@ -137,8 +137,10 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
     ours = [n for n in FIT_NAMES if n != "stage1_fit" and not (config.reference == "release" and n == RELEASED_FIT)]
 
-    def our_fit(fit: str, subject: str, sequence: str, n_frames: int) -> SmplSequence:
+    def our_fit(fit: str, subject: str, sequence: str, n_frames: int) -> SmplSequence | None:
         key = sequence_key(subject, sequence)
+        if not fit_exists(roots, key, fit):  # an ablation outside the studio: not fitted
+            return None
         seq = fit_sequence(roots, key, fit)
         if FRAME_OF_SPLIT[split] == "world":
             return seq

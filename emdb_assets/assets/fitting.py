@@ -1,5 +1,5 @@
-"""Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations,
-and the smoothed stage 2. Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as
+"""Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations
+(by default on the studio sequences only, the ones Table 1 evaluates), and the smoothed stage 2. Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as
 ``.npz`` by the array IO manager; the synced streams, the subject's shape and skin-to-sensor offsets
 and stage 1 come in as inputs.
 """
@@ -7,13 +7,15 @@ and stage 1 come in as inputs.
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import EAGER, sequence_paths
+from emdb_assets.artefacts import EAGER, location, sequence_paths
 from emdb_assets.assets.sources import body_model_files
 from emdb_assets.fit_checks import FAILED_KEY, check_outputs, fit_check_specs, fit_checks
+from emdb_assets.io_managers import artefact_path
 from emdb_assets.metadata import markdown_table, overlay_md, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel
+from emdb_core.fitting.checks import Check
 from emdb_core.fitting.inputs import sequence_inputs
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
@@ -25,10 +27,13 @@ from emdb_core.sensors.body_sensors import BodySensors
 
 
 class FitConfig(dg.Config):
-    """Solver mode ("fast" or "paper") and the depth points kept per frame."""
+    """Solver mode ("fast" or "paper"), the depth points kept per frame, and whether stage 2's
+    ablations are fitted on every sequence or (default) only on the studio (MVS) sequences, the
+    only ones whose accuracy Table 1 reports."""
 
     mode: str = "fast"
     max_points: int = 400
+    ablations_outside_studio: bool = False
 
 
 def _fit_metadata(fit: BodyFit, title: str) -> dict:
@@ -58,6 +63,15 @@ def checked_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, fit: Bod
                                                      "body_model": model.describe(), **failed}, check_results=results)
 
 
+def not_fitted(roots: CaptureRoots, key: str, name: str, reason: str) -> dg.MaterializeResult:
+    """The materialisation of fit ``name`` that was not fitted for sequence ``key`` (``reason``):
+    no artefact (an earlier one is removed, so nothing evaluates it), every check not evaluated."""
+    artefact_path(roots.outputs, name, key, "sequence", "npz").unlink(missing_ok=True)
+    figures = {"evaluated": f"no: not fitted ({reason})"}
+    results, failed = check_outputs(name, {spec.name: Check(True, figures) for spec in fit_check_specs(name, world=True)})
+    return dg.MaterializeResult(metadata={"fitted": f"no: {reason}", **failed}, check_results=results)
+
+
 def fit_pictures(roots: CaptureRoots, key: str, fit: BodyFit, model: BodyModel) -> dict:
     """The middle frame's overlay of a finite world-frame fit (an EM-local one has no camera)."""
     if fit.frame != "world" or not all(np.isfinite(a).all() for a in (fit.poses_root, fit.poses_body, fit.trans)):
@@ -83,13 +97,19 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
-    @dg.asset(name=name, group_name="fitting", code_version="2", partitions_def=sequence_partitions,
+    @dg.asset(name=name, group_name="fitting", code_version="2" if variant == "full" else "3",  # 3: studio only
+              partitions_def=sequence_partitions,
               deps=[body_model_files], automation_condition=EAGER, check_specs=fit_check_specs(name, world=True),
-              description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}).")
+              description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}"
+                          f"{'' if variant == 'full' else ', on studio sequences unless ablations_outside_studio'}).")
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                 body_model: BodyModelResource, stage1_fit: BodyFit, synced_streams: dict, subject_shape: dict,
                 skin_to_sensor_offsets: dict):
-        raw = sequence_paths(roots, context.partition_key)["raw"]
+        key = context.partition_key
+        if variant != "full" and not config.ablations_outside_studio and location(roots, key) != "MVS":
+            return not_fitted(roots, key, name, f"an ablation, fitted only on studio (MVS) sequences (Table 1); "
+                              f"{key} was recorded at '{location(roots, key)}' (config ablations_outside_studio)")
+        raw = sequence_paths(roots, key)["raw"]
         inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, config.max_points)
         cfg = ablation(Stage2Config(mode=config.mode), variant)
         context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")

@@ -32,8 +32,10 @@ def _colour(label: str, k: int) -> str:
 def line_plot_png(series: list[Series], title: str, x_label: str, y_label: str, log_y: bool = False,
                   size: tuple[float, float] = (6.4, 2.6)) -> bytes:
     """Series on shared axes; ``log_y`` puts y on a log scale (symmetric-log where a value is
-    not positive)."""
+    not positive). No series (nothing varied): empty axes that say so."""
     fig, ax = _axes(size)
+    if not series:
+        ax.text(0.5, 0.5, "no series to draw", ha="center", va="center", transform=ax.transAxes)
     for k, (x, y, label) in enumerate(series):
         ax.plot(x, y, lw=1.0, label=label, color=_colour(label, k))
     if log_y:
@@ -41,7 +43,8 @@ def line_plot_png(series: list[Series], title: str, x_label: str, y_label: str, 
         ax.set_yscale("log" if positive else "symlog")
     ax.set(title=title, xlabel=x_label, ylabel=y_label)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, ncol=min(len(series), 4), loc="best")
+    if series:
+        ax.legend(fontsize=7, ncol=min(len(series), 4), loc="best")
     return _png(fig)
 
 

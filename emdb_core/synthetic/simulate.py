@@ -43,6 +43,10 @@ from emdb_core.synthetic.subject import MotionSource, make_subject
 STUDIO_ACTIVITIES = ("arm_rotations", "leg_raises", "jumps", "range_of_motion", "crouches")
 WILD_ACTIVITIES = ("walk_loop", "jog_circle", "lunges", "stairs")
 SOURCE_V_OFFSET_M = np.array([0.0, 0.0, 0.03])  # the source's strap holds it 3 cm off the lower back
+# A small capture's studio and phone (the test suite's, and the benchmarks' smoke sizes): 4 studio
+# cameras, a 160×120 phone, 3 s Apriltag recordings at 10 fps; noise and hardware as configured.
+SMALL_CAPTURE = dict(studio_cameras=4, width=160, height=120, apriltag_seconds=3.0, studio_fps=10.0,
+                     calibration_fps=10.0)
 
 
 @dataclass
@@ -52,6 +56,7 @@ class SimConfig:
     subjects: int = 2
     sequences: int = 2
     seconds: float = 10.0
+    sequence_seconds: tuple[float, ...] = ()  # lengths [s] of the sequences in order, cycled (replaces seconds)
     width: int = 320
     height: int = 240
     fps: float = 30.0
@@ -92,7 +97,8 @@ class SimConfig:
                 for s in range(self.sequences):
                     pool = STUDIO_ACTIVITIES if s < self.studio_sequences else WILD_ACTIVITIES
                     activity = pool[(k + s) % len(pool)]
-                    seqs.append((activity, activity, activity, self.seconds))
+                    lengths = self.sequence_seconds or (self.seconds,)
+                    seqs.append((activity, activity, activity, lengths[(k * self.sequences + s) % len(lengths)]))
                 subjects.append(("male" if k % 2 == 0 else "female", None, seqs))
         return [PlannedSubject(f"P{k}", gender, betas, [
             PlannedSequence(sequence_folder(s, label), motion, activity, "MVS" if s < self.studio_sequences else "outdoor",
