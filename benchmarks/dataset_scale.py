@@ -17,8 +17,8 @@ the scaled run, which is then measured (goal: within 15 %). Fitted on both, it e
 as the supplementary's Tables 5 and 6 list it (81 sequences, 104,963 frames, 10 subjects; stage 3
 as its own line). Writes ``benchmarks/results/dataset_scale.md``.
 
-    .venv/bin/python benchmarks/dataset_scale.py [--calibration 2,6,4,2] [--scaled 10,35,10,25]
-        [--sequences 2 --scaled-sequences 2] [--resolution 320x240] [--work DIR] [--out FILE]
+    .venv/bin/python benchmarks/dataset_scale.py [--calibration 2,6,4,2,3,5] [--scaled 10,35,10,25]
+        [--sequences 3 --scaled-sequences 2] [--resolution 320x240] [--work DIR] [--out FILE]
 """
 
 from __future__ import annotations
@@ -232,16 +232,16 @@ class Cost:
         return self.fixed + self.per_frame * frames
 
 
-def fit_cost(points: list[tuple[int, float]]) -> Cost:
-    """Least squares through (frames, seconds); one distinct frame count: proportional (frames > 0)
-    or constant."""
+def fit_cost(points: list[tuple[int, float]], proportional: bool = True) -> Cost:
+    """Least squares through (frames, seconds); with one distinct frame count, proportional to the
+    frames (``proportional``, frames > 0) or constant."""
     x, y = np.array([p[0] for p in points], float), np.array([p[1] for p in points], float)
     if len(set(x)) >= 2:
         per_frame, fixed = np.polyfit(x, y, 1)
         if fixed < 0:  # the line through the origin: no negative fixed cost
             fixed, per_frame = 0.0, float(x @ y / (x @ x))
         return Cost(float(fixed), float(per_frame), len(x))
-    if x[0] > 0:
+    if proportional and x[0] > 0:
         return Cost(0.0, float(y.mean() / x[0]), len(x))
     return Cost(float(y.mean()), 0.0, len(x))
 
@@ -249,46 +249,50 @@ def fit_cost(points: list[tuple[int, float]]) -> Cost:
 @dataclass
 class Model:
     """The cost model: per (asset, location class) a :class:`Cost`, each asset's level and scope,
-    the fixed cost per run and the plan's own cost (``plan_fixed`` + ``plan_per_run`` × runs)."""
+    the fixed cost per run, and the plan's own cost: ``plan`` (an up-to-date call: start,
+    registration, observation and planning, by the capture's frames; constant from one capture)
+    plus ``plan_per_run`` × runs (worker processes, each run's planning and launch)."""
 
     costs: dict[tuple[str, str], Cost]
     level_of: dict[str, str]
     scope_of: dict[str, str]
     run_fixed: float
-    plan_fixed: float
+    plan: Cost
     plan_per_run: float
     rss_mb: dict[str, float]
+    parallel: int
 
     @classmethod
     def fit(cls, runs: list[Measured], parallel: int) -> "Model":
         points: dict[tuple[str, str], list[tuple[int, float]]] = defaultdict(list)
         level_of, scope_of, rss = {}, {}, defaultdict(float)
-        plan_fixed, plan_per_run = [], []
+        plan, plan_per_run = [], []
         for m in runs:
             seqs = {s.key: s for s in m.capture.sequences}
             for step in m.steps:
                 scope = "sequence" if step.partition in seqs else "subject" if step.partition else \
                     "rig" if step.level == "rig" else "capture"
-                frames = {"sequence": seqs[step.partition].frames if step.partition in seqs else 0,
-                          "capture": m.capture.frames}.get(scope, 0)
-                klass = location_class(seqs[step.partition].location if scope == "sequence" else "", step)
-                points[step.asset, klass].append((frames, step.seconds))
+                seq = seqs.get(step.partition)
+                frames = frames_of(step.asset, scope, seq, m.capture)
+                points[step.asset, cost_class(step.asset, seq, m.capture, parallel, step.fitted)].append(
+                    (frames, step.seconds))
                 level_of[step.asset], scope_of[step.asset] = step.level, scope
                 rss[step.asset] = max(rss[step.asset], np.nan_to_num(step.rss_mb))
             n_runs = sum(len(v) for v in m.runs.values())
             rest = m.wall_s - sum(makespan(v, parallel) for v in m.runs.values()) - m.up_to_date_s
-            plan_fixed.append(m.up_to_date_s)
+            plan.append((m.capture.frames, m.up_to_date_s))
             plan_per_run.append(max(rest, 0.0) / n_runs)
         overheads = [o for m in runs for o in m.run_overhead_s]
         return cls({k: fit_cost(v) for k, v in points.items()}, level_of, scope_of, float(np.mean(overheads)),
-                   float(np.mean(plan_fixed)), float(np.mean(plan_per_run)), dict(rss))
+                   fit_cost(plan, proportional=False), float(np.mean(plan_per_run)), dict(rss), parallel)
 
     def cost(self, asset: str, seq: Sequence | None, capture: Capture) -> float:
-        scope = self.scope_of[asset]
-        frames = seq.frames if scope == "sequence" else capture.frames if scope == "capture" else 0
-        klass = location_class(seq.location if seq else "", None, asset) if scope == "sequence" else "all"
-        cost = self.costs.get((asset, klass)) or self.costs[asset, "all"]
-        return cost(frames)
+        """Predicted seconds of ``asset``'s step for ``seq`` (``None``: its rig, subject or
+        capture step) of ``capture``."""
+        klass = cost_class(asset, seq, capture, self.parallel)
+        cost = self.costs.get((asset, klass)) or self.costs.get((asset, FALLBACK.get(klass, "all"))) \
+            or self.costs[asset, "all"]
+        return cost(frames_of(asset, self.scope_of[asset], seq, capture))
 
     def level_runs(self, capture: Capture, without: tuple[str, ...] = ()) -> dict[str, list[float]]:
         """Per level, the predicted seconds of each of its runs in the plan's order (``without``:
@@ -309,19 +313,35 @@ class Model:
         """Predicted seconds of ``emdb-run`` on ``capture`` (``without``: those assets left out)."""
         runs = self.level_runs(capture, without)
         n_runs = sum(len(v) for v in runs.values())
-        return self.plan_fixed + self.plan_per_run * n_runs + sum(makespan(v, parallel) for v in runs.values())
-
-
-def location_class(location: str, step: Step | None, asset: str = "") -> str:
-    """Which cost an asset's step follows: ``skipped`` for an ablation materialised without a fit,
-    else ``all`` (a sequence asset's cost does not depend on where it was recorded otherwise)."""
-    if step is not None:
-        return "all" if step.fitted else "skipped"
-    return "skipped" if asset in ABLATIONS and location != STUDIO else "all"
+        return self.plan(capture.frames) + self.plan_per_run * n_runs + sum(makespan(v, parallel) for v in runs.values())
 
 
 ABLATIONS = ("stage2_fit_no_rec", "stage2_fit_no_prior")  # fitted on studio sequences only (the default)
+PER_SUBJECT = ("subject_shape", "skin_to_sensor_offsets")  # keyed by sequence, computed once per subject
 STAGE3 = ("stage3_fit",)
+FALLBACK = {"later": "first", "skipped": "all"}  # a class with no observation costs as this one
+
+
+def cost_class(asset: str, seq: Sequence | None, capture: Capture, parallel: int, fitted: bool | None = None) -> str:
+    """Which cost a step follows: ``skipped`` for an ablation materialised without a fit (outside
+    the studio); for a subject's once-computed assets ``first`` for the subject's first
+    ``parallel`` sequences in the plan's order (the one that computes it and those waiting for it
+    side by side) and ``later`` for the rest (they read it); else ``all``."""
+    if asset in ABLATIONS and (fitted is False or (fitted is None and seq is not None and seq.location != STUDIO)):
+        return "skipped"
+    if asset in PER_SUBJECT and seq is not None:
+        subject = seq.key.split("_")[0]
+        same = [s.key for s in capture.sequences if s.key.split("_")[0] == subject]
+        return "first" if same.index(seq.key) < parallel else "later"
+    return "all"
+
+
+def frames_of(asset: str, scope: str, seq: Sequence | None, capture: Capture) -> int:
+    """The frames an asset's cost grows with: its sequence's, the capture's for dataset assets,
+    none for rig, subject and once-per-subject assets."""
+    if scope == "sequence" and asset not in PER_SUBJECT:
+        return seq.frames
+    return capture.frames if scope == "capture" else 0
 
 
 def makespan(durations: list[float], workers: int) -> float:
@@ -342,14 +362,14 @@ def capture_config(work: Path, name: str, lengths: list[float], sequences: int, 
 
 
 def simulated(sim: SimConfig) -> SimConfig:
-    """``sim``, simulated unless a complete simulation is there already."""
-    done = sim.out / ".complete"
-    if not done.is_file():
+    """``sim``, simulated unless a complete simulation of the same plan is there already."""
+    done, plan = sim.out / ".complete", repr((sim.plan(), sim.width, sim.height, sim.seed))
+    if not done.is_file() or done.read_text() != plan:
         shutil.rmtree(sim.out, ignore_errors=True)
         shutil.rmtree(sim.gt_out, ignore_errors=True)
         for step in simulate(sim):
             print(f"simulated {step}", flush=True)
-        done.touch()
+        done.write_text(plan)
     return sim
 
 
@@ -377,21 +397,23 @@ def report(model: Model, calibration: Measured, scaled: Measured | None, predict
               "|---|---|---|---|---|---|---|---|"]
     for asset in sorted(model.level_of, key=lambda a: ([lv.name for lv in LEVELS].index(model.level_of[a]), a)):
         scope = model.scope_of[asset]
-        cost = model.costs.get((asset, "all")) or model.costs[asset, "skipped"]
+        cost = model.costs.get((asset, "all")) or model.costs.get((asset, "first")) or model.costs[asset, "skipped"]
         seqs = emdb.sequences if scope == "sequence" else [None] * (len(emdb.subjects) if scope == "subject" else 1)
         total = sum(model.cost(asset, s, emdb) for s in seqs)
         per = {"sequence": "sequence", "subject": "subject", "rig": "capture", "capture": "capture"}[scope]
         lines.append(f"| {asset} | {model.level_of[asset]} | {per} | {cost.fixed:.1f} | {1000 * cost.per_frame:.1f} | "
                      f"{cost.observations} | {model.rss_mb.get(asset, 0):.0f} | {total / 3600:.2f} |")
     seq_assets = [a for a, s in model.scope_of.items() if s == "sequence"]
-    fixed = model.run_fixed * 2 + sum((model.costs.get((a, "all")) or model.costs[a, "skipped"]).fixed for a in seq_assets)
+    fixed = model.run_fixed * 2 + sum(
+        (model.costs.get((a, "all")) or model.costs.get((a, "later")) or model.costs[a, "first"]).fixed
+        for a in seq_assets)
     per_1000 = sum(1000 * model.costs[a, "all"].per_frame for a in seq_assets if (a, "all") in model.costs)
     total = model.wall(emdb, parallel)
     without_stage3 = model.wall(emdb, parallel, STAGE3)
     lines += ["", f"Fixed cost of a studio sequence (its two runs and every step's fixed part): {fixed:.0f} s against "
               f"{per_1000:.0f} s of compute at 1,000 frames ({100 * fixed / per_1000:.1f} %; goal under 10 %). "
-              f"Per run {model.run_fixed:.1f} s; the plan itself {model.plan_fixed:.0f} s + {model.plan_per_run:.1f} s "
-              "per run.", "",
+              f"Per run {model.run_fixed:.1f} s; the plan itself {model.plan.fixed:.0f} s + "
+              f"{1000 * model.plan.per_frame:.1f} ms per frame of the capture + {model.plan_per_run:.1f} s per run.", "",
               "| EMDB on this machine | hours |", "|---|---|",
               f"| whole pipeline, stage 3 included | {total / 3600:.1f} |",
               f"| whole pipeline without stage 3 (goal ≤ 8 h) | {without_stage3 / 3600:.1f} |",
@@ -406,10 +428,10 @@ def lengths(text: str) -> list[float]:
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--calibration", type=lengths, default=lengths("2,6,4,2"),
+    ap.add_argument("--calibration", type=lengths, default=lengths("2,6,4,2,3,5"),
                     help="seconds of the calibration capture's sequences, --sequences per subject, the first of each "
                          "in the studio")
-    ap.add_argument("--sequences", type=int, default=2, help="sequences per subject of the calibration capture")
+    ap.add_argument("--sequences", type=int, default=3, help="sequences per subject of the calibration capture")
     ap.add_argument("--scaled", type=lengths, default=lengths("10,35,10,25"),
                     help="seconds of the scaled capture's sequences (empty: calibration only)")
     ap.add_argument("--scaled-sequences", type=int, default=2, help="sequences per subject of the scaled capture")
