@@ -5,8 +5,9 @@
 - ``multiprocess`` (default): one process per step on this machine, at most
   ``EMDB_MAX_CONCURRENT`` at a time (default: the number of CPUs); or, with the run config
   :data:`IN_PROCESS` (``execution: config: in_process: true``), every step in the run's own
-  process, which ``emdb-run`` chooses when it runs several partitions side by side: a step process
-  costs seconds of start, imports and resources before its first line of work.
+  process, which ``emdb-run`` chooses for every run but a lone partition's
+  (:func:`emdb_assets.run_plan.steps_in_process`): a step process costs seconds of start, imports
+  and resources before its first line of work.
 - ``in_process``: every step in the run's own process (debugging).
 - ``dask``: each step is a process on a Dask worker (:mod:`emdb_assets.dask_steps`): the
   scheduler at ``EMDB_DASK_ADDRESS`` (``tcp://host:8786``) if set, else a

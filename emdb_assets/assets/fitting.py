@@ -1,7 +1,8 @@
 """Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations
-(by default on the studio sequences only, the ones Table 1 evaluates), and the smoothed stage 2. Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as
-``.npz`` by the array IO manager; the synced streams, the subject's shape and skin-to-sensor offsets
-and stage 1 come in as inputs.
+(by default on the studio sequences only, the ones Table 1 evaluates), and the smoothed stage 2.
+Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as ``.npz`` by the array IO
+manager; the synced streams, the subject's shape and skin-to-sensor offsets and stage 1 come in as
+inputs.
 """
 
 import dagster as dg
