@@ -26,7 +26,7 @@ from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_off
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import FIT_ASSETS
 from emdb_assets.assets.refinement import FIT_NAMES
-from emdb_assets.io_managers import artefact_path, pipeline_resources
+from emdb_assets.io_managers import FOLDER_KEY, artefact_path, pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
@@ -71,23 +71,26 @@ def run(data: Path, args: argparse.Namespace) -> dict[str, dict[str, tuple[float
                                                 ground_truth_root=str(cfg.gt_out)), BodyModelResource(torch_threads=2))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation,
               accuracy_report]
-    fit_config = {"ops": {a.key.to_user_string(): {"config": {"mode": args.stage2_mode}}
-                          for a in FIT_ASSETS if a.key.to_user_string() not in ("stage2_smoothed", "stage1_fit")}}
-    fit_config["ops"]["stage1_fit"] = {"config": {"mode": args.stage1_mode}}
-    outputs = data / "out"
+    modes = {a.key.path[-1]: args.stage1_mode if a is FIT_ASSETS[0] else args.stage2_mode
+             for a in FIT_ASSETS if a.key.path[-1] != "stage2_smoothed"}
 
-    def missing(chosen: list, key: str | None) -> list:  # --reuse: what is not on disk yet
-        return [a for a in chosen if not args.reuse or not artefact_path(
-            outputs, a.key.path[-1], key, "sequence" if key else "dataset", "npz", "rig" if key is None else "").is_file()]
+    def todo(chosen: list[dg.AssetsDefinition], key: str | None) -> list[dg.AssetsDefinition]:
+        """``chosen``, less (with --reuse) those whose artefact is on disk already."""
+        def on_disk(a: dg.AssetsDefinition) -> bool:
+            folder = a.metadata_by_key[a.key].get(FOLDER_KEY, "dataset")
+            return artefact_path(data / "out", a.key.path[-1], key, "sequence" if key else "dataset", "npz",
+                                 folder).is_file()
+        return [a for a in chosen if not (args.reuse and on_disk(a))]
 
-    if missing([em_source_offsets], None):
+    if todo([em_source_offsets], None):
         assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
     for key in sequences:
         t0 = time.time()
-        chosen = missing([subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS], key)
+        chosen = todo([subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS], key)
+        config = {"ops": {a.key.path[-1]: {"config": {"mode": modes[a.key.path[-1]]}}
+                          for a in chosen if a.key.path[-1] in modes}}
         assert dg.materialize(assets, selection=[*chosen, sequence_evaluation], partition_key=key, resources=resources,
-                              instance=instance, run_config={"ops": {
-                                  k: v for k, v in fit_config["ops"].items() if k in {a.key.path[-1] for a in chosen}}}).success
+                              instance=instance, run_config=config).success
         print(f"{key}: {time.time() - t0:.0f} s", flush=True)
     result = dg.materialize(assets, selection=[accuracy_report], resources=resources, instance=instance)
     results = from_table(result.output_for_node("accuracy_report"))

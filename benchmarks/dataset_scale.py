@@ -150,7 +150,8 @@ class MemorySampler(threading.Thread):
             self.stop.wait(self.interval)
 
     def peak(self, pid: int, start: float, end: float) -> float:
-        return max((mb for t, mb in self.samples.get(pid, []) if start <= t <= end), default=float("nan"))
+        """Peak RSS [MB] of process ``pid`` sampled in [start, end] (0: no sample, a step under the interval)."""
+        return max((mb for t, mb in self.samples.get(pid, []) if start <= t <= end), default=0.0)
 
 
 def run_plan(sim: SimConfig, work: Path, name: str, env: dict[str, str]) -> Measured:
@@ -191,7 +192,7 @@ def read_events(home: Path, measured: Measured, sampler: MemorySampler) -> None:
         runs = [r.dagster_run for r in records if r.dagster_run.job_name in levels]
         for run in runs:
             started: dict[str, float] = {}
-            per_asset: dict[str, list[float]] = defaultdict(lambda: [0.0, float("nan")])
+            per_asset: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
             skipped: set[str] = set()
             bounds = []
             for entry in instance.all_logs(run.run_id):
@@ -207,7 +208,7 @@ def read_events(home: Path, measured: Measured, sampler: MemorySampler) -> None:
                     asset = event.step_key.split(".")[0]  # stage3_fit.stage3_chunk[0] -> stage3_fit
                     acc = per_asset[asset]
                     acc[0] += t - started[event.step_key]
-                    acc[1] = np.nanmax([acc[1], sampler.peak(event.pid, started[event.step_key], t)])
+                    acc[1] = max(acc[1], sampler.peak(event.pid, started[event.step_key], t))
                 elif kind == dg.DagsterEventType.ASSET_MATERIALIZATION:
                     fitted = event.event_specific_data.materialization.metadata.get("fitted")
                     if fitted is not None and str(fitted.value).startswith("no:"):
@@ -277,7 +278,7 @@ class Model:
                 points[step.asset, cost_class(step.asset, seq, m.capture, parallel, step.fitted)].append(
                     (frames, step.seconds))
                 level_of[step.asset], scope_of[step.asset] = step.level, scope
-                rss[step.asset] = max(rss[step.asset], np.nan_to_num(step.rss_mb))
+                rss[step.asset] = max(rss[step.asset], step.rss_mb)
             n_runs = sum(len(v) for v in m.runs.values())
             rest = m.wall_s - sum(makespan(v, parallel) for v in m.runs.values()) - m.up_to_date_s
             plan.append((m.capture.frames, m.up_to_date_s))
