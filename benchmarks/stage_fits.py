@@ -84,7 +84,7 @@ def run_mode(args: tuple) -> dict:
     p = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
     return {"stage": stage, "mode": mode, "frames": fit.n_frames, "s_per_frame": seconds / fit.n_frames,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "objective": fit.objective,
-            "evaluations": int(fit.stats["evaluations"]),
+            "evaluations": float(fit.stats["evaluations"]),
             "mpjpe_pa": float(M.mpjpe_pa_mm(p["joints"], g["joints"]).mean()),
             "mpjae_pa": float(M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"]).mean()),
             "jitter": M.jitter(p["joints"]), "gt_jitter": M.jitter(g["joints"])}
@@ -94,11 +94,11 @@ def table(rows: list[dict], device: str) -> str:
     paper = {r["stage"]: r["s_per_frame"] for r in rows if r["mode"] == "paper"}
     lines = [f"Stage fits on one simulated sequence ({rows[0]['frames']} frames, {device}); GT jitter "
              f"{rows[0]['gt_jitter']:.1f}", "",
-             "| stage | mode | s/frame | peak RSS MB | objective | evaluations | MPJPE-PA mm | MPJAE-PA deg | "
+             "| stage | mode | s/frame | peak RSS MB | objective | evaluations per frame | MPJPE-PA mm | MPJAE-PA deg | "
              "jitter 10m/s³ | speed-up |", "|" + "---|" * 10]
     for r in rows:
         lines.append(f"| {r['stage']} | {r['mode']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | {r['objective']:.4f} | "
-                     f"{r['evaluations']} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
+                     f"{r['evaluations']:.0f} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
                      f"{paper[r['stage']] / r['s_per_frame']:.1f}× |")
     return "\n".join(lines)
 

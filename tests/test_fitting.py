@@ -143,10 +143,10 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
     logged = {"paper": [], "fast": []}
     s2 = {m: fit_stage2(sensors, inputs, s1_clip, Stage2Config(mode=m), logged[m].append) for m in ("paper", "fast")}
     assert [line.split(" in ")[0] for line in logged["paper"]] == ["stage 2: 10/12 frames", "stage 2: 12/12 frames"]
-    assert logged["fast"][-1].startswith("stage 2: 12/12 frames in ")  # one batch of 64 frames at most
+    assert logged["fast"][-1].startswith("stage 2: 12/12 frames in ")  # one batch of 128 frames at most
     assert s2["fast"].objective <= s2["paper"].objective * (1 + 1e-3)
     gt = read_emdb_pickle(sim.gt_out / "P0" / STUDIO / f"P0_{STUDIO}_data.pkl")
     g = numpy_forward(sensors.model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")), gt["smpl"]["betas"])
     err = {m: M.mpjpe_pa_mm(_joints(sensors.model, BodyFit.arrays(f))["joints"], g["joints"]).mean() for m, f in s2.items()}
     assert err["fast"] <= err["paper"] + 0.5
-    assert s2["paper"].stats["evaluations"] == n * 100 and s2["fast"].stats["seconds"] < s2["paper"].stats["seconds"]
+    assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["seconds"] < s2["paper"].stats["seconds"]

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from smplx.lbs import batch_rigid_transform, batch_rodrigues
 
 from emdb_core.body.model import BodyModel
+from emdb_core.body.posed_subset import KinematicChain
 from emdb_core.body.skeleton import JOINT
 from emdb_core.fitting import checks
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
@@ -73,6 +75,18 @@ def test_per_frame_sparse_forward_matches_dense(model):
     expect = torch.stack([dense.vertices[i, ids[i]] for i in range(B)])
     assert (expect - sparse.vertices).abs().max() < 1e-5
     assert (dense.joints - sparse.joints).abs().max() < 1e-5
+
+
+def test_kinematic_chain_by_depth_equals_smplx_joint_by_joint():
+    """Any tree (parents before children): the depth-batched chain gives smplx's transforms."""
+    rng = np.random.default_rng(3)
+    parents = torch.tensor([-1] + [int(rng.integers(0, j)) for j in range(1, 30)])
+    J_rest = torch.as_tensor(rng.normal(0, 0.3, (30, 3)), dtype=torch.float64)
+    rot = batch_rodrigues(torch.as_tensor(rng.normal(0, 0.8, (5 * 30, 3)))).view(5, 30, 3, 3)
+    J_posed, A = batch_rigid_transform(rot, J_rest.expand(5, -1, -1), parents, dtype=torch.float64)
+    R_global, p_global = KinematicChain(parents, J_rest)(rot)
+    assert (R_global - A[..., :3, :3]).abs().max() < 1e-12
+    assert (p_global - J_posed).abs().max() < 1e-12
 
 
 def test_e_rec_counts_valid_sensors_only():

@@ -17,7 +17,7 @@ from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel
 from emdb_core.fitting.checks import Check
-from emdb_core.fitting.inputs import sequence_inputs
+from emdb_core.fitting.inputs import DEPTH_POINTS, sequence_inputs
 from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
@@ -33,7 +33,7 @@ class FitConfig(dg.Config):
     only ones whose accuracy Table 1 reports."""
 
     mode: str = "fast"
-    max_points: int = 400
+    max_points: int = DEPTH_POINTS
     ablations_outside_studio: bool = False
 
 
@@ -81,8 +81,8 @@ def fit_pictures(roots: CaptureRoots, key: str, fit: BodyFit, model: BodyModel) 
                                   fit.betas)}
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))
+@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, deps=[body_model_files],
+          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 2: keyframe starts
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
                synced_streams: dict, subject_shape: dict, skin_to_sensor_offsets: dict):
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
@@ -98,7 +98,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
-    @dg.asset(name=name, group_name="fitting", code_version="2" if variant == "full" else "3",  # 3: studio only
+    @dg.asset(name=name, group_name="fitting", code_version="3" if variant == "full" else "4",  # 3/4: 120 spread depth points
               partitions_def=sequence_partitions,
               deps=[body_model_files], automation_condition=EAGER, check_specs=fit_check_specs(name, world=True),
               description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}"

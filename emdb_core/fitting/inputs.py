@@ -21,6 +21,9 @@ from emdb_core.io.images import read_mask
 from emdb_core.io.record3d import R3DReader
 
 
+DEPTH_POINTS = 120  # masked depth points per frame for E_pcl (400 fitted no better on the bench, at 3x the cost)
+
+
 @dataclass
 class SequenceInputs:
     """Per-frame inputs of one sequence (T frames, S sensors, N points at most per frame).
@@ -50,23 +53,43 @@ class SequenceInputs:
     def n_frames(self) -> int:
         return len(self.p_em)
 
-    def clip(self, start: int, stop: int) -> "SequenceInputs":
-        """Frames [start, stop) as their own inputs."""
+    def take(self, frames: slice | np.ndarray) -> "SequenceInputs":
+        """The ``frames`` (a slice or frame indices) as their own inputs."""
         per_frame = ("p_em", "R_em", "valid", "keypoints", "T_cam_world", "points_world", "n_points")
-        kw = {f: getattr(self, f)[start:stop] if f in per_frame else getattr(self, f)
+        kw = {f: getattr(self, f)[frames] if f in per_frame else getattr(self, f)
               for f in self.__dataclass_fields__}
         return SequenceInputs(**kw)
 
+    def clip(self, start: int, stop: int) -> "SequenceInputs":
+        """Frames [start, stop) as their own inputs."""
+        return self.take(slice(start, stop))
+
+
+def evenly_spread(u: np.ndarray, v: np.ndarray, n: int) -> np.ndarray:
+    """Indices of at most ``n`` of the pixels (u, v) (M,) spread evenly over them: those on the
+    coarsest pixel grid that still holds ``n``, thinned evenly in raster order."""
+    if len(u) <= n:
+        return np.arange(len(u))
+    step = int(np.sqrt(len(u) / n))
+    while step > 1 and np.count_nonzero((u % step == 0) & (v % step == 0)) < n:
+        step -= 1
+    on_grid = np.nonzero((u % step == 0) & (v % step == 0))[0]
+    return on_grid[np.round(np.linspace(0, len(on_grid) - 1, n)).astype(int)]
+
 
 def masked_points(depth_m: np.ndarray, confidence: np.ndarray, mask: np.ndarray, K: np.ndarray,
-                  T_world_cam: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+                  T_world_cam: np.ndarray, image_size: tuple[int, int], max_points: int | None = None) -> np.ndarray:
     """World points (M, 3) of the depth pixels (dh, dw) fully inside the person ``mask`` (H, W)
-    with high confidence (2). Depth intrinsics are the RGB ``K`` scaled to the depth resolution."""
+    with high confidence (2), at most ``max_points`` spread evenly over the person
+    (:func:`evenly_spread`). Depth intrinsics are the RGB ``K`` scaled to the depth resolution."""
     dh, dw = depth_m.shape
     W, H = image_size
     inside = cv2.resize(mask.astype(np.float32), (dw, dh), interpolation=cv2.INTER_AREA) >= 0.999
     ok = inside & (confidence == 2) & (depth_m > 0)
     v, u = np.nonzero(ok)
+    if max_points is not None:
+        keep = evenly_spread(u, v, max_points)
+        u, v = u[keep], v[keep]
     z = depth_m[v, u].astype(np.float64)
     x_full = (u + 0.5) * W / dw - 0.5
     y_full = (v + 0.5) * H / dh - 0.5
@@ -74,21 +97,18 @@ def masked_points(depth_m: np.ndarray, confidence: np.ndarray, mask: np.ndarray,
     return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
 
 
-def phone_point_clouds(seq_dir: Path, max_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, R3DReader]:
-    """Masked depth points of every frame, at most ``max_points`` each (a fixed random subset; 0
-    reads no depth, for stage 1):
+def phone_point_clouds(seq_dir: Path, max_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, R3DReader]:
+    """Masked depth points of every frame, at most ``max_points`` each, spread evenly over the
+    person (0 reads no depth, for stage 1):
     points (T, N, 3) [m, world], counts (T,), ``T_world_cam`` (T, 4, 4) OpenCV, and the reader."""
     r3d = R3DReader(seq_dir / "phone.r3d")
     T_world_cam = gl_to_cv_pose(r3d.meta.T_world_cam_gl)
     size = (r3d.meta.width, r3d.meta.height)
-    rng = np.random.default_rng(seed)
     pts = np.zeros((r3d.n_frames, max_points, 3))
     counts = np.zeros(r3d.n_frames, dtype=np.int64)
     for i in range(r3d.n_frames if max_points > 0 else 0):
         mask = read_mask(seq_dir / "masks" / f"{i:05d}.png", (r3d.meta.height, r3d.meta.width))
-        p = masked_points(r3d.depth(i), r3d.confidence(i), mask, r3d.meta.K, T_world_cam[i], size)
-        if len(p) > max_points:
-            p = p[np.sort(rng.choice(len(p), max_points, replace=False))]
+        p = masked_points(r3d.depth(i), r3d.confidence(i), mask, r3d.meta.K, T_world_cam[i], size, max_points)
         pts[i, : len(p)] = p
         counts[i] = len(p)
     return pts, counts, T_world_cam, r3d
@@ -101,7 +121,7 @@ def _require(arrays: Mapping[str, np.ndarray], keys: tuple[str, ...], source: st
 
 
 def sequence_inputs(seq_dir: Path, synced: Mapping[str, np.ndarray], shape: Mapping[str, np.ndarray],
-                    offsets: Mapping[str, np.ndarray], max_points: int = 400,
+                    offsets: Mapping[str, np.ndarray], max_points: int = DEPTH_POINTS,
                     sources: tuple[str, str, str] = ("synced_streams", "subject_shape", "skin_to_sensor_offsets"),
                     ) -> SequenceInputs:
     """Assemble the inputs from the raw sequence folder and the arrays of the sync, shape and
@@ -126,7 +146,7 @@ def sequence_inputs(seq_dir: Path, synced: Mapping[str, np.ndarray], shape: Mapp
 
 
 def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offsets_npz: Path,
-                         max_points: int = 400) -> SequenceInputs:
+                         max_points: int = DEPTH_POINTS) -> SequenceInputs:
     """:func:`sequence_inputs` from the artefact files (for scripts outside Dagster)."""
     return sequence_inputs(seq_dir, read_arrays(synced_npz), read_arrays(shape_npz), read_arrays(offsets_npz),
                            max_points, (str(synced_npz), str(shape_npz), str(offsets_npz)))

@@ -8,8 +8,13 @@ pass 1 optimises root orientation and translation only, pass 2 all parameters. �
 Modes: ``paper`` runs both passes as the paper does, one L-BFGS over the whole sequence (lr 1.0,
 strong Wolfe line search, ``max_iter`` 20 per step, 5 steps). ``fast`` (default) minimises the
 same objective frame by frame with the batched L-BFGS (:mod:`batched_lbfgs`), every frame with its
-own curvature history and step length (``fast_root_iterations`` and ``fast_iterations``
-evaluations for the two passes).
+own curvature history and step length, from a better start: the keyframes (every
+``keyframe_step``-th frame and the last) are fitted first from the T-pose (both passes,
+``fast_root_iterations`` and ``keyframe_iterations`` evaluations), then every frame starts from the
+body pose slerped (per joint) between its two keyframes, its root aligned (Umeyama) to that body's virtual
+sensors, and all parameters get ``fast_iterations`` evaluations. Frames stay independent
+problems; only their starting points share information, as the paper's frame-to-frame warm start
+does, without its serial order.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial.transform import Rotation, Slerp
 
 from emdb_core.fitting.batched_lbfgs import batched_lbfgs
 from emdb_core.fitting.inputs import SequenceInputs
@@ -38,7 +44,9 @@ MODES = ("fast", "paper")
 class Stage1Config:
     mode: str = "fast"
     fast_root_iterations: int = 10
-    fast_iterations: int = 400  # 120 stopped short: objective 10x above, jitter 8.9 vs 1.8 on clean data
+    keyframe_step: int = 8
+    keyframe_iterations: int = 120  # from the T-pose
+    fast_iterations: int = 30  # from the keyframes' interpolation
     lr: float = 1.0
     max_iter: int = 20
     steps: int = 5
@@ -52,34 +60,45 @@ class Stage1Config:
             raise ValueError(f"unknown stage 1 mode {self.mode!r}; expected one of {MODES}")
 
 
-def virtual_sensors(sensors: BodySensors, poses_root: torch.Tensor, poses_body: torch.Tensor, trans: torch.Tensor,
-                    inputs: SequenceInputs) -> tuple[torch.Tensor, torch.Tensor]:
-    """Virtual sensor poses (T, S, 3)/(T, S, 3, 3) of the body with the calibrated offsets."""
-    p_a, R_a = sensors.anchor_frames(poses_root, poses_body, trans, inputs.betas)
-    as_t = lambda x: torch.as_tensor(x, dtype=p_a.dtype, device=p_a.device)  # noqa: E731
-    return apply_offsets(p_a[:, :-1], R_a[:, :-1], as_t(inputs.v_offset), as_t(inputs.Q_offset))
+class Stage1Problem:
+    """E_S1 of the frames of ``inputs``; parameters x (B, 75) = [root (3) | body (69) | trans (3)]."""
 
+    def __init__(self, sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config) -> None:
+        self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
+        dt = sensors.model.smpl.v_template.dtype
+        self.t = lambda x: torch.as_tensor(np.asarray(x), dtype=dt)  # noqa: E731
+        self.p_em, self.R_em, self.valid = self.t(inputs.p_em), self.t(inputs.R_em), torch.as_tensor(inputs.valid)
+        self.v_offset, self.Q_offset = self.t(inputs.v_offset), self.t(inputs.Q_offset)
+        self.anchors = sensors.model.posed_subset(inputs.betas, sensors.set.vertex_ids)
 
-def rest_alignment(sensors: BodySensors, inputs: SequenceInputs) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame root orientation (T, 3) and translation (T, 3) placing the T-pose body so its
-    virtual sensors best match the measured positions (EM-local)."""
-    zeros = torch.zeros(1, 3)
-    with torch.no_grad():
-        p_rest, _ = virtual_sensors(sensors, zeros, torch.zeros(1, 69), zeros, inputs)
-        J0 = sensors.model.forward_sparse(zeros, torch.zeros(1, 69), zeros, inputs.betas, [0]).joints[0, 0]
-    p_rest, J0 = p_rest[0].double().numpy(), J0.double().numpy()
-    _, R, t = umeyama(np.broadcast_to(p_rest, inputs.p_em.shape), inputs.p_em, inputs.valid.astype(float), scale=False)
-    return matrix_to_aa(R), t + np.einsum("tij,j->ti", R, J0) - J0
+    def virtual_sensors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Virtual sensor poses (B, S, 3)/(B, S, 3, 3) of the bodies ``x`` with the calibrated offsets."""
+        p_a, R_a = self.sensors.set.frames(self.anchors(x[:, :3], x[:, 3:72], x[:, 72:])[0])
+        return apply_offsets(p_a[:, :-1], R_a[:, :-1], self.v_offset, self.Q_offset)
 
+    def energies(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Weighted per-frame terms {"rec", "bp"} (B,) of all frames."""
+        cfg = self.cfg
+        p_v, R_v = self.virtual_sensors(x)
+        rec = e_rec(p_v, R_v, self.p_em, self.R_em, self.valid, cfg.lambda_p, cfg.lambda_r)
+        return {"rec": cfg.lambda_rec * rec, "bp": cfg.lambda_bp * e_bp(x[:, 3:72])}
 
-def stage1_energies(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config, poses_root: torch.Tensor,
-                    poses_body: torch.Tensor, trans: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Weighted per-frame terms {"rec", "bp"} (T,)."""
-    p_v, R_v = virtual_sensors(sensors, poses_root, poses_body, trans, inputs)
-    as_t = lambda x: torch.as_tensor(x, dtype=p_v.dtype)  # noqa: E731
-    rec = e_rec(p_v, R_v, as_t(inputs.p_em), as_t(inputs.R_em), torch.as_tensor(inputs.valid), cfg.lambda_p, cfg.lambda_r)
-    return {"rec": cfg.lambda_rec * rec, "bp": cfg.lambda_bp * e_bp(poses_body)}
+    def objective(self, x: torch.Tensor) -> torch.Tensor:
+        """E_S1 per frame (B,)."""
+        return sum(self.energies(x).values())
 
+    def aligned(self, poses_body: np.ndarray) -> torch.Tensor:
+        """Parameters (B, 75): each frame's body pose (B, 69) with the root orientation and
+        translation that best match its virtual sensors to the measured positions (Umeyama, no
+        scale, the root turning about the pelvis)."""
+        B = len(poses_body)
+        with torch.no_grad():
+            x = torch.cat([torch.zeros(B, 3), self.t(poses_body), torch.zeros(B, 3)], 1)
+            p_body = self.virtual_sensors(x)[0].double().numpy()
+        _, R, t = umeyama(p_body, self.inputs.p_em, self.inputs.valid.astype(float), scale=False)
+        J0 = self.anchors.J_rest[0].double().numpy()
+        trans = t + np.einsum("tij,j->ti", R, J0) - J0
+        return self.t(np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1))
 
 def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: int) -> int:
     """Minimise ``loss_fn()`` over ``params`` with L-BFGS (strong Wolfe); returns evaluations."""
@@ -99,37 +118,64 @@ def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: 
     return calls
 
 
+def _fit_batched(problem: Stage1Problem, poses_body: np.ndarray, iterations: int,
+                 root_iterations: int = 0) -> tuple[torch.Tensor, int]:
+    """Batched L-BFGS from ``poses_body`` (B, 69) with aligned roots; with ``root_iterations``, a
+    root-only pass first. Returns the parameters (B, 75) and the evaluations."""
+    x = problem.aligned(poses_body)
+    calls = 0
+    if root_iterations:
+        body = x[:, 3:72]
+        xr, calls, _ = batched_lbfgs(lambda r: problem.objective(torch.cat([r[:, :3], body, r[:, 3:]], 1)),
+                                     x[:, [0, 1, 2, 72, 73, 74]], root_iterations)
+        x = torch.cat([xr[:, :3], body, xr[:, 3:]], 1)
+    x, n, _ = batched_lbfgs(problem.objective, x, iterations)
+    return x, calls + n
+
+
+def slerp_joints(keys: np.ndarray, poses_keys: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Axis-angle poses (F, 3J) at ``frames``, each joint's rotation slerped between the poses
+    (K, 3J) [rad] at the increasing ``keys`` (K,) (held at the ends)."""
+    if len(keys) == 1:
+        return np.repeat(poses_keys, len(frames), axis=0)
+    at = np.clip(frames, keys[0], keys[-1])
+    return np.concatenate([Slerp(keys, Rotation.from_rotvec(poses_keys[:, j:j + 3]))(at).as_rotvec()
+                           for j in range(0, poses_keys.shape[1], 3)], axis=1)
+
+
+def keyframes(n_frames: int, step: int) -> np.ndarray:
+    """Every ``step``-th frame and the last (K,)."""
+    return np.unique(np.r_[np.arange(0, n_frames, step), n_frames - 1])
+
+
 def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config(),
                log: Callable[[str], None] = lambda _: None) -> BodyFit:
-    """Ω^S1 in EM-local space for all frames of ``inputs`` (all frames at once); ``log`` gets a line
-    after each phase (root only, then all parameters)."""
+    """Ω^S1 in EM-local space for all frames of ``inputs``; ``log`` gets a line after each phase.
+    ``stats["evaluations"]``: objective evaluations (with gradient) per frame."""
     start = time.perf_counter()
-    root0, trans0 = rest_alignment(sensors, inputs)
-    dt = sensors.model.smpl.v_template.dtype
     T = inputs.n_frames
-    x = torch.as_tensor(np.concatenate([root0, np.zeros((T, 69)), trans0], axis=1), dtype=dt)
-    energies = lambda x: stage1_energies(sensors, inputs, cfg, x[:, :3], x[:, 3:72], x[:, 72:])  # noqa: E731
-    per_frame = lambda x: sum(energies(x).values())  # noqa: E731
+    problem = Stage1Problem(sensors, inputs, cfg)
     if cfg.mode == "paper":
+        x = problem.aligned(np.zeros((T, 69)))
         root, trans = x[:, :3].clone().requires_grad_(True), x[:, 72:].clone().requires_grad_(True)
         body = x[:, 3:72].clone().requires_grad_(True)
-        total = lambda: per_frame(torch.cat([root, body, trans], 1)).sum()  # noqa: E731
-        calls = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
-        log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({calls} evaluations)")
-        calls += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
+        total = lambda: problem.objective(torch.cat([root, body, trans], 1)).sum()  # noqa: E731
+        evaluations = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
+        log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({evaluations} evaluations)")
+        evaluations += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
         x = torch.cat([root, body, trans], 1).detach()
     else:
-        body0 = x[:, 3:72]
-        xr, calls, _ = batched_lbfgs(lambda r: per_frame(torch.cat([r[:, :3], body0, r[:, 3:]], 1)),
-                                     x[:, [0, 1, 2, 72, 73, 74]], cfg.fast_root_iterations)
-        log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({calls} evaluations)")
-        x = torch.cat([xr[:, :3], body0, xr[:, 3:]], 1)
-        x, n, _ = batched_lbfgs(per_frame, x, cfg.fast_iterations)
-        calls += n
+        keys = keyframes(T, cfg.keyframe_step)
+        x_keys, n_keys = _fit_batched(Stage1Problem(sensors, inputs.take(keys), cfg), np.zeros((len(keys), 69)),
+                                      cfg.keyframe_iterations, cfg.fast_root_iterations)
+        log(f"stage 1: {len(keys)} keyframes done in {time.perf_counter() - start:.0f} s ({n_keys} evaluations)")
+        body0 = slerp_joints(keys, x_keys[:, 3:72].double().numpy(), np.arange(T))
+        x, n = _fit_batched(problem, body0, cfg.fast_iterations)
+        evaluations = n + n_keys * len(keys) / T
     with torch.no_grad():
-        result = {k: v.double().numpy() for k, v in energies(x).items()}
+        result = {k: v.double().numpy() for k, v in problem.energies(x).items()}
     seconds = time.perf_counter() - start
-    log(f"stage 1: {T} frames done in {seconds:.0f} s ({calls} evaluations)")
+    log(f"stage 1: {T} frames done in {seconds:.0f} s ({evaluations:.0f} evaluations per frame)")
     x = x.double().numpy()
     return BodyFit(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, "em", result,
-                   {"evaluations": calls, "seconds": seconds, "seconds_per_frame": seconds / T})
+                   {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / T})

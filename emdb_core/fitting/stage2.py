@@ -11,7 +11,8 @@ E_S2 = λ_2D E_2D + λ_rec E*_rec + λ_prior E_prior + λ_pcl E_pcl per frame, i
   roughly as their noise levels do (keypoints ≈ 0.6 % of the width, EM 1 cm / 2.5°); pixel units
   at 1920 px would make E_2D about 400 times stronger and stage 2 would follow the keypoint
   noise (measured in ``benchmarks/stage_fits.py``).
-* E_pcl uses at most ``max_points`` masked depth points per frame (chosen when loading).
+* E_pcl uses at most ``max_points`` masked depth points per frame, spread evenly over the person
+  (chosen when loading; :data:`~emdb_core.fitting.inputs.DEPTH_POINTS` by default).
 
 Modes:
 
@@ -69,11 +70,11 @@ class Stage2Config:
     keypoint_unit_px: float | None = None  # None: percent of the width; else pixels of this width
     lr: float = 0.01  # paper mode
     iterations: int = 100  # paper mode
-    batch: int = 64  # fast mode: frames solved together (memory grows with it)
-    refreshes: int = 3  # fast mode: closest-triangle re-selections
+    batch: int = 128  # fast mode: frames solved together (memory grows with it)
+    refreshes: int = 2  # fast mode: closest-triangle re-selections
     max_iter: int = 15  # fast mode: L-BFGS evaluations per refresh
     lift_depth_m: float = 0.04  # fast mode init: a joint lies this far behind the visible surface
-    face_candidates: int = 3  # nearest vertices whose triangles are candidates
+    face_candidates: int = 1  # nearest vertices whose triangles are candidates
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -250,10 +251,10 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
                 return sum(problem.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values())
 
             x, n, history = batched_lbfgs(per_frame, x, cfg.max_iter, state=history)
-            evaluations += n
+            evaluations += n * (sl.stop - sl.start)
         x_all[sl] = x.double().cpu().numpy()
         _progress(log, sl.stop, T, start)
-    return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations
+    return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations / T
 
 
 def _fit_paper(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.ndarray, ...]:
@@ -274,7 +275,7 @@ def _fit_paper(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.n
             o[f] = p[0].double().cpu().numpy()
         if (f + 1) % 10 == 0 or f + 1 == T:
             _progress(log, f + 1, T, start)
-    return tuple(out) + (T * cfg.iterations,)
+    return tuple(out) + (cfg.iterations,)
 
 
 def evaluate_stage2(problem: Stage2Problem, root: np.ndarray, body: np.ndarray, trans: np.ndarray,
@@ -293,7 +294,8 @@ def evaluate_stage2(problem: Stage2Problem, root: np.ndarray, body: np.ndarray, 
 def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config = Stage2Config(),
                log: Callable[[str], None] = lambda _: None) -> BodyFit:
     """Ω^S2 in the world frame for all frames of ``inputs`` from stage 1's ``s1``; ``log`` gets the
-    progress (every batch in fast mode, every 10 frames in the paper recipe)."""
+    progress (every batch in fast mode, every 10 frames in the paper recipe).
+    ``stats["evaluations"]``: objective evaluations (with gradient) per frame."""
     if s1.n_frames != inputs.n_frames:
         raise ValueError(f"{inputs.name}: stage 1 has {s1.n_frames} frames, the inputs {inputs.n_frames}")
     start = time.perf_counter()
