@@ -1,7 +1,9 @@
 """The catalogue of bad inputs: each ends in the project's clear input error naming the file (or,
 where recoverable, a mask), and nothing on disk changes."""
 
+import dataclasses
 import hashlib
+import json
 import shutil
 import zipfile
 
@@ -38,28 +40,62 @@ def _rewrite_r3d(src, dst, drop=(), replace=None):
             zout.writestr(name, (replace or {}).get(name, zin.read(name)))
 
 
-@pytest.mark.parametrize("case", ["empty", "truncated", "nan", "non_unit", "not_increasing"])
-def test_bad_em_logs(seq, case):
+def _rows(log, keep):
+    """``log`` with only the rows ``keep`` (an index or mask)."""
+    return dataclasses.replace(log, timestamp_s=log.timestamp_s[keep], sensor_id=log.sensor_id[keep], p=log.p[keep],
+                               q_wxyz=log.q_wxyz[keep], quality=log.quality[keep])
+
+
+EM_CASES = {  # case: (what is done to the log, what the error says)
+    "empty": (None, "cannot parse"),
+    "truncated": (None, "cannot parse"),
+    "nan": (lambda log: log.p.__setitem__((10, 0), np.nan), "NaN or infinite"),
+    "non_unit": (lambda log: log.q_wxyz.__setitem__(5, 1.5 * log.q_wxyz[5]), "not unit"),
+    "not_increasing": (lambda log: log.timestamp_s.__setitem__(np.nonzero(log.sensor_id == 0)[0][1],
+                                                              log.timestamp_s[0] - 1.0), "not strictly increasing"),
+    "zero_rows": (lambda log: _rows(log, np.zeros(len(log.timestamp_s), bool)), "no samples"),
+    "duplicate_sample": (lambda log: _rows(log, np.sort(np.r_[np.arange(len(log.timestamp_s)),
+                                                               np.nonzero(log.sensor_id == 3)[0][7]])),
+                         "sensor 3 has two samples at timestamp"),
+    "duplicate_names": (lambda log: dataclasses.replace(log, sensor_names=[log.sensor_names[0]] * len(log.sensor_names)),
+                        "distinct names"),
+}
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+@pytest.mark.parametrize("case", sorted(EM_CASES))
+def test_bad_em_logs(seq, case, suffix):
     path = seq / "em.parquet"
-    log = read_em_log(path)
-    bad = seq / f"bad_{case}.parquet"
+    bad = seq / f"bad_{case}{suffix}"
+    change, message = EM_CASES[case]
     if case == "empty":
         bad.write_bytes(b"")
     elif case == "truncated":
         bad.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
     else:
-        if case == "nan":
-            log.p[10, 0] = np.nan
-        elif case == "non_unit":
-            log.q_wxyz[5] *= 1.5
-        else:
-            first = np.nonzero(log.sensor_id == 0)[0][:2]
-            log.timestamp_s[first[1]] = log.timestamp_s[first[0]]
-        write_em_log(bad, log)
+        log = read_em_log(path)
+        write_em_log(bad, change(log) or log)
     before = _digest(seq)
-    with pytest.raises(InputFileError, match=bad.name):
+    with pytest.raises(InputFileError, match=f"{bad.name}.*{message}"):
         read_em_log(bad)
     assert _digest(seq) == before
+
+
+@pytest.mark.parametrize("case, K, message", [
+    ("zero_focal", [[0.0, 0, 80], [0, 200.0, 60], [0, 0, 1]], "focal lengths must be positive"),
+    ("negative_focal", [[200.0, 0, 80], [0, -200.0, 60], [0, 0, 1]], "focal lengths must be positive"),
+    ("skew", [[200.0, 5.0, 80], [0, 200.0, 60], [0, 0, 1]], "not a pinhole"),
+    ("last_row", [[200.0, 0, 80], [0, 200.0, 60], [0, 0, 2]], "not a pinhole"),
+    ("principal_point", [[200.0, 0, 800], [0, 200.0, 60], [0, 0, 1]], "principal point"),
+])
+def test_record3d_intrinsics_that_divide_or_index_are_checked(seq, tmp_path, case, K, message):
+    src = seq / "phone.r3d"
+    meta = json.loads(zipfile.ZipFile(src).read("metadata"))
+    meta["K"] = np.asarray(K).T.ravel().tolist()  # column-major, as Record3D writes it
+    bad = tmp_path / f"{case}.r3d"
+    _rewrite_r3d(src, bad, replace={"metadata": json.dumps(meta).encode()})
+    with pytest.raises(InputFileError, match=rf"{case}.r3d \[metadata.K\]: {message}"):
+        R3DReader(bad)
 
 
 def test_sensor_missing_entirely_is_masked_or_named(seq):

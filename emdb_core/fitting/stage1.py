@@ -45,8 +45,8 @@ class Stage1Config:
     mode: str = "fast"
     fast_root_iterations: int = 10
     keyframe_step: int = 8
-    keyframe_iterations: int = 120  # from the T-pose
-    fast_iterations: int = 30  # from the keyframes' interpolation
+    keyframe_iterations: int = 400  # from the T-pose
+    fast_iterations: int = 60  # from the keyframes' interpolation
     lr: float = 1.0
     max_iter: int = 20
     steps: int = 5

@@ -72,7 +72,7 @@ class Stage2Config:
     iterations: int = 100  # paper mode
     batch: int = 128  # fast mode: frames solved together (memory grows with it)
     refreshes: int = 2  # fast mode: closest-triangle re-selections
-    max_iter: int = 15  # fast mode: L-BFGS evaluations per refresh
+    max_iter: int = 20  # fast mode: L-BFGS evaluations per refresh
     lift_depth_m: float = 0.04  # fast mode init: a joint lies this far behind the visible surface
     face_candidates: int = 1  # nearest vertices whose triangles are candidates
 

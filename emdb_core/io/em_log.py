@@ -117,9 +117,15 @@ def read_em_log(path: str | os.PathLike) -> EMLog:
         names = json.loads(meta["sensor_names"])
     except Exception:  # noqa: BLE001
         raise InputFileError(path, "missing or malformed sensor names", "sensor_names") from None
+    if (not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names)
+            or len(set(names)) != len(names)):
+        raise InputFileError(path, f"sensor names must be a non-empty list of distinct names, got {names!r}",
+                             "sensor_names")
     for c in COLUMNS:
         if c not in table.column_names:
             raise InputFileError(path, "missing column", c)
+    if table.num_rows == 0:
+        raise InputFileError(path, "no samples (zero rows)")
     cols = {}
     for c in COLUMNS + OPTIONAL:
         if c in table.column_names:
@@ -130,19 +136,24 @@ def read_em_log(path: str | os.PathLike) -> EMLog:
                 raise InputFileError(path, "NaN or infinite values", c)
             cols[c] = arr
     sid = cols["sensor_id"].astype(np.int64)
-    if len(sid) and (sid.min() < 0 or sid.max() >= len(names)):
+    if np.any(sid != cols["sensor_id"]):
+        raise InputFileError(path, "sensor ids are not integers", "sensor_id")
+    if sid.min() < 0 or sid.max() >= len(names):
         raise InputFileError(path, f"sensor ids outside [0, {len(names)})", "sensor_id")
     q = np.stack([cols[f"q{c}"] for c in "wxyz"], axis=1).astype(np.float64)
     norm = np.linalg.norm(q, axis=1)
-    if len(q) and np.abs(norm - 1).max() > 1e-3:
+    if np.abs(norm - 1).max() > 1e-3:
         raise InputFileError(path, f"quaternions are not unit (|q| up to {norm.max():.4f})", "qw..qz")
     p = np.stack([cols[f"p{c}"] for c in "xyz"], axis=1).astype(np.float64)
-    if len(p) and np.abs(p).max() > 10.0:
+    if np.abs(p).max() > 10.0:
         raise InputFileError(path, f"position {np.abs(p).max():.1f} m is out of EM range (10 m)", "px..pz")
     t = cols["timestamp_s"].astype(np.float64)
     for s in np.unique(sid):
         ts = t[sid == s]
-        if np.any(np.diff(ts) <= 0):
+        if np.any(np.diff(ts) == 0):
+            raise InputFileError(path, f"sensor {s} has two samples at timestamp {ts[1:][np.diff(ts) == 0][0]} s",
+                                 "timestamp_s")
+        if np.any(np.diff(ts) < 0):
             raise InputFileError(path, f"timestamps of sensor {s} are not strictly increasing", "timestamp_s")
     quality = cols.get("quality")
     return EMLog(t, sid, p, q / norm[:, None], list(names), None if quality is None else quality.astype(np.float32))

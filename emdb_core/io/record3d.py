@@ -145,6 +145,16 @@ class R3DReader:
             raise InputFileError(self.path, f"poses must be finite (N, 7), got {poses.shape}", "metadata.poses")
         if min(w, h, dw, dh) <= 0 or fps <= 0 or not np.all(np.isfinite(K)):
             raise InputFileError(self.path, "non-positive sizes/fps or non-finite K", "metadata")
+        # Every intrinsic that later divides or indexes: a pinhole with positive focal lengths, no
+        # skew and its principal point inside the image.
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise InputFileError(self.path, f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}",
+                                 "metadata.K")
+        if K[0, 1] != 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+            raise InputFileError(self.path, f"not a pinhole intrinsic matrix (K = {K.tolist()})", "metadata.K")
+        if not (0 <= K[0, 2] <= w and 0 <= K[1, 2] <= h):
+            raise InputFileError(self.path, f"principal point ({K[0, 2]}, {K[1, 2]}) outside the {w}x{h} image",
+                                 "metadata.K")
         return R3DMeta(K, w, h, dw, dh, fps, poses_to_matrices(poses))
 
     def T_cam_world(self) -> np.ndarray:
