@@ -100,6 +100,7 @@ class Stage1Problem:
         trans = t + np.einsum("tij,j->ti", R, J0) - J0
         return self.t(np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1))
 
+
 def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: int) -> int:
     """Minimise ``loss_fn()`` over ``params`` with L-BFGS (strong Wolfe); returns evaluations."""
     opt = torch.optim.LBFGS(params, lr=lr, max_iter=max_iter, line_search_fn="strong_wolfe")
