@@ -57,8 +57,8 @@ EM_CASES = {  # case: (what is done to the log, what the error says)
     "duplicate_sample": (lambda log: _rows(log, np.sort(np.r_[np.arange(len(log.timestamp_s)),
                                                                np.nonzero(log.sensor_id == 3)[0][7]])),
                          "sensor 3 has two samples at timestamp"),
-    "duplicate_names": (lambda log: dataclasses.replace(log, sensor_names=[log.sensor_names[0]] * len(log.sensor_names)),
-                        "distinct names"),
+    "duplicate_names": (lambda log: dataclasses.replace(log, sensor_names=[log.sensor_names[0]]
+                                                        * len(log.sensor_names)), "distinct names"),
 }
 
 

@@ -59,7 +59,8 @@ class ClosestFaces:
         for t in range(T):
             n = int(n_points[t])
             if n:
-                near[t, :n] = cKDTree(vertices[t], balanced_tree=False, compact_nodes=False).query(points[t, :n], k=self.k)[1].reshape(n, self.k)
+                tree = cKDTree(vertices[t], balanced_tree=False, compact_nodes=False)  # faster to build
+                near[t, :n] = tree.query(points[t, :n], k=self.k)[1].reshape(n, self.k)
         cand = self.vertex_faces[near].reshape(T, N, -1)  # (T, N, C)
         tri = vertices[np.arange(T)[:, None, None, None], self.faces[cand]]  # (T, N, C, 3, 3)
         tri = torch.as_tensor(tri, dtype=torch.float32)

@@ -40,7 +40,8 @@ class AnchorSet:
         dev = v_sub.device
         p = v_sub.index_select(1, self.anchor_local.to(dev))
         helper = v_sub.index_select(1, self.helper_local.to(dev))
-        tri = v_sub.index_select(1, self.faces_local.view(-1).to(dev)).view(-1, *self.faces_local.shape, 3)  # (B, S, F, 3, 3)
+        corners = self.faces_local.view(-1).to(dev)
+        tri = v_sub.index_select(1, corners).view(-1, *self.faces_local.shape, 3)  # (B, S, F, 3, 3)
         fn = torch.linalg.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :], dim=-1)
         n = (fn * self.faces_mask.to(device=dev, dtype=fn.dtype)[None, :, :, None]).sum(dim=2)
         return p, anchor_frame(n, helper - p)
