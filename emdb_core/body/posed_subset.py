@@ -1,9 +1,9 @@
 """Posing only some vertices of an SMPL-layout model, plus its joints, for solvers that re-pose
 the same vertices many times.
 
-Vertices: the usual SMPL chain (shape blend, pose blend, LBS) on a vertex subset (K,) shared by
-all frames, with the subset's blend data gathered once; the pose blend and the skinning are then
-one matrix product each over all frames.
+Vertices: the usual SMPL chain (shape blend, pose blend, LBS) on a vertex subset, the same for
+all frames (K,) — the pose blend and the skinning are then one matrix product each over all
+frames — or one per frame (B, K), with the subset's blend data gathered once.
 
 Joints: as ``smplx`` returns them (``joints[:, :24]``): the rest joints ``J_regressor · v_shaped``
 carried through the kinematic chain, plus ``trans``. The chain is walked by tree depth (all

@@ -11,8 +11,8 @@ same objective frame by frame with the batched L-BFGS (:mod:`batched_lbfgs`), ev
 own curvature history and step length, from a better start: the keyframes (every
 ``keyframe_step``-th frame and the last) are fitted first from the T-pose (both passes,
 ``fast_root_iterations`` and ``keyframe_iterations`` evaluations), then every frame starts from the
-body pose slerped (per joint) between its two keyframes, its root aligned (Umeyama) to that body's virtual
-sensors, and all parameters get ``fast_iterations`` evaluations. Frames stay independent
+body pose slerped (per joint) between its two keyframes, its root aligned (Umeyama) to that
+body's virtual sensors, and all parameters get ``fast_iterations`` evaluations. Frames stay independent
 problems; only their starting points share information, as the paper's frame-to-frame warm start
 does, without its serial order.
 """
