@@ -9,7 +9,8 @@ ground-truth jitter, the per-activity ground-truth jitter of every procedural ac
 targets met. Writes ``benchmarks/results/bench_fidelity.md``.
 
     .venv/bin/python benchmarks/bench_fidelity.py [--subjects 2] [--sequences 3] [--seconds 10]
-        [--stage1-mode paper] [--stage2-mode fast] [--profile paper] [--set PARAM=VALUE ...] [--motion PATH ...] [--data DIR]
+        [--stage1-mode paper] [--stage2-mode fast] [--profile paper] [--set PARAM=VALUE ...] [--motion PATH ...]
+        [--data DIR]
 """
 
 from __future__ import annotations
@@ -22,10 +23,11 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
-from emdb_assets.assets.fitting import FIT_ASSETS
-from emdb_assets.assets.refinement import FIT_NAMES
+from emdb_assets.assets.fitting.refinement import FIT_NAMES
+from emdb_assets.assets.fitting.stages import FIT_ASSETS
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import FOLDER_KEY, artefact_path, pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -53,7 +55,9 @@ def activity_jitter(seconds: float = 12.0) -> dict[str, float]:
     out = {}
     for name in ACTIVITIES:
         track = body_track(subject, ProceduralMotion(name, 1), t, np.zeros(2), 0.0)
-        out[name] = jitter(numpy_forward(model, track.poses_root, track.poses_body, track.trans, subject.betas)["joints"])
+        out[name] = jitter(
+            numpy_forward(model, track.poses_root, track.poses_body, track.trans, subject.betas)["joints"]
+        )
     return out
 
 
@@ -69,8 +73,8 @@ def run(data: Path, args: argparse.Namespace) -> dict[str, dict[str, tuple[float
     _, sequences = register(instance, cfg.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(cfg.out), output_root=str(data / "out"),
                                                 ground_truth_root=str(cfg.gt_out)), BodyModelResource(torch_threads=2))
-    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation,
-              accuracy_report]
+    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,
+              sequence_evaluation, accuracy_report]
     modes = {a.key.path[-1]: args.stage1_mode if a is FIT_ASSETS[0] else args.stage2_mode
              for a in FIT_ASSETS if a.key.path[-1] != "stage2_smoothed"}
 
@@ -115,7 +119,9 @@ def table(ours: dict[str, dict[str, tuple[float, float]]], title: str) -> str:
 
 def targets(ours: dict[str, dict[str, tuple[float, float]]]) -> list[tuple[str, bool]]:
     s1, s2 = ours["stage1_fit"], ours["stage2_fit"]
-    within = lambda v, paper: abs(v - paper) <= 0.3 * paper  # noqa: E731
+    def within(v, paper):
+        return abs(v - paper) <= 0.3 * paper
+
     return [
         ("stage 1 jitter within the paper's 6.0 ± 2.9", abs(s1["jitter"][0] - 6.0) <= 2.9),
         ("stage 2 jitter above stage 1's", s2["jitter"][0] > s1["jitter"][0]),

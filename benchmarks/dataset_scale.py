@@ -39,7 +39,7 @@ import psutil
 
 from emdb_assets.jobs import LEVELS
 from emdb_core.atomic import atomic_write_bytes
-from emdb_core.ingest.naming import sequence_key
+from emdb_core.ingest.layout import sequence_key
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 REPO = Path(__file__).resolve().parents[1]
@@ -86,13 +86,13 @@ class Capture:
         return sum(s.frames for s in self.sequences)
 
     @classmethod
-    def of_simulation(cls, sim: SimConfig) -> "Capture":
+    def of_simulation(cls, sim: SimConfig) -> Capture:
         seqs = [Sequence(sequence_key(s.name, q.name), q.location, round(q.seconds * FPS))
                 for s in sim.plan() for q in s.sequences]
         return cls(sorted(seqs, key=lambda q: q.key), [s.name for s in sim.plan()])
 
     @classmethod
-    def emdb(cls) -> "Capture":
+    def emdb(cls) -> Capture:
         seqs = [Sequence(f"{p}_{i:02d}", loc, n) for p, rows in EMDB.items() for i, (loc, n) in enumerate(rows)]
         return cls(seqs, list(EMDB))
 
@@ -178,7 +178,9 @@ def run_plan(sim: SimConfig, work: Path, name: str, env: dict[str, str]) -> Meas
     again = subprocess.run(command, cwd=REPO, env=full_env, capture_output=True, text=True)
     up_to_date = time.perf_counter() - start
     if again.returncode != 0 or "up to date" not in again.stdout:
-        raise SystemExit(f"{name}: the second emdb-run was not up to date:\n{again.stdout[-2000:]}{again.stderr[-2000:]}")
+        raise SystemExit(
+            f"{name}: the second emdb-run was not up to date:\n{again.stdout[-2000:]}{again.stderr[-2000:]}"
+        )
     measured = Measured(Capture.of_simulation(sim), wall, up_to_date, [], peak_total_mb=sampler.peak_total_mb)
     read_events(home, measured, sampler)
     return measured
@@ -214,7 +216,9 @@ def read_events(home: Path, measured: Measured, sampler: MemorySampler) -> None:
                     if fitted is not None and str(fitted.value).startswith("no:"):
                         skipped.add(event.asset_key.to_user_string())
             partition = run.tags.get("dagster/partition")
-            measured.steps += [Step(a, run.job_name, partition, s, rss, a not in skipped) for a, (s, rss) in per_asset.items()]
+            measured.steps += [
+                Step(a, run.job_name, partition, s, rss, a not in skipped) for a, (s, rss) in per_asset.items()
+            ]
             duration = bounds[-1] - bounds[0]
             measured.runs.setdefault(run.job_name, []).append(duration)
             measured.run_overhead_s.append(duration - sum(s for s, _ in per_asset.values()))
@@ -264,7 +268,7 @@ class Model:
     parallel: int
 
     @classmethod
-    def fit(cls, runs: list[Measured], parallel: int) -> "Model":
+    def fit(cls, runs: list[Measured], parallel: int) -> Model:
         points: dict[tuple[str, str], list[tuple[int, float]]] = defaultdict(list)
         level_of, scope_of, rss = {}, {}, defaultdict(float)
         plan, plan_per_run = [], []
@@ -314,7 +318,9 @@ class Model:
         """Predicted seconds of ``emdb-run`` on ``capture`` (``without``: those assets left out)."""
         runs = self.level_runs(capture, without)
         n_runs = sum(len(v) for v in runs.values())
-        return self.plan(capture.frames) + self.plan_per_run * n_runs + sum(makespan(v, parallel) for v in runs.values())
+        return (
+            self.plan(capture.frames) + self.plan_per_run * n_runs + sum(makespan(v, parallel) for v in runs.values())
+        )
 
 
 ABLATIONS = ("stage2_fit_no_rec", "stage2_fit_no_prior")  # fitted on studio sequences only (the default)
@@ -378,10 +384,12 @@ def report(model: Model, calibration: Measured, scaled: Measured | None, predict
            parallel: int, args: argparse.Namespace) -> str:
     emdb = Capture.emdb()
     n_studio = sum(s.location == STUDIO for s in emdb.sequences)
-    lines = [f"### Dataset scale: {os.cpu_count()} CPUs, `emdb-run` with {parallel} runs at a time, phone "
-             f"{args.resolution}", "",
-             f"Calibration capture: {len(calibration.capture.sequences)} sequences, {calibration.capture.frames} frames, "
-             f"measured {calibration.wall_s:.0f} s (up to date again: {calibration.up_to_date_s:.0f} s)."]
+    lines = [
+        f"### Dataset scale: {os.cpu_count()} CPUs, `emdb-run` with {parallel} runs at a time, phone {args.resolution}",
+        "",
+        f"Calibration capture: {len(calibration.capture.sequences)} sequences, {calibration.capture.frames} frames, "
+        f"measured {calibration.wall_s:.0f} s (up to date again: {calibration.up_to_date_s:.0f} s).",
+    ]
     if scaled is not None and predicted_scaled is not None:
         err = 100 * (predicted_scaled - scaled.wall_s) / scaled.wall_s
         lines.append(f"Scaled capture: {len(scaled.capture.sequences)} sequences, {scaled.capture.frames} frames, "
@@ -391,11 +399,15 @@ def report(model: Model, calibration: Measured, scaled: Measured | None, predict
                      f"{scaled.peak_total_mb:.0f} MB.")
     else:
         lines.append("Scaled capture: not run (`--scaled` empty).")
-    lines += ["", f"Cost model (fitted on {'both runs' if scaled else 'the calibration run'}), and EMDB "
-              f"({len(emdb.sequences)} sequences, {emdb.frames} frames, {len(emdb.subjects)} subjects, {n_studio} studio "
-              "sequences): CPU-seconds of each asset over the whole dataset.", "",
-              "| asset | level | per | fixed s | ms per frame | observations | peak RSS MB | EMDB CPU-h |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "",
+        f"Cost model (fitted on {'both runs' if scaled else 'the calibration run'}), and EMDB "
+        f"({len(emdb.sequences)} sequences, {emdb.frames} frames, {len(emdb.subjects)} subjects, {n_studio} studio "
+        "sequences): CPU-seconds of each asset over the whole dataset.",
+        "",
+        "| asset | level | per | fixed s | ms per frame | observations | peak RSS MB | EMDB CPU-h |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for asset in sorted(model.level_of, key=lambda a: ([lv.name for lv in LEVELS].index(model.level_of[a]), a)):
         scope = model.scope_of[asset]
         cost = model.costs.get((asset, "all")) or model.costs.get((asset, "first")) or model.costs[asset, "skipped"]
@@ -411,14 +423,19 @@ def report(model: Model, calibration: Measured, scaled: Measured | None, predict
     per_1000 = sum(1000 * model.costs[a, "all"].per_frame for a in seq_assets if (a, "all") in model.costs)
     total = model.wall(emdb, parallel)
     without_stage3 = model.wall(emdb, parallel, STAGE3)
-    lines += ["", f"Fixed cost of a studio sequence (its two runs and every step's fixed part): {fixed:.0f} s against "
-              f"{per_1000:.0f} s of compute at 1,000 frames ({100 * fixed / per_1000:.1f} %; goal under 10 %). "
-              f"Per run {model.run_fixed:.1f} s; the plan itself {model.plan.fixed:.0f} s + "
-              f"{1000 * model.plan.per_frame:.1f} ms per frame of the capture + {model.plan_per_run:.1f} s per run.", "",
-              "| EMDB on this machine | hours |", "|---|---|",
-              f"| whole pipeline, stage 3 included | {total / 3600:.1f} |",
-              f"| whole pipeline without stage 3 (goal ≤ 8 h) | {without_stage3 / 3600:.1f} |",
-              f"| stage 3 alone (its own line) | {(total - without_stage3) / 3600:.1f} |"]
+    lines += [
+        "",
+        f"Fixed cost of a studio sequence (its two runs and every step's fixed part): {fixed:.0f} s against "
+        f"{per_1000:.0f} s of compute at 1,000 frames ({100 * fixed / per_1000:.1f} %; goal under 10 %). "
+        f"Per run {model.run_fixed:.1f} s; the plan itself {model.plan.fixed:.0f} s + "
+        f"{1000 * model.plan.per_frame:.1f} ms per frame of the capture + {model.plan_per_run:.1f} s per run.",
+        "",
+        "| EMDB on this machine | hours |",
+        "|---|---|",
+        f"| whole pipeline, stage 3 included | {total / 3600:.1f} |",
+        f"| whole pipeline without stage 3 (goal ≤ 8 h) | {without_stage3 / 3600:.1f} |",
+        f"| stage 3 alone (its own line) | {(total - without_stage3) / 3600:.1f} |",
+    ]
     return "\n".join(lines) + "\n"
 
 

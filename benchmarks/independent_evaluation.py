@@ -24,9 +24,9 @@ from scipy.spatial.transform import Rotation
 
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import SMPL_DIR_ENV, find_smpl_file, procedural_model_path
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.predictions import load_method
 from emdb_core.evaluation.results_table import read_results
-from emdb_core.fitting.result import BodyFit
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 
@@ -46,7 +46,9 @@ def smplx_layer(gender: str, smpl_dir: str = "") -> smplx.SMPL:
 def posed(layer: smplx.SMPL, root, body, trans, betas) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """smplx joints (T, 24, 3) and vertices (T, V, 3) [m], and global joint rotations (T, 24, 3, 3)
     chained here along the model's kinematic tree; float64 out."""
-    f = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float32)  # noqa: E731
+    def f(x):
+        return torch.as_tensor(np.asarray(x), dtype=torch.float32)
+
     T = len(root)
     with torch.no_grad():
         out = layer(global_orient=f(root), body_pose=f(body), transl=f(trans),
@@ -127,7 +129,7 @@ class Recompute:
         """(root, body, trans, betas, frame, gender) of our fit or an external prediction."""
         fit_file = self.outputs / subject / sequence / f"{method}.npz"
         if fit_file.is_file():
-            fit = BodyFit.load(fit_file)
+            fit = SmplSequence.load(fit_file)
             return fit.poses_root, fit.poses_body, fit.trans, fit.betas, "world", ref["gender"]
         p = load_method(self.predictions, method, subject, sequence, ref["n_frames"])
         return p.poses_root, p.poses_body, p.trans, p.betas, p.frame, p.gender
@@ -184,7 +186,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=HERE / "results" / "independent_evaluation.md")
     a = ap.parse_args(argv)
     recompute = Recompute(a.outputs, a.raw, a.outputs / "release", a.predictions, a.smpl_dir)
-    lines = ["| protocol | method | metric | max difference | independent mean | sequences |", "|---|---|---|---|---|---|"]
+    lines = [
+        "| protocol | method | metric | max difference | independent mean | sequences |",
+        "|---|---|---|---|---|---|",
+    ]
     for table in ("baseline_evaluation", "global_evaluation"):
         for p, m, k, d, mean, n in compare(a.outputs / "reports" / f"{table}.parquet", recompute):
             lines.append(f"| {p} | {m} | {k} | {d:.2e} | {mean:.3f} | {n} |")

@@ -45,7 +45,9 @@ def per_frame_seconds(fn, n: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     ap.add_argument("--frames", type=int, default=20)
     ap.add_argument("--width", type=int, default=1440)
     ap.add_argument("--height", type=int, default=1920)

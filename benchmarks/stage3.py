@@ -10,7 +10,8 @@ chunk (torch.profiler, by the ``stage3.*`` labels of the code) and prints Markdo
 written to ``benchmarks/results/stage3_{preset}_{device}.md``. On a GPU (the device machine):
 ``--preset full --device cuda``; on the CPU: ``--preset cpu --seconds 10`` (300 frames).
 
-    .venv/bin/python benchmarks/stage3.py [--preset cpu] [--device cpu] [--seconds 2] [--width 320] [--epochs N] [--out FILE]
+    .venv/bin/python benchmarks/stage3.py [--preset cpu] [--device cpu] [--seconds 2] [--width 320] [--epochs N]
+        [--out FILE]
 """
 
 from __future__ import annotations
@@ -23,16 +24,17 @@ import dagster as dg
 import numpy as np
 import torch
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
-from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
-from emdb_assets.assets.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.stages import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.atomic import atomic_write_bytes
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.results_table import from_table
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage3.chunks import chunk_ranges
 from emdb_core.fitting.stage3.config import Stage3Config
 from emdb_core.fitting.stage3.optimise import STEP_LABEL, fit_chunk
@@ -65,9 +67,11 @@ def main(argv: list[str] | None = None) -> None:
     out = a.data / f"out_{a.preset}_{a.device}"
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
-    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out)),
-                                   BodyModelResource(device=a.device, torch_threads=a.threads),
-                                   Stage3Resource(preset=a.preset, epochs=a.epochs))
+    resources = pipeline_resources(
+        CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out)),
+        BodyModelResource(device=a.device, torch_threads=a.threads),
+        Stage3Resource(preset=a.preset, epochs=a.epochs),
+    )
     upstream = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
                 stage2_smoothed]
     assets = upstream + REFINEMENT_ASSETS + [sequence_evaluation]
@@ -85,33 +89,58 @@ def main(argv: list[str] | None = None) -> None:
                           instance=instance).success
     s3 = read_arrays(folder / "stage3_fit.npz")
     n = len(s3["trans"])
-    acc = {m: r[0] for (p, m), r in from_table(read_table(folder / "sequence_evaluation.parquet")).items() if p == "accuracy"}
-    lines = [f"Stage 3, preset `{a.preset}` on {a.device}: one simulated studio sequence, {n} frames at {a.width} px wide, "
-             f"{int(s3['stat_steps'])} Adam steps in all chunks; wall time of the stage 3 assets {wall:.0f} s "
-             f"({wall / n:.2f} s/frame, {wall / 60:.1f} min per sequence)"
-             + (f"; peak GPU memory {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB" if a.device.startswith("cuda") else ""),
-             "",
-             "| silhouette vs person mask | mean IoU |", "|---|---|",
-             *(f"| {name} | {s3[k].mean():.3f} |" for k, name in (("iou_stage2", "stage 2 mesh"), ("iou_mesh", "stage 3 mesh"),
-                                                                  ("iou_render", "stage 3 rendered human"))), "",
-             "| fit | MPJPE-PA [mm] | MPJAE-PA [deg] | jitter [10 m/s³] |", "|---|---|---|---|"]
+    acc = {
+        m: r[0]
+        for (p, m), r in from_table(read_table(folder / "sequence_evaluation.parquet")).items()
+        if p == "accuracy"
+    }
+    lines = [
+        f"Stage 3, preset `{a.preset}` on {a.device}: one simulated studio sequence, {n} frames at {a.width} px wide, "
+        f"{int(s3['stat_steps'])} Adam steps in all chunks; wall time of the stage 3 assets {wall:.0f} s "
+        f"({wall / n:.2f} s/frame, {wall / 60:.1f} min per sequence)"
+        + (
+            f"; peak GPU memory {torch.cuda.max_memory_allocated() / 2**30:.2f} GiB"
+            if a.device.startswith("cuda")
+            else ""
+        ),
+        "",
+        "| silhouette vs person mask | mean IoU |",
+        "|---|---|",
+        *(
+            f"| {name} | {s3[k].mean():.3f} |"
+            for k, name in (
+                ("iou_stage2", "stage 2 mesh"),
+                ("iou_mesh", "stage 3 mesh"),
+                ("iou_render", "stage 3 rendered human"),
+            )
+        ),
+        "",
+        "| fit | MPJPE-PA [mm] | MPJAE-PA [deg] | jitter [10 m/s³] |",
+        "|---|---|---|---|",
+    ]
     for name in ("stage2_fit", "stage2_smoothed", "stage3_fit", "emp_fit"):
         r = acc[name]
-        lines.append(f"| {name} | {np.mean(r.per_frame['mpjpe_pa_mm']):.2f} | {np.mean(r.per_frame['mpjae_pa_deg']):.2f} "
-                     f"| {r.per_sequence['jitter']:.1f} |")
+        lines.append(
+            f"| {name} | {np.mean(r.per_frame['mpjpe_pa_mm']):.2f} | {np.mean(r.per_frame['mpjae_pa_deg']):.2f} "
+            f"| {r.per_sequence['jitter']:.1f} |"
+        )
     stage3 = Stage3Resource(preset=a.preset, epochs=a.profile_epochs)
     cfg = stage3.config(a.device)
     start, stop = chunk_ranges(n, cfg.chunk_frames, cfg.chunk_overlap)[0]
     gender = str(read_arrays(folder / "subject_shape.npz")["gender"])
     model = BodyModelResource(device=a.device, torch_threads=a.threads).load(gender)
-    lines += ["", *profile_table(model, BodyFit.load(folder / "stage2_fit.npz"), sim.out / "P0" / "00_arm_rotations",
-                                 start, stop, cfg)]
+    lines += [
+        "",
+        *profile_table(
+            model, SmplSequence.load(folder / "stage2_fit.npz"), sim.out / "P0" / "00_arm_rotations", start, stop, cfg
+        ),
+    ]
     table = "\n".join(lines)
     print(table)
     atomic_write_bytes(a.out or HERE / "results" / f"stage3_{a.preset}_{a.device}.md", (table + "\n").encode())
 
 
-def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, cfg: Stage3Config) -> list[str]:
+def profile_table(model, stage2: SmplSequence, seq_dir: Path, start: int, stop: int, cfg: Stage3Config) -> list[str]:
     """Markdown lines: per labelled part of an Adam step (``stage3.*``), its time per step, its
     share and its time per ray, over ``cfg.epochs`` epochs of frames [start, stop). Only events
     inside a step count (the evaluation renders after the last epoch are left out)."""
@@ -119,7 +148,9 @@ def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, 
         fit_chunk(model, stage2, seq_dir, start, stop, cfg.with_overrides(eval_frames=1))
     events = [e for e in prof.events() if e.name.startswith("stage3.")]
     steps = [e.time_range for e in events if e.name == STEP_LABEL]
-    inside = lambda e: any(r.start <= e.time_range.start and e.time_range.end <= r.end for r in steps)  # noqa: E731
+    def inside(e):
+        return any(r.start <= e.time_range.start and e.time_range.end <= r.end for r in steps)
+
     totals: dict[str, float] = {}
     for e in events:
         if e.name != STEP_LABEL and inside(e):
@@ -133,7 +164,9 @@ def profile_table(model, stage2: BodyFit, seq_dir: Path, start: int, stop: int, 
              "| part of a step | ms per step | share | µs per ray |", "|---|---|---|---|"]
     for name, us in sorted(totals.items(), key=lambda kv: -kv[1]):
         per_step = us / len(steps)
-        lines.append(f"| {name[7:]} | {per_step / 1e3:.2f} | {100 * per_step / step_us:.0f} % | {per_step / rays:.2f} |")
+        lines.append(
+            f"| {name[7:]} | {per_step / 1e3:.2f} | {100 * per_step / step_us:.0f} % | {per_step / rays:.2f} |"
+        )
     rest = step_us - sum(totals.values()) / len(steps)
     lines.append(f"| other (losses, Python) | {rest / 1e3:.2f} | {100 * rest / step_us:.0f} % | {rest / rays:.2f} |")
     return lines

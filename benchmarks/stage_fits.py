@@ -20,17 +20,18 @@ from pathlib import Path
 import dagster as dg
 import torch
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
-from emdb_assets.partitions import register
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots
+from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation import metrics as M
 from emdb_core.fitting.inputs import load_sequence_inputs
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.io.artefacts import write_arrays
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.sensors.body_sensors import BodySensors
@@ -55,7 +56,9 @@ def prepare(data: Path, seconds: float, small: bool) -> Path:
         assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams]
         for selection, key in (([em_source_offsets], None),
                                ([subject_shape, skin_to_sensor_offsets, synced_streams], f"P0_{SEQ}")):
-            assert dg.materialize(assets, selection=selection, partition_key=key, resources=res, instance=instance).success
+            assert dg.materialize(
+                assets, selection=selection, partition_key=key, resources=res, instance=instance
+            ).success
         (data / ".complete").touch()
     return outputs
 
@@ -74,7 +77,7 @@ def run_mode(args: tuple) -> dict:
     if stage == 1:
         fit = fit_stage1(sensors, inputs, Stage1Config(mode=mode))
     else:
-        s1 = BodyFit.load(data / "stage1_fast.npz")
+        s1 = SmplSequence.load(data / "stage1_fast.npz")
         fit = fit_stage2(sensors, inputs, s1, Stage2Config(mode=mode))
     seconds = time.perf_counter() - start
     if stage == 1 and mode == "fast":
@@ -92,14 +95,20 @@ def run_mode(args: tuple) -> dict:
 
 def table(rows: list[dict], device: str) -> str:
     paper = {r["stage"]: r["s_per_frame"] for r in rows if r["mode"] == "paper"}
-    lines = [f"Stage fits on one simulated sequence ({rows[0]['frames']} frames, {device}); GT jitter "
-             f"{rows[0]['gt_jitter']:.1f}", "",
-             "| stage | mode | s/frame | peak RSS MB | objective | evaluations per frame | MPJPE-PA mm | MPJAE-PA deg | "
-             "jitter 10m/s³ | speed-up |", "|" + "---|" * 10]
+    lines = [
+        f"Stage fits on one simulated sequence ({rows[0]['frames']} frames, {device}); GT jitter "
+        f"{rows[0]['gt_jitter']:.1f}",
+        "",
+        "| stage | mode | s/frame | peak RSS MB | objective | evaluations per frame | MPJPE-PA mm | MPJAE-PA deg | "
+        "jitter 10m/s³ | speed-up |",
+        "|" + "---|" * 10,
+    ]
     for r in rows:
-        lines.append(f"| {r['stage']} | {r['mode']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | {r['objective']:.4f} | "
-                     f"{r['evaluations']:.0f} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
-                     f"{paper[r['stage']] / r['s_per_frame']:.1f}× |")
+        lines.append(
+            f"| {r['stage']} | {r['mode']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | {r['objective']:.4f} | "
+            f"{r['evaluations']:.0f} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
+            f"{paper[r['stage']] / r['s_per_frame']:.1f}× |"
+        )
     return "\n".join(lines)
 
 

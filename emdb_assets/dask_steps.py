@@ -20,9 +20,13 @@ from contextlib import contextmanager
 
 import dagster as dg
 from dagster._core.events import DagsterEvent, EngineEventData
-from dagster._core.executor.step_delegating import (CheckStepHealthResult, StepDelegatingExecutor, StepHandler,
-                                                    StepHandlerContext)
 from dagster._core.execution.retries import RetryMode
+from dagster._core.executor.step_delegating import (
+    CheckStepHealthResult,
+    StepDelegatingExecutor,
+    StepHandler,
+    StepHandlerContext,
+)
 from distributed import Client, Future, LocalCluster, wait
 
 

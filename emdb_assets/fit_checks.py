@@ -14,14 +14,20 @@ from __future__ import annotations
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import as_sequence, sequence_paths
+from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.against_reference import evaluate_accuracy
 from emdb_core.evaluation.report import TABLE1_PAPER
-from emdb_core.fitting.checks import Check, depth_distances_m, finite_and_bounded, near_depth_points, within_joint_limits
+from emdb_core.fitting.checks import (
+    Check,
+    depth_distances_m,
+    finite_and_bounded,
+    near_depth_points,
+    within_joint_limits,
+)
 from emdb_core.fitting.inputs import phone_point_clouds
-from emdb_core.fitting.result import BodyFit
 from emdb_core.io.release_reader import load_sequence
 
 FINITE, JOINTS, DEPTH, STUDIO, SILHOUETTE = ("finite_and_bounded", "within_joint_limits", "near_depth_points",
@@ -44,19 +50,19 @@ def fit_check_specs(name: str, world: bool, extra: tuple[str, ...] = ()) -> list
     return [dg.AssetCheckSpec(n, asset=name, blocking=n != STUDIO, description=DESCRIPTIONS[n]) for n in names]
 
 
-def _studio(roots: CaptureRoots, key: str, name: str, fit: BodyFit, model: BodyModel, finite: bool) -> Check:
+def _studio(roots: CaptureRoots, key: str, name: str, fit: SmplSequence, model: BodyModel, finite: bool) -> Check:
     truth = sequence_paths(roots, key)["ground_truth"]
     if not truth.is_file():
         return Check(True, {"evaluated": "no: the sequence has no studio ground truth"})
     if not finite:
         return Check(False, {"evaluated": "no: the fit is not finite"})
     threshold = TABLE1_PAPER.get(name, TABLE1_PAPER["stage2_fit"])[0][0]
-    metrics = evaluate_accuracy(load_sequence(truth.parent), as_sequence(fit, model.gender), lambda gender: model)
+    metrics = evaluate_accuracy(load_sequence(truth.parent), fit, lambda gender: model)
     mpjpe_pa = float(np.mean(metrics.per_frame["mpjpe_pa_mm"]))
     return Check(mpjpe_pa <= threshold, {"mpjpe_pa_mm": mpjpe_pa, "paper_mpjpe_pa_mm": threshold})
 
 
-def fit_checks(roots: CaptureRoots, key: str, name: str, fit: BodyFit, stage: str, model: BodyModel,
+def fit_checks(roots: CaptureRoots, key: str, name: str, fit: SmplSequence, stage: str, model: BodyModel,
                points: tuple[np.ndarray, np.ndarray] | None = None,
                extra: dict[str, Check] | None = None) -> dict[str, Check]:
     """Every check of :func:`fit_check_specs` on ``fit`` of sequence ``key``; ``points`` the depth

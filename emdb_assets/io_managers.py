@@ -25,8 +25,8 @@ import pyarrow as pa
 from emdb_assets.partitions import subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.ingest.fingerprint import file_sha256
-from emdb_core.ingest.naming import check_subject, split_sequence_key
-from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
+from emdb_core.ingest.layout import check_subject, split_sequence_key
+from emdb_core.io.artefacts import read_arrays, read_artefact, read_table, write_arrays, write_table
 
 FOLDER_KEY = "emdb/folder"
 
@@ -109,9 +109,7 @@ class ArrayIOManager(_ArtefactIOManager):
         write_arrays(path, arrays)
 
     def read(self, path: Path, typ: object) -> object:
-        arrays = read_arrays(path)
-        from_arrays = getattr(typ, "from_arrays", None)
-        return from_arrays(arrays) if from_arrays is not None else arrays
+        return read_artefact(path, typ) if hasattr(typ, "from_arrays") else read_arrays(path)
 
 
 class TableIOManager(_ArtefactIOManager):

@@ -22,8 +22,14 @@ from dataclasses import dataclass
 import dagster as dg
 
 from emdb_assets.assets import ASSETS
-from emdb_assets.assets.sources import (body_model_files, raw_ground_truth, raw_phone_tag, raw_rig_recording,
-                                        raw_sequence, raw_subject_studio)
+from emdb_assets.assets.raw import (
+    body_model_files,
+    raw_ground_truth,
+    raw_phone_tag,
+    raw_rig_recording,
+    raw_sequence,
+    raw_subject_studio,
+)
 from emdb_assets.partitions import sequence_partitions, subject_partitions
 
 

@@ -7,6 +7,7 @@ import dagster as dg
 import numpy as np
 
 from emdb_core.body.model import BodyModel
+from emdb_core.ingest import layout
 from emdb_core.io.images import encode_image
 from emdb_core.io.record3d import R3DReader
 from emdb_core.render.overlay import fit_still
@@ -31,7 +32,9 @@ def overlay_md(seq_dir: Path, model: BodyModel, poses_root: np.ndarray, poses_bo
                betas: np.ndarray, frame: int | None = None) -> dg.MetadataValue:
     """A still of a world-frame fit (T frames of SMPL parameters) over the phone's RGB of the
     sequence folder ``seq_dir``: ``frame`` (default the middle one), mesh and joints."""
-    r3d = R3DReader(seq_dir / "phone.r3d")
+    r3d = R3DReader(seq_dir / layout.PHONE_R3D)
     i = r3d.n_frames // 2 if frame is None else frame
-    still = fit_still(r3d.rgb(i), model, poses_root[i], poses_body[i], trans[i], betas, r3d.T_cam_world()[i], r3d.meta.K)
+    still = fit_still(
+        r3d.rgb(i), model, poses_root[i], poses_body[i], trans[i], betas, r3d.T_cam_world()[i], r3d.meta.K
+    )
     return png_md(encode_image(still), f"frame {i}: the fit's mesh and joints over the phone's RGB")

@@ -20,7 +20,7 @@
 - Per-subject evaluations that feed nothing per sequence (``phone_pose_accuracy``): ``subject``.
 - Dataset level (reports, splits, release): unpartitioned, depending on all sequence partitions.
 
-Keys follow EMDB's naming rule (:mod:`emdb_core.ingest.naming`: subjects ``P{k}``, sequence
+Keys follow EMDB's naming rule (:mod:`emdb_core.ingest.layout`: subjects ``P{k}``, sequence
 folders ``{NN}_{name}``, keys ``{subject}_{sequence}``) and are checked wherever they become paths:
 no key, registered or typed into the UI, can name a folder outside the raw or output root. Raw
 folders with other names are not registered; the sensor reports them.
@@ -37,10 +37,15 @@ import dagster as dg
 from emdb_assets.setup_check import setup_problem
 from emdb_core.body.model import SMPL_DIR_ENV
 from emdb_core.ingest.inventory import discover_sequences
-from emdb_core.ingest.naming import NamingError, sequence_key
+from emdb_core.ingest.layout import NamingError, sequence_key
 
 subject_partitions = dg.DynamicPartitionsDefinition(name="subject")
 sequence_partitions = dg.DynamicPartitionsDefinition(name="sequence")
+
+
+def sequence_keys(instance: dg.DagsterInstance) -> list[str]:
+    """The registered sequence partition keys, sorted."""
+    return sorted(instance.get_dynamic_partitions(sequence_partitions.name))
 
 
 def discovered(raw_root: Path) -> tuple[list[str], list[str], list[str]]:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# One command: set up (if needed) and run the whole test suite.
+# One command: set up (if needed), lint and run the whole test suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 bash scripts/system-packages.sh
+.venv/bin/ruff check .  # the lint rules in pyproject.toml
 .venv/bin/python -m pytest -q tests

@@ -8,12 +8,18 @@ from pathlib import Path
 import dagster as dg
 import pytest
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
-from emdb_assets.assets.evaluation import (accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
-                                           sequence_evaluation)
-from emdb_assets.assets.fitting import FIT_ASSETS, stage1_fit, stage2_fits, stage2_smoothed
-from emdb_assets.assets.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
+from emdb_assets.assets.evaluation import (
+    accuracy_report,
+    baseline_evaluation,
+    global_evaluation,
+    phone_pose_accuracy,
+    sequence_evaluation,
+)
+from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.stages import FIT_ASSETS, stage1_fit, stage2_fits, stage2_smoothed
 from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_splits, release_sequence
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
@@ -76,13 +82,15 @@ def fitted(sim, tmp_path_factory):
         assert result.success
         events[seq] = {e.asset_key.to_user_string(): e.event_specific_data.materialization.metadata
                        for e in result.get_asset_materialization_events()}
-        events[seq, "checks"] = {(e.asset_key.to_user_string(), e.check_name): e for e in result.get_asset_check_evaluations()}
+        events[seq, "checks"] = {
+            (e.asset_key.to_user_string(), e.check_name): e for e in result.get_asset_check_evaluations()
+        }
     return out, events
 
 
 ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
-          *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation, phone_pose_accuracy,
-          emdb_splits, release_sequence, emdb_release, dataset_statistics]
+          *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation,
+          phone_pose_accuracy, emdb_splits, release_sequence, emdb_release, dataset_statistics]
 KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
 SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
 

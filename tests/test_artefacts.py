@@ -5,7 +5,15 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from emdb_core.io.artefacts import DIGEST, arrays_digest, cached_arrays, read_arrays, read_table, write_arrays, write_table
+from emdb_core.io.artefacts import (
+    DIGEST,
+    arrays_digest,
+    cached_arrays,
+    read_arrays,
+    read_table,
+    write_arrays,
+    write_table,
+)
 from emdb_core.io.errors import InputFileError
 
 ARRAYS = {"poses": np.arange(24.0).reshape(4, 6), "names": np.asarray(["a", "bc"]), "n": np.int64(3)}

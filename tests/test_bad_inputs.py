@@ -102,13 +102,23 @@ def test_sensor_missing_entirely_is_masked_or_named(seq):
     log = read_em_log(seq / "em.parquet")
     gone = log.sensor_names.index("left_lower_leg")
     keep = log.sensor_id != gone
-    log.timestamp_s, log.sensor_id, log.p, log.q_wxyz = log.timestamp_s[keep], log.sensor_id[keep], log.p[keep], log.q_wxyz[keep]
+    log.timestamp_s, log.sensor_id, log.p, log.q_wxyz = (
+        log.timestamp_s[keep],
+        log.sensor_id[keep],
+        log.p[keep],
+        log.q_wxyz[keep],
+    )
     log.quality = log.quality[keep]
     synced = resample_to_frames(log, 0.0, np.arange(10) / 30 + log.timestamp_s[0] + 0.5)
     assert not synced.valid[:, gone].any() and synced.valid[:, 0].any()
     wrist = log.sensor_names.index("left_wrist")
     keep = log.sensor_id != wrist
-    log.timestamp_s, log.sensor_id, log.p, log.q_wxyz = log.timestamp_s[keep], log.sensor_id[keep], log.p[keep], log.q_wxyz[keep]
+    log.timestamp_s, log.sensor_id, log.p, log.q_wxyz = (
+        log.timestamp_s[keep],
+        log.sensor_id[keep],
+        log.p[keep],
+        log.q_wxyz[keep],
+    )
     with pytest.raises(ClapNotFoundError, match="left_wrist"):
         em_clap(log)
 

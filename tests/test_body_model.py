@@ -4,12 +4,13 @@ import types
 
 import numpy as np
 import pytest
+import scipy.sparse
 import torch
 import trimesh
 
 from emdb_core.body import procedural
 from emdb_core.body.model import BodyModel, model_version, smpl_files
-from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_npz, write_model_pkl
+from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
 from emdb_core.body.openpose import body25_from_body
 
 
@@ -28,7 +29,31 @@ def test_procedural_mesh_is_smpl_sized_closed_genus0(model):
     mesh = trimesh.Trimesh(model.smpl.v_template.numpy(), model.faces, process=False)
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.euler_number == 2
     assert 0.04 < mesh.volume < 0.1  # m^3, an adult body
-    assert model.smpl.parents.tolist()[1:] == [0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21]
+    assert model.smpl.parents.tolist()[1:] == [
+        0,
+        0,
+        0,
+        1,
+        2,
+        3,
+        4,
+        5,
+        6,
+        7,
+        8,
+        9,
+        9,
+        9,
+        12,
+        13,
+        14,
+        16,
+        17,
+        18,
+        19,
+        20,
+        21,
+    ]
 
 
 def test_dense_and_sparse_forward_agree(model):
@@ -82,7 +107,9 @@ def test_global_rotation_chain(model):
 def test_shape_directions_have_named_effects(model):
     base = model.rest_vertices()
     tall = model.rest_vertices(np.eye(10)[0] * 2)
-    height = lambda v: v[:, 1].max() - v[:, 1].min()  # noqa: E731
+    def height(v):
+        return v[:, 1].max() - v[:, 1].min()
+
     assert height(tall) - height(base) > 0.08  # stature: +2 units ~ +9 %
     wide = model.rest_vertices(np.eye(10)[5] * 2)
     J = model.J_regressor.numpy()
@@ -132,7 +159,7 @@ def test_chumpy_pickle_and_npz_load_through_smplx(model, tmp_path, monkeypatch):
     monkeypatch.delitem(sys.modules, "chumpy")
     with pytest.raises(ModuleNotFoundError):
         pickle.load(open(smpl_dir / "SMPL_NEUTRAL.pkl", "rb"))  # plain pickle needs chumpy
-    write_model_npz(tmp_path / "SMPL_MALE.npz", data)
+    np.savez(tmp_path / "SMPL_MALE.npz", **{k: v.toarray() if scipy.sparse.issparse(v) else v for k, v in data.items()})
     from_pkl = BodyModel("neutral", tmp_path)
     from_npz = BodyModel("male", tmp_path)
     assert from_pkl.source == "smpl" and from_pkl.path.suffix == ".pkl" and from_npz.path.suffix == ".npz"
@@ -168,10 +195,15 @@ def test_a_model_folder_is_versioned_by_content_and_a_bad_one_refused(model, tmp
     for name in ("a", "b", "c"):  # male and female only, as some SMPL releases ship
         for gender in ("male", "female"):
             scale = 1.01 if name == "c" and gender == "female" else 1.0
-            write_model_pkl(tmp_path / name / f"SMPL_{gender.upper()}.pkl", {**data, "v_template": scale * data["v_template"]})
+            write_model_pkl(
+                tmp_path / name / f"SMPL_{gender.upper()}.pkl", {**data, "v_template": scale * data["v_template"]}
+            )
     assert set(smpl_files(tmp_path / "a")) == {"male", "female"}
     assert model_version(tmp_path / "a") == model_version(tmp_path / "b") != model_version(tmp_path / "c")
-    assert model_version(tmp_path / "a").startswith("smpl-") and model_version(None) == f"procedural-v{procedural.GENERATOR_VERSION}"
+    assert (
+        model_version(tmp_path / "a").startswith("smpl-")
+        and model_version(None) == f"procedural-v{procedural.GENERATOR_VERSION}"
+    )
     assert BodyModel("female", tmp_path / "c").describe().startswith("smpl SMPL_FEMALE.pkl (sha256 ")
 
 

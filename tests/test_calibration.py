@@ -10,16 +10,24 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import run_sim
+
 from emdb_core.body.model import BodyModel
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
-from emdb_core.calibration.shape import register_shape, tpose_vertex_error, triangulate_keypoints
+from emdb_core.calibration.shape import register_shape, triangulate_keypoints
 from emdb_core.geometry.rotations import geodesic_deg
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
+
+
+def tpose_vertex_error(model: BodyModel, betas_a: np.ndarray, betas_b: np.ndarray) -> float:
+    """Mean per-vertex distance [m] of two shapes in the T-pose, pelvis-aligned."""
+    va, vb = model.rest_vertices(betas_a), model.rest_vertices(betas_b)
+    J = model.J_regressor.cpu().numpy()
+    va, vb = va - J[0] @ va, vb - J[0] @ vb
+    return float(np.linalg.norm(va - vb, axis=1).mean())
 
 
 @pytest.fixture(scope="module")

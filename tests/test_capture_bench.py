@@ -168,7 +168,9 @@ def test_smooth_field_has_its_size_and_length():
     assert np.allclose(rms, 0.004, rtol=0.08), rms
     d = rng.normal(size=(20000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    corr = lambda r: (f(x) * f(x + r * d)).mean() / (f(x) ** 2).mean()  # noqa: E731
+    def corr(r):
+        return (f(x) * f(x + r * d)).mean() / (f(x) ** 2).mean()
+
     assert corr(0.3) == pytest.approx(np.exp(-0.5), abs=0.08) and corr(1.2) < 0.1
     step = np.linalg.norm(f(x + 0.001 * d) - f(x), axis=1)  # smooth: 1 mm moves it by ~rms·δ/ℓ
     assert np.percentile(step, 99) < 4 * 0.004 * 0.001 / 0.3 * np.sqrt(3)
@@ -210,7 +212,9 @@ def test_distortion_is_static_and_sized():
     assert np.allclose(p_m[:, 0], p_m[:, 1]) and np.allclose(R_m[:, 0], R_m[:, 1])
     rms = np.sqrt((np.linalg.norm(p_m[:, 0] - p[:, 0], axis=-1) ** 2).mean())
     ang = np.sqrt((geodesic_deg(R_m[:, 0], R[:, 0]) ** 2).mean())
-    assert rms == pytest.approx(noise.em_distortion_m, rel=0.25) and ang == pytest.approx(noise.em_distortion_deg, rel=0.25)
+    assert rms == pytest.approx(noise.em_distortion_m, rel=0.25) and ang == pytest.approx(
+        noise.em_distortion_deg, rel=0.25
+    )
     hw = EMHardware.draw(noise.override(em_bias_m=0.003), rng)
     assert np.sqrt((hw.bias_p ** 2).sum(1).mean()) == pytest.approx(0.003, rel=0.4)
 

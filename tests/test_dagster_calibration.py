@@ -1,7 +1,8 @@
 import dagster as dg
 import numpy as np
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots

@@ -4,8 +4,8 @@ from pathlib import Path
 import dagster as dg
 import pytest
 
+from emdb_assets.assets.ingest import demo_frame_preview, raw_capture_inventory
 from emdb_assets.io_managers import pipeline_resources
-from emdb_assets.assets.raw import demo_frame_preview, raw_capture_inventory
 from emdb_assets.resources import CaptureRoots
 
 REPO = Path(__file__).resolve().parents[1]

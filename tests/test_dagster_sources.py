@@ -4,8 +4,8 @@ import warnings
 import dagster as dg
 from dagster._core.definitions.observe import observe
 
+from emdb_assets.assets.raw import raw_rig_recording, raw_sequence, raw_subject_studio
 from emdb_assets.io_managers import pipeline_resources
-from emdb_assets.assets.sources import raw_rig_recording, raw_sequence, raw_subject_studio
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots
 

@@ -17,11 +17,10 @@ import emdb_core
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation, phone_pose_accuracy
 from emdb_assets.gallery import PICTURES, metadata_png
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence, world_to_camera
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
 from emdb_core.evaluation.results_table import read_results
-from emdb_core.evaluation.smpl_sequence import SmplSequence, world_to_camera
-from emdb_core.fitting.result import BodyFit
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.io.emdb_pickle import read_emdb_pickle
@@ -39,9 +38,11 @@ def test_accuracy_report_matches_an_independent_recomputation(sim, fitted, pipel
     model = BodyModel("male")
     pools = {name: {"pa": [], "ae": []} for name in ("stage1_fit", "stage2_fit")}
     gt = _gt(sim, STUDIO)  # the only studio sequence
-    g = numpy_forward(model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"], gt["smpl"]["betas"])
+    g = numpy_forward(
+        model, gt["smpl"]["poses_root"], gt["smpl"]["poses_body"], gt["smpl"]["trans"], gt["smpl"]["betas"]
+    )
     for name in pools:
-        fit = BodyFit.load(out / "P0" / STUDIO / f"{name}.npz")
+        fit = SmplSequence.load(out / "P0" / STUDIO / f"{name}.npz")
         p = numpy_forward(model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
         pools[name]["pa"] = M.mpjpe_pa_mm(p["joints"], g["joints"])
         pools[name]["ae"] = M.mpjae_pa_deg(p["rot_global"], g["rot_global"], p["joints"], g["joints"])
@@ -88,14 +89,20 @@ def test_release_loads_with_the_public_reader_logic(sim, pipeline):
         out = numpy_forward(model, s["poses_root"], s["poses_body"], s["trans"], np.repeat(s["betas"][None], n, 0))
         w2c = data["camera"]["extrinsics"]
         j = np.matmul(w2c[:, None], np.concatenate([out["joints"], np.ones((n, 24, 1))], -1)[..., None])[..., :3, 0]
-        uv = j[..., :2] / j[..., 2:] @ np.diag(data["camera"]["intrinsics"][[0, 1], [0, 1]]) + data["camera"]["intrinsics"][:2, 2]
+        uv = (
+            j[..., :2] / j[..., 2:] @ np.diag(data["camera"]["intrinsics"][[0, 1], [0, 1]])
+            + data["camera"]["intrinsics"][:2, 2]
+        )
         good = data["good_frames_mask"]
         assert np.abs(uv[good] - data["kp2d"][good]).max() < 1e-3
         r3d = R3DReader(sim.out / "P0" / f.parent.name / "phone.r3d")
         images = sorted((f.parent / "images").glob("*.jpg"))
         assert len(images) == n and images[7].read_bytes() == r3d.rgb_jpeg(7)
         video = cv2.VideoCapture(str(f.parent / f"P0_{f.parent.name}_video.mp4"))
-        assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == n and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * r3d.meta.width
+        assert (
+            int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == n
+            and int(video.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * r3d.meta.width
+        )
     assert events["emdb_release", None]["emdb1_sequences"].value == 1
 
 
@@ -121,14 +128,18 @@ def _camera_prediction(roots, seq, model_for, root_offset_deg=0.0):
     world = SmplSequence(s["poses_root"], s["poses_body"], s["trans"], s["betas"], data["gender"])
     cam = world_to_camera(world, data["camera"]["extrinsics"], model_for)
     if root_offset_deg:
-        cam.poses_root = matrix_to_aa(aa_to_matrix(np.array([0.0, np.radians(root_offset_deg), 0.0])) @ aa_to_matrix(cam.poses_root))
+        cam.poses_root = matrix_to_aa(
+            aa_to_matrix(np.array([0.0, np.radians(root_offset_deg), 0.0])) @ aa_to_matrix(cam.poses_root)
+        )
     return cam, world
 
 
 def test_baseline_evaluation_of_external_predictions(pipeline):
     roots, run, events = pipeline
     models = {}
-    model_for = lambda g: models.setdefault(g, BodyModel(g))  # noqa: E731
+    def model_for(g):
+        return models.setdefault(g, BodyModel(g))
+
     exact, _ = _camera_prediction(roots, MOVING, model_for)
     write_prediction(prediction_path(roots.predictions, "exact", "P0", MOVING), exact)
     turned, _ = _camera_prediction(roots, MOVING, model_for, root_offset_deg=7.0)

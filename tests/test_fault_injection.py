@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import missing_assets
 
-from emdb_assets.assets.calibration import synced_streams
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots

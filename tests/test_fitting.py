@@ -6,20 +6,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import MOVING, STUDIO
 
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
 from emdb_core.fitting.inputs import load_sequence_inputs
-from emdb_core.io.artefacts import read_arrays, write_arrays
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, fit_stage2
+from emdb_core.io.artefacts import read_arrays, write_arrays
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
 from emdb_core.sensors.body_sensors import BodySensors
 
-from conftest import MOVING, STUDIO
 ABLATIONS = ("stage2_fit_no_rec", "stage2_fit_no_prior")
 FITS = {STUDIO: ("stage1_fit", "stage2_fit", *ABLATIONS, "stage2_smoothed"),  # ablations: studio sequences only
         MOVING: ("stage1_fit", "stage2_fit", "stage2_smoothed")}
@@ -88,7 +88,7 @@ def test_fit_metadata(fitted):
     _, events = fitted
     meta = events[STUDIO]
     assert meta["stage2_fit"]["residuals_per_frame"].value.startswith("![residuals](data:image/png;base64,")
-    assert {"2d", "pcl", "rec", "prior"} <= set(meta["stage2_fit"]["energies"].value.split())
+    assert {"2d", "pcl", "rec_star", "prior"} <= set(meta["stage2_fit"]["energies"].value.split())
     assert meta["stage2_fit"]["seconds_per_frame"].value > 0 and meta["stage1_fit"]["evaluations"].value > 0
 
 
@@ -138,15 +138,20 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
     sensors = BodySensors(BodyModel("male"))
     s1 = {m: fit_stage1(sensors, whole, Stage1Config(mode=m)) for m in ("paper", "fast")}
     assert s1["fast"].objective <= s1["paper"].objective
-    inputs = whole.clip(0, n)
-    s1_clip = BodyFit(*(getattr(s1["fast"], k)[:n] for k in ("poses_root", "poses_body", "trans")), whole.betas, "em")
+    inputs = whole.take(slice(0, n))
+    s1_clip = s1["fast"].select(slice(0, n))
     logged = {"paper": [], "fast": []}
     s2 = {m: fit_stage2(sensors, inputs, s1_clip, Stage2Config(mode=m), logged[m].append) for m in ("paper", "fast")}
     assert [line.split(" in ")[0] for line in logged["paper"]] == ["stage 2: 10/12 frames", "stage 2: 12/12 frames"]
     assert logged["fast"][-1].startswith("stage 2: 12/12 frames in ")  # one batch of 128 frames at most
     assert s2["fast"].objective <= s2["paper"].objective * (1 + 1e-3)
     gt = read_emdb_pickle(sim.gt_out / "P0" / STUDIO / f"P0_{STUDIO}_data.pkl")
-    g = numpy_forward(sensors.model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")), gt["smpl"]["betas"])
-    err = {m: M.mpjpe_pa_mm(_joints(sensors.model, BodyFit.arrays(f))["joints"], g["joints"]).mean() for m, f in s2.items()}
+    g = numpy_forward(
+        sensors.model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")), gt["smpl"]["betas"]
+    )
+    err = {
+        m: M.mpjpe_pa_mm(_joints(sensors.model, SmplSequence.arrays(f))["joints"], g["joints"]).mean()
+        for m, f in s2.items()
+    }
     assert err["fast"] <= err["paper"] + 0.5
     assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["seconds"] < s2["paper"].stats["seconds"]

@@ -11,13 +11,16 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 
 from emdb_core.body.model import BodyModel
 from emdb_core.body.posed_subset import KinematicChain
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.body.skeleton import JOINT
+from emdb_core.calibration.shape import e_j, e_s
 from emdb_core.fitting import checks
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
-from emdb_core.fitting.terms import e_2d, e_bp, e_rec, geman_mcclure
+from emdb_core.fitting.stage3.terms import e_dec, e_eik, e_reg, e_rgb
+from emdb_core.fitting.terms import e_2d, e_bp, e_rec
 from emdb_core.geometry.alignment import apply_similarity, umeyama
+from emdb_core.geometry.robust import geman_mcclure
 from emdb_core.geometry.rotations import aa_to_matrix, geodesic_deg, random_rotation
 
 
@@ -127,21 +130,25 @@ def test_smoothing_keeps_smooth_motion_and_removes_noise():
     trans = np.stack([t, 0.5 * t ** 2, np.zeros(T)], 1)  # order 2: kept exactly
     root = np.stack([np.zeros(T), 0.8 * t, np.zeros(T)], 1)
     body = np.tile(rng.normal(0, 0.3, 69), (T, 1))
-    clean = BodyFit(root, body, trans, np.zeros(10), "world")
+    clean = SmplSequence(root, body, trans, np.zeros(10))
     sm = smooth_fit(clean)
     assert np.abs(sm.trans - trans).max() < 1e-9
     assert geodesic_deg(aa_to_matrix(sm.poses_root), aa_to_matrix(root)).max() < 0.05
-    assert geodesic_deg(aa_to_matrix(sm.poses_body.reshape(T, 23, 3)), aa_to_matrix(body.reshape(T, 23, 3))).max() < 1e-5
-    noisy = BodyFit(root, body, trans + rng.normal(0, 0.01, trans.shape), np.zeros(10), "world")
-    residual = lambda f: np.abs(f.trans - trans).mean()  # noqa: E731
+    assert (
+        geodesic_deg(aa_to_matrix(sm.poses_body.reshape(T, 23, 3)), aa_to_matrix(body.reshape(T, 23, 3))).max() < 1e-5
+    )
+    noisy = SmplSequence(root, body, trans + rng.normal(0, 0.01, trans.shape), np.zeros(10))
+    def residual(f):
+        return np.abs(f.trans - trans).mean()
+
     assert residual(smooth_fit(noisy)) < 0.7 * residual(noisy)
     with pytest.raises(ValueError, match="window"):
-        smooth_fit(BodyFit(root[:5], body[:5], trans[:5], np.zeros(10), "world"))
+        smooth_fit(SmplSequence(root[:5], body[:5], trans[:5], np.zeros(10)))
 
 
-def _still_fit(T: int = 30, **energies) -> BodyFit:
-    return BodyFit(np.zeros((T, 3)), np.zeros((T, 69)), np.zeros((T, 3)), np.zeros(10), "world",
-                   {k: np.asarray(v, float) for k, v in energies.items()})
+def _still_fit(T: int = 30, **energies) -> SmplSequence:
+    return SmplSequence(np.zeros((T, 3)), np.zeros((T, 69)), np.zeros((T, 3)), np.zeros(10),
+                        energies={k: np.asarray(v, float) for k, v in energies.items()})
 
 
 def test_fit_checks_pass_a_still_fit_and_name_what_diverged():
@@ -184,3 +191,28 @@ def test_depth_check_measures_point_to_body_distance():
     assert not result.passed and result.figures["frames_with_points"] == 3
     assert result.figures["share_within_bound"] == pytest.approx(2 / 3)
     assert checks.near_depth_points(d[:3]).passed
+
+
+def test_stage3_terms_on_analytic_cases():
+    rgb, target = torch.tensor([[0.2, 0.4, 0.6]]), torch.tensor([[0.0, 0.5, 1.0]])
+    assert float(e_rgb(rgb, target)) == pytest.approx((0.2 + 0.1 + 0.4) / 3)
+    assert float(e_eik(torch.tensor([[3.0, 4.0, 0.0], [0.0, 1.0, 0.0]]))) == pytest.approx((4.0 ** 2 + 0.0) / 2)
+    o, m = torch.tensor([0.5, 0.9]), torch.tensor([1.0, 1.0])
+    h = -(0.5 * np.log(0.5) * 2 + 0.9 * np.log(0.9) + 0.1 * np.log(0.1)) / 2
+    assert float(e_dec(o, m, 2.0, 0.1)) == pytest.approx(2.0 * -(np.log(0.5) + np.log(0.9)) / 2 + 0.1 * h, rel=1e-6)
+    omega, omega_s2 = torch.zeros(2, 75), torch.zeros(2, 75)
+    omega[0, 5], omega[1, 73] = 0.1, 0.2  # a body joint; a translation component
+    np.testing.assert_allclose(e_reg(omega, omega_s2, 10.0, 1.0).numpy(), [10.0 * 0.01, 1.0 * 0.04], rtol=1e-6)
+
+
+def test_shape_registration_terms_on_analytic_cases():
+    kp, target = torch.zeros(25, 3), torch.zeros(25, 3)
+    target[0, 0], target[1, 1] = 0.1, 0.3
+    w = torch.ones(25)
+    w[1] = 0.0  # not triangulated
+    assert float(e_j(kp, target, w)) == pytest.approx(0.01 / 24)
+    sigma = 0.01
+    inside, outside = torch.tensor([-sigma]), torch.tensor([sigma])
+    assert float(e_s(outside, inside, 5.0)) == pytest.approx(0.5 + 0.5)  # ρ(σ)/σ² = 1/2 on either side
+    assert float(e_s(inside, outside, 5.0)) == pytest.approx(5 * 0.5 + 5 * 0.5)  # the side to move inside
+    assert float(e_s(torch.tensor([1.0]), torch.tensor([0.0]), 5.0)) < 1.0  # bounded for outliers

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from conftest import run_sim
+
 from emdb_core.body.model import BodyModel
 from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid
 from emdb_core.io.em_log import read_em_log

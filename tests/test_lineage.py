@@ -17,26 +17,39 @@ from dagster._core.definitions.data_version import StaleStatus
 from dagster._core.definitions.observe import observe
 from dagster._utils.test.data_versions import get_stale_status_resolver
 
-from emdb_assets.io_managers import pipeline_resources
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
-from emdb_assets.assets.fitting import FIT_ASSETS, stage2_smoothed
-from emdb_assets.assets.refinement import REFINEMENT_ASSETS
-from emdb_assets.assets import fitting
-from emdb_assets.assets.fitting import stage2_fits
+from emdb_assets.assets.fitting import stages
+from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.stages import FIT_ASSETS, stage2_fits, stage2_smoothed
+from emdb_assets.assets.raw import (
+    body_model_files,
+    raw_ground_truth,
+    raw_rig_recording,
+    raw_sequence,
+    raw_subject_studio,
+)
 from emdb_assets.assets.release import RELEASE_CHAIN
-from emdb_assets.assets.sources import body_model_files, raw_ground_truth, raw_rig_recording, raw_sequence, raw_subject_studio
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.fit_checks import release_gate
+from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.body.model import procedural_model_path
 from emdb_core.body.model_files import load_model_dict, write_model_pkl
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence
 
 pytestmark = pytest.mark.filterwarnings("ignore:Property `OpDefinition.version` is deprecated:DeprecationWarning")
 
 SOURCES = [body_model_files, raw_rig_recording, raw_subject_studio, raw_sequence, raw_ground_truth]
-PER_SEQUENCE = [subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, *REFINEMENT_ASSETS, sequence_evaluation]
+PER_SEQUENCE = [
+    subject_shape,
+    skin_to_sensor_offsets,
+    synced_streams,
+    *FIT_ASSETS,
+    *REFINEMENT_ASSETS,
+    sequence_evaluation,
+]
 
 
 def _name(a) -> str:
@@ -120,7 +133,7 @@ def test_one_subjects_change_stales_exactly_its_partitions_and_reruns_only_them(
 
 def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineage):
     _, instance, resources, assets, keys = lineage
-    bumped = stage2_smoothed.map_asset_specs(lambda spec: spec.replace_attributes(code_version="2"))
+    bumped = stage2_smoothed.map_asset_specs(lambda s: s.replace_attributes(code_version=f"{s.code_version}+1"))
     changed = [bumped if a is stage2_smoothed else a for a in assets]
     waves, rerun = _rerun_until_fresh(instance, resources, changed, keys)
     assert waves[0] == {("stage2_smoothed", k) for k in keys}
@@ -138,7 +151,7 @@ def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_
     switched = {**resources, "body_model": BodyModelResource(smpl_dir=str(smpl), torch_threads=2)}
     assert observe(SOURCES, instance=instance, resources=switched).success
     waves, rerun = _rerun_until_fresh(instance, switched, assets, keys)
-    posing = [subject_shape, skin_to_sensor_offsets, fitting.stage1_fit, *stage2_fits, sequence_evaluation]
+    posing = [subject_shape, skin_to_sensor_offsets, stages.stage1_fit, *stage2_fits, sequence_evaluation]
     assert waves[0] == {(_name(a), k) for a in posing for k in keys}  # what reads the body model itself
     assert rerun == ({(_name(a), k) for a in PER_SEQUENCE if a is not synced_streams for k in keys}
                      | {("accuracy_report", None)})  # and what follows them; not the sync, not the rig
@@ -156,15 +169,31 @@ def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage,
     """Runs last: it leaves a diverged stage 2 behind in the module's instance."""
     _, instance, resources, assets, keys = lineage
 
-    def diverged(sensors, inputs, stage1, cfg, log) -> BodyFit:  # flies off at 30 m/s, its energy far out of bounds
+    def diverged(
+        sensors, inputs, stage1, cfg, log
+    ) -> SmplSequence:  # flies off at 30 m/s, its energy far out of bounds
         T = stage1.n_frames
-        return BodyFit(stage1.poses_root, stage1.poses_body, stage1.trans + np.outer(np.arange(T), [0.0, 0.0, 1.0]),
-                       stage1.betas, "world", {"pcl": np.full(T, 50.0)}, {"seconds": 0.0})
+        return SmplSequence(
+            stage1.poses_root,
+            stage1.poses_body,
+            stage1.trans + np.outer(np.arange(T), [0.0, 0.0, 1.0]),
+            stage1.betas,
+            stage1.gender,
+            "world",
+            {"pcl": np.full(T, 50.0)},
+            {"seconds": 0.0},
+        )
 
-    monkeypatch.setattr(fitting, "fit_stage2", diverged)
+    monkeypatch.setattr(stages, "fit_stage2", diverged)
     key = keys[1]
-    result = dg.materialize(assets, selection=[stage2_fits[0], stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation],
-                            partition_key=key, resources=resources, instance=instance, raise_on_error=False)
+    result = dg.materialize(
+        assets,
+        selection=[stage2_fits[0], stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation],
+        partition_key=key,
+        resources=resources,
+        instance=instance,
+        raise_on_error=False,
+    )
     assert not result.success
     checks = {e.check_name: e.passed for e in result.get_asset_check_evaluations() if e.asset_key == stage2_fits[0].key}
     assert checks.pop("studio_accuracy") in (True, False)  # evaluated, not blocking (the pose is stage 1's)

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from emdb_core.body.model import BodyModel
+from emdb_core.body.sequence import SmplSequence, pose, world_to_camera
 from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.phone_alignment import align_phone_to_tag
 from emdb_core.evaluation.protocols import SequenceMetrics, pooled
-from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
 from emdb_core.geometry.alignment import umeyama
 from emdb_core.geometry.camera import rigid
 from emdb_core.geometry.rotations import aa_to_matrix, geodesic_deg, random_rotation
@@ -118,8 +118,14 @@ def test_vectorised_metrics_match_a_per_frame_reference():
     pj, pv = gj + RNG.normal(0, 0.03, gj.shape), gv + RNG.normal(0, 0.03, gv.shape)
     pr = aa_to_matrix(RNG.normal(0, 0.2, (len(gj), 24, 3))) @ gr
     ref = _reference(pj, gj, pv, gv, pr, gr)
-    got = {"mpjpe": M.mpjpe_mm(pj, gj), "mpjpe_pa": M.mpjpe_pa_mm(pj, gj), "mve": M.mve_mm(pv, gv, pj, gj),
-           "mve_pa": M.mve_pa_mm(pv, gv, pj, gj), "mpjae": M.mpjae_deg(pr, gr), "mpjae_pa": M.mpjae_pa_deg(pr, gr, pj, gj)}
+    got = {
+        "mpjpe": M.mpjpe_mm(pj, gj),
+        "mpjpe_pa": M.mpjpe_pa_mm(pj, gj),
+        "mve": M.mve_mm(pv, gv, pj, gj),
+        "mve_pa": M.mve_pa_mm(pv, gv, pj, gj),
+        "mpjae": M.mpjae_deg(pr, gr),
+        "mpjae_pa": M.mpjae_pa_deg(pr, gr, pj, gj),
+    }
     for k in ref:
         np.testing.assert_allclose(got[k], ref[k], atol=1e-6, err_msg=k)
     # jitter and W-MPJPE100 against loops as well

@@ -5,13 +5,14 @@ from pathlib import Path
 
 import dagster as dg
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.partitions import discovered, register
-from emdb_assets.sensors import raw_data_sensor
 from emdb_assets.resources import CaptureRoots
-from emdb_core.ingest.naming import NamingError, SEQUENCE_PATTERN, SUBJECT_PATTERN, check_subject, split_sequence_key
+from emdb_assets.sensors import raw_data_sensor
+from emdb_core.ingest.layout import SEQUENCE_PATTERN, SUBJECT_PATTERN, NamingError, check_subject, split_sequence_key
 
 HOSTILE = ["../P0", "P0/../../etc", "..", ".", "", "P0\x00", "/etc", "P0 ", "P0\n", "ü", "P0/seq", "~root", "P0\\..",
            "-P0", "P" * 65]
@@ -53,7 +54,11 @@ def test_raw_folders_with_bad_names_are_reported_not_registered(tmp_path):
     for folder in ("P0/00_walk", "P0/seq.01", "P0/seq00_walk", "P 1/00_walk", "P2/00_run", "S3/00_run"):
         (tmp_path / folder).mkdir(parents=True)
         (tmp_path / folder / "phone.r3d").write_bytes(b"")
-    assert discovered(tmp_path) == (["P0", "P2"], ["P0_00_walk", "P2_00_run"], ["P 1/00_walk", "P0/seq.01", "P0/seq00_walk", "S3/00_run"])
+    assert discovered(tmp_path) == (
+        ["P0", "P2"],
+        ["P0_00_walk", "P2_00_run"],
+        ["P 1/00_walk", "P0/seq.01", "P0/seq00_walk", "S3/00_run"],
+    )
     instance = dg.DagsterInstance.ephemeral()
     assert register(instance, tmp_path) == (["P0", "P2"], ["P0_00_walk", "P2_00_run"])
     context = dg.build_sensor_context(instance=instance, resources={"roots": CaptureRoots(raw_root=str(tmp_path))})

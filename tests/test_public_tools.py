@@ -20,13 +20,14 @@ from benchmarks.independent_evaluation import CAMERA, GLOBAL, Recompute, compare
 from benchmarks.independent_evaluation import main as independent_evaluation
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation
 from emdb_core.body.model import BodyModel, procedural_model_path
+from emdb_core.body.sequence import SmplSequence, world_to_camera
 from emdb_core.evaluation.cli import main as emdb_evaluate
 from emdb_core.evaluation.predictions import HYBRIK_FOLDER, prediction_path, write_prediction
 from emdb_core.evaluation.results_table import read_results
-from emdb_core.evaluation.smpl_sequence import SmplSequence, world_to_camera
 from emdb_core.geometry.camera import rigid
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.release.compatibility import float_arrays, layout_problems
+
 
 def _evaluate(tmp_path, roots, predictions, split, *extra):
     out = tmp_path / f"{split}.parquet"
@@ -78,7 +79,9 @@ def test_release_arrays_are_float32_and_meet_float32_predictions(pipeline):
     for pkl in sorted(roots.release.glob("*/*/*_data.pkl")):
         with open(pkl, "rb") as fh:
             data = pickle.load(fh)
-        assert {k: a.dtype for k, a in float_arrays(data).items()} == {k: np.dtype(np.float32) for k in float_arrays(data)}
+        assert {k: a.dtype for k, a in float_arrays(data).items()} == {
+            k: np.dtype(np.float32) for k in float_arrays(data)
+        }
         assert data["gender"] in ("male", "female")
         mask = data["good_frames_mask"]
         gt = torch.from_numpy(data["smpl"]["trans"][mask])

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table

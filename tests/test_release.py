@@ -10,14 +10,20 @@ import numpy as np
 import pytest
 
 from emdb_core.atomic import atomic_directory
-from emdb_core.evaluation.predictions import available_methods, load_method, prediction_path, read_hybrik, write_prediction
-from emdb_core.evaluation.smpl_sequence import SmplSequence
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.evaluation.against_reference import reference_sequence
+from emdb_core.evaluation.predictions import (
+    available_methods,
+    load_method,
+    prediction_path,
+    read_hybrik,
+    write_prediction,
+)
 from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
 from emdb_core.io.errors import InputFileError
-from emdb_core.evaluation.against_reference import reference_sequence
 from emdb_core.io.release_reader import load_sequence, sequence_roots
-from emdb_core.release.splits import SequenceFeatures, SplitConfig, choose_splits
 from emdb_core.release.compatibility import float_arrays
+from emdb_core.release.splits import SequenceFeatures, SplitConfig, choose_splits
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 
 RNG = np.random.default_rng(3)
@@ -28,9 +34,22 @@ def _record(name: str, n: int = 8, emdb1: bool = False) -> dict:
     boxes[2] = 0.0  # an empty box is listed as invalid
     good = np.ones(n, bool)
     good[5] = False
-    return emdb_record(name, "female", RNG.normal(size=(n, 3)), RNG.normal(size=(n, 69)), RNG.normal(size=(n, 3)),
-                       RNG.normal(size=10), np.eye(3), np.tile(np.eye(4), (n, 1, 1)), 64, 48, RNG.normal(size=(n, 24, 2)),
-                       good, boxes, emdb1=emdb1)
+    return emdb_record(
+        name,
+        "female",
+        RNG.normal(size=(n, 3)),
+        RNG.normal(size=(n, 69)),
+        RNG.normal(size=(n, 3)),
+        RNG.normal(size=10),
+        np.eye(3),
+        np.tile(np.eye(4), (n, 1, 1)),
+        64,
+        48,
+        RNG.normal(size=(n, 24, 2)),
+        good,
+        boxes,
+        emdb1=emdb1,
+    )
 
 
 def test_record_round_trip_and_split_filter(tmp_path):

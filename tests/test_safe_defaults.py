@@ -13,9 +13,10 @@ import dagster as dg
 import pytest
 from conftest import STUDIO
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
-from emdb_assets.assets.fitting import FIT_ASSETS, stage1_fit
+from emdb_assets.assets.fitting.stages import FIT_ASSETS, stage1_fit
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.dask_steps import DaskStepHandler
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
@@ -47,7 +48,11 @@ def test_a_malicious_pickle_cannot_run_code(tmp_path, reader, error):
 def no_network(monkeypatch):
     """Refuses (and records) every connection or name lookup beyond loopback and Unix sockets."""
     attempts = []
-    real_connect, real_connect_ex, real_getaddrinfo = socket.socket.connect, socket.socket.connect_ex, socket.getaddrinfo
+    real_connect, real_connect_ex, real_getaddrinfo = (
+        socket.socket.connect,
+        socket.socket.connect_ex,
+        socket.getaddrinfo,
+    )
 
     def local(address) -> bool:
         return not isinstance(address, tuple) or address[0] in ("127.0.0.1", "::1", "localhost")
@@ -78,7 +83,8 @@ def test_fitting_and_evaluation_need_no_network(sim, fitted, tmp_path, no_networ
     roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out))
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
-    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS, sequence_evaluation]
+    assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,
+              sequence_evaluation]
     result = dg.materialize(assets, selection=[stage1_fit, sequence_evaluation], partition_key=f"P0_{STUDIO}",
                             resources=pipeline_resources(roots, BodyModelResource(torch_threads=2)), instance=instance)
     assert result.success and len(result.get_asset_materialization_events()) == 2

@@ -5,7 +5,7 @@ from emdb_core.body.model import BodyModel
 from emdb_core.geometry.rotations import random_rotation
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.placement import SENSOR_NAMES
-from emdb_core.sensors.virtual import anchor_frame, apply_offsets, remove_offsets, to_frame
+from emdb_core.sensors.virtual import anchor_frame, apply_offsets, to_frame
 
 
 def test_anchor_frame_analytic():
@@ -24,11 +24,11 @@ def test_offsets_round_trip():
     v = torch.as_tensor(rng.normal(0, 0.03, (12, 3)))
     Q = torch.as_tensor(random_rotation(rng, 0.5, 12))
     ps, Rs = apply_offsets(p, R, v, Q)
-    assert torch.allclose(ps, p + (R @ v[..., None])[..., 0])
-    p2, R2 = remove_offsets(ps, Rs, v, Q)
-    assert torch.allclose(p2, p) and torch.allclose(R2, R)
+    assert torch.allclose(ps, p + (R @ v[..., None])[..., 0]) and torch.allclose(Rs, R @ Q)
     pl, Rl = to_frame(ps, Rs, ps[0], Rs[0])
-    assert torch.allclose(pl[0], torch.zeros(3, dtype=pl.dtype), atol=1e-12) and torch.allclose(Rl[0], torch.eye(3, dtype=Rl.dtype))
+    assert torch.allclose(pl[0], torch.zeros(3, dtype=pl.dtype), atol=1e-12) and torch.allclose(
+        Rl[0], torch.eye(3, dtype=Rl.dtype)
+    )
 
 
 def test_twelve_sensors_on_the_right_body_parts():

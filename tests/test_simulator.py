@@ -5,8 +5,8 @@ import zipfile
 import lzfse
 import numpy as np
 import pytest
-
 from conftest import run_sim
+
 from emdb_core.calibration.apriltag_detection import TagDetector
 from emdb_core.geometry.rotations import geodesic_deg
 from emdb_core.io.audio import read_wav
@@ -110,8 +110,9 @@ def test_apriltags_found_with_accurate_pose(sim):
                 img = read_image(root / "images" / cam.name / f"{i:05d}.jpg", gray=True)
                 for d in det.detect(img, cam.K, meta["tag_size_m"]):
                     T = cam.T_cam_world @ T_world_tag[i, d.tag_id]
-                    pos.append(np.linalg.norm(d.t_cam_tag - T[:3, 3]) * 1000)
-                    ang.append(geodesic_deg(d.R_cam_tag, T[:3, :3]))
+                    R_cam_tag, t_cam_tag = d.poses[0]  # the best IPPE solution
+                    pos.append(np.linalg.norm(t_cam_tag - T[:3, 3]) * 1000)
+                    ang.append(geodesic_deg(R_cam_tag, T[:3, :3]))
                     found.add(d.tag_id)
     assert found == set(range(6))
     assert np.median(pos) < 2.0 and np.median(ang) < 0.5, (np.median(pos), np.median(ang))
@@ -137,6 +138,6 @@ def test_unknown_profile_and_parameter_rejected(tmp_path):
     from emdb_core.synthetic.simulate import SimConfig
 
     with pytest.raises(ValueError, match="unknown profile"):
-        SimConfig(out=tmp_path, gt_out=tmp_path, profile="nope").noise
+        _ = SimConfig(out=tmp_path, gt_out=tmp_path, profile="nope").noise
     with pytest.raises(ValueError, match="unknown noise parameters"):
-        SimConfig(out=tmp_path, gt_out=tmp_path, overrides={"bogus": 1.0}).noise
+        _ = SimConfig(out=tmp_path, gt_out=tmp_path, overrides={"bogus": 1.0}).noise

@@ -8,17 +8,19 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from conftest import run_sim
 
-from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape, synced_streams
+from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
-from emdb_assets.assets.fitting import stage1_fit, stage2_fits, stage2_smoothed
-from emdb_assets.assets.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.stages import stage1_fit, stage2_fits, stage2_smoothed
+from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.body.model import BodyModel
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.results_table import from_table
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.config import preset
 from emdb_core.fitting.stage3.fields import SdfGrid
@@ -28,7 +30,6 @@ from emdb_core.fitting.stage3.rendering import alphas, importance, sphere_interv
 from emdb_core.fitting.stage3.skinning import Skinning
 from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.io.artefacts import read_table
-from conftest import run_sim
 
 
 @pytest.mark.parametrize("n, chunk, overlap", [(150, 80, 8), (60, 36, 8), (1000, 300, 10), (301, 300, 10), (40, 80, 8)])
@@ -39,21 +40,23 @@ def test_chunks_cover_the_sequence_with_overlaps(n, chunk, overlap):
     assert all(a[1] - b[0] >= overlap for a, b in zip(ranges, ranges[1:]))
 
 
-def _fit(T: int, rng: np.random.Generator) -> BodyFit:
-    return BodyFit(rng.normal(0, 0.3, (T, 3)), rng.normal(0, 0.3, (T, 69)), rng.normal(0, 1, (T, 3)), np.zeros(10),
-                   "world", {"reg": rng.random(T)})
+def _fit(T: int, rng: np.random.Generator) -> SmplSequence:
+    return SmplSequence(rng.normal(0, 0.3, (T, 3)), rng.normal(0, 0.3, (T, 69)), rng.normal(0, 1, (T, 3)), np.zeros(10),
+                        frame="world", energies={"reg": rng.random(T)})
 
 
-def _part(fit: BodyFit, start: int, stop: int, dt: float = 0.0) -> tuple[int, BodyFit]:
-    return start, BodyFit(fit.poses_root[start:stop], fit.poses_body[start:stop], fit.trans[start:stop] + dt, fit.betas,
-                          fit.frame, {k: v[start:stop] for k, v in fit.energies.items()})
+def _part(fit: SmplSequence, start: int, stop: int, dt: float = 0.0) -> tuple[int, SmplSequence]:
+    part = fit.select(slice(start, stop))
+    part.trans = part.trans + dt  # select slices views of fit
+    return start, part
 
 
 def test_merging_agreeing_chunks_gives_the_fit_back():
     fit = _fit(60, np.random.default_rng(0))
     merged = merge_chunks([_part(fit, 24, 60), _part(fit, 0, 36)], 60)
-    np.testing.assert_allclose(aa_to_matrix(merged.poses_body.reshape(-1, 3)), aa_to_matrix(fit.poses_body.reshape(-1, 3)),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        aa_to_matrix(merged.poses_body.reshape(-1, 3)), aa_to_matrix(fit.poses_body.reshape(-1, 3)), atol=1e-9
+    )
     np.testing.assert_allclose(merged.trans, fit.trans, atol=1e-12)
     np.testing.assert_allclose(merged.energies["reg"], fit.energies["reg"], atol=1e-12)
 
@@ -125,8 +128,13 @@ def test_rays_of_the_principal_point_follow_the_optical_axis():
     T = np.eye(4)[None].repeat(1, 0)
     T[0, :3, :3] = aa_to_matrix(np.array([0.0, np.pi / 2, 0.0]))
     T[0, :3, 3] = [1.0, 2.0, 3.0]
-    frames = Frames(np.zeros((1, 60, 80, 3)), np.zeros((1, 60, 80), bool), np.array([[50.0, 0, 40], [0, 50.0, 30], [0, 0, 1]]),
-                    T, np.arange(1))
+    frames = Frames(
+        np.zeros((1, 60, 80, 3)),
+        np.zeros((1, 60, 80), bool),
+        np.array([[50.0, 0, 40], [0, 50.0, 30], [0, 0, 1]]),
+        T,
+        np.arange(1),
+    )
     o, d = frames.rays(0, np.array([30 * 80 + 40]))
     np.testing.assert_allclose(o[0].numpy(), [1, 2, 3])
     np.testing.assert_allclose(d[0].numpy(), T[0, :3, 2], atol=1e-6)
@@ -180,8 +188,10 @@ def test_stage3_runs_one_step_per_chunk(refined):
         "stage3_plan_result_frames_00000_00036.npz", "stage3_plan_result_frames_00024_00060.npz"]
     meta = events["stage3_fit"]
     assert meta["chunks"].value == 2 and meta["frames"].value == 60
-    assert "data:image/png;base64" in meta["rendered_frame"].value and "data:image/png;base64" in meta["loss_curves"].value
-    fit = BodyFit.load(folder / "stage3_fit.npz")
+    assert (
+        "data:image/png;base64" in meta["rendered_frame"].value and "data:image/png;base64" in meta["loss_curves"].value
+    )
+    fit = SmplSequence.load(folder / "stage3_fit.npz")
     assert fit.n_frames == 60 and fit.frame == "world" and np.isfinite(fit.poses_body).all()
 
 
@@ -220,7 +230,7 @@ def test_stage3_cuda_path_matches_the_cpu_fit(refined):
     a finite fit whose rendered human explains the mask as well as the CPU's, within 0.05 IoU."""
     folder, _, _, raw = refined
     cpu = np.load(folder / "stage3_fit_steps" / "stage3_chunk_frames_00000_00036_result.npz")
-    stage2 = BodyFit.load(folder / "stage2_fit.npz")
+    stage2 = SmplSequence.load(folder / "stage2_fit.npz")
     model = BodyModel(str(np.load(folder / "subject_shape.npz")["gender"]), device="cuda")
     result = fit_chunk(model, stage2, raw, 0, 36, preset("cpu", chunk_frames=36, device="cuda"))
     assert np.isfinite(result.fit.poses_body).all() and np.isfinite(result.fit.trans).all()

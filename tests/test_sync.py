@@ -3,11 +3,11 @@ import json
 import numpy as np
 import pytest
 
+from emdb_core.geometry.rotations import continuous_quaternions
 from emdb_core.io.audio import read_wav
 from emdb_core.io.em_log import EMLog, read_em_log
 from emdb_core.io.record3d import R3DReader
 from emdb_core.sync.clap import ClapNotFoundError, audio_clap, clock_offset, em_clap
-from emdb_core.geometry.rotations import continuous_quaternions
 from emdb_core.sync.resample import resample_to_frames
 
 

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import base64
 import json
-import pickle
 import os
+import pickle
 import shutil
 import signal
 import socket
@@ -21,7 +21,7 @@ import dagster as dg
 import pytest
 from playwright.sync_api import Page, sync_playwright
 
-from emdb_assets.assets.raw import raw_capture_inventory
+from emdb_assets.assets.ingest import raw_capture_inventory
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.resources import CaptureRoots
 
@@ -62,9 +62,10 @@ def webserver(sim, tmp_path_factory) -> Iterator[str]:
                 with urllib.request.urlopen(f"{url}/server_info", timeout=5) as r:
                     assert json.load(r)["dagster_webserver_version"]
                 break
-            except OSError:
+            except OSError as exc:
                 if server.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"webserver did not start: {(root / 'webserver.log').read_text()[-2000:]}")
+                    log = (root / "webserver.log").read_text()[-2000:]
+                    raise RuntimeError(f"webserver did not start: {log}") from exc
                 time.sleep(1)
         yield url
     finally:

@@ -1,7 +1,8 @@
-"""Asset definitions, one module per pipeline step; ``ASSETS`` holds them all."""
+"""Asset definitions, one module per asset group, in pipeline order; ``ASSETS`` holds them all."""
 
 import dagster as dg
 
-from emdb_assets.assets import calibration, evaluation, fitting, raw, refinement, release, sources
+from emdb_assets.assets import calibration, evaluation, ingest, raw, release, sync
+from emdb_assets.assets.fitting import refinement, stages
 
-ASSETS = dg.load_assets_from_modules([sources, raw, calibration, fitting, refinement, evaluation, release])
+ASSETS = dg.load_assets_from_modules([raw, ingest, calibration, sync, stages, refinement, evaluation, release])

@@ -10,15 +10,18 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.artefacts import EAGER, fit_exists, fit_sequence, input_aware_version, location, sequence_paths
-from emdb_assets.assets.refinement import EVALUATED_FITS, FIT_NAMES
+from emdb_assets.assets.fitting.refinement import EVALUATED_FITS, FIT_NAMES
+from emdb_assets.assets.raw import body_model_files, raw_ground_truth, raw_phone_tag
 from emdb_assets.assets.release import RELEASED_FIT, split_members
+from emdb_assets.automation import EAGER
+from emdb_assets.data_versions import input_aware_version
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.assets.sources import body_model_files, raw_ground_truth, raw_phone_tag
 from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions, subject_partitions
+from emdb_assets.paths import fit_exists, fit_sequence, location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
+from emdb_core.body.sequence import SmplSequence, pose, world_to_camera
 from emdb_core.calibration.rig import read_recording_meta
 from emdb_core.calibration.tag_tracking import track_tags
 from emdb_core.evaluation.against_reference import evaluate_fits, reference_sequence
@@ -26,16 +29,15 @@ from emdb_core.evaluation.phone_alignment import align_phone_to_tag
 from emdb_core.evaluation.protocols import pooled
 from emdb_core.evaluation.report import TABLE1_METRICS, TABLE1_PAPER, paper_table
 from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
-from emdb_core.evaluation.smpl_sequence import SmplSequence, pose, world_to_camera
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
+from emdb_core.ingest import layout
 from emdb_core.ingest.fingerprint import folder_fingerprint
-from emdb_core.ingest.naming import check_subject, sequence_key, split_sequence_key
+from emdb_core.ingest.layout import check_subject, sequence_key, split_sequence_key
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.record3d import R3DReader
-from emdb_core.io.studio import read_studio_cameras
 from emdb_core.io.release_reader import load_sequence
+from emdb_core.io.studio import read_studio_cameras
 from emdb_core.render.plots import GROUND_TRUTH, line_plot_png, top_down_png
-
 
 
 def summary_rows(results: Results, methods: list[str]) -> list[list]:
@@ -54,10 +56,16 @@ SUMMARY_HEADER = ["fit", "MPJPE-PA [mm]", "MPJAE-PA [deg]", "jitter", "MPJPE (ca
                   "W-MPJPE100 [mm]", "root error [mm]"]
 
 
-@dg.asset(group_name="evaluation", code_version="3", partitions_def=sequence_partitions,
-          deps=[raw_ground_truth, body_model_files, *EVALUATED_FITS], automation_condition=EAGER, io_manager_key="table_io_manager")
-def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                        subject_shape: dict) -> dg.MaterializeResult:
+@dg.asset(
+    group_name="evaluation",
+    code_version="4",
+    partitions_def=sequence_partitions,
+    deps=[raw_ground_truth, body_model_files, *EVALUATED_FITS],
+    automation_condition=EAGER,
+    io_manager_key="table_io_manager",
+)
+def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
+                        body_model: BodyModelResource) -> dg.MaterializeResult:
     """Every fit of the sequence that exists (stages 1 and 2, the ablations, stage 2 smoothed,
     stage 3 and EMP) against its studio ground truth: accuracy (Table 1), camera-relative (Table 3;
     world fits moved into the phone's estimated cameras) and global (EMDB2) protocols. A sequence
@@ -71,7 +79,7 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, 
                                     metadata={"ground_truth": f"none at {p['ground_truth']}"})
     ref = load_sequence(p["ground_truth"].parent)
     model_for = body_model.loader()
-    T_cam_world = R3DReader(p["raw"] / "phone.r3d").T_cam_world()
+    T_cam_world = R3DReader(p["raw"] / layout.PHONE_R3D).T_cam_world()
     fits = {name: fit_sequence(roots, key, name) for name in FIT_NAMES if fit_exists(roots, key, name)}
     results = evaluate_fits(ref, fits, model_for, T_cam_world)
     context.log.info(f"{key}: evaluated {len(fits)} fits on {int(ref['good_frames_mask'].sum())} good frames")
@@ -80,7 +88,9 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, 
     for name in fits:
         err = results["accuracy", name][0].per_frame["mpjpe_pa_mm"]
         curves.append((np.arange(len(err)), err, name))
-    ground_xz = lambda seq: pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]  # noqa: E731
+    def ground_xz(seq):
+        return pose(seq.select(good), model_for).joints[:, 0][:, [0, 2]]
+
     paths = [(ground_xz(reference_sequence(ref)[0]), GROUND_TRUTH)]
     paths += [(ground_xz(fits[name]), name) for name in ("stage2_fit", RELEASED_FIT)
               if name in fits]
@@ -144,7 +154,9 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
         seq = fit_sequence(roots, key, fit)
         if FRAME_OF_SPLIT[split] == "world":
             return seq
-        return world_to_camera(seq, R3DReader(sequence_paths(roots, key)["raw"] / "phone.r3d").T_cam_world(), model_for)
+        return world_to_camera(
+            seq, R3DReader(sequence_paths(roots, key)["raw"] / layout.PHONE_R3D).T_cam_world(), model_for
+        )
 
     sources = {fit: partial(our_fit, fit) for fit in ours} | folder_sources(roots.predictions)
     folders = [ref_root.joinpath(*split_sequence_key(key)) for key in members]
@@ -187,9 +199,9 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
     solving the ARKit-to-studio transform and the phone-to-tag offset (paper: 1.8 ± 0.9 cm,
     0.4 ± 0.2 deg on a 15 s sequence)."""
     subject = check_subject(context.partition_key)
-    folder = roots.raw / subject / "phone_tag"
+    folder = roots.raw / subject / layout.PHONE_TAG_DIR
     meta = read_recording_meta(folder)
-    cams = read_studio_cameras(roots.raw / subject / "studio" / "cameras.json")
+    cams = read_studio_cameras(roots.raw / subject / layout.STUDIO_DIR / layout.CAMERAS_JSON)
     n = int(meta["n_frames"])
 
     def progress(i: int, total: int) -> None:
@@ -197,7 +209,7 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
             context.log.info(f"tracking the phone's tag: frame {i}/{total}")
 
     track = track_tags(folder / "images", cams, n, [int(meta["phone_tag_id"])], float(meta["tag_size_m"]), progress)
-    T_arkit_phone = read_arkit_poses(folder / "arkit_poses.json", n)
+    T_arkit_phone = read_arkit_poses(folder / layout.ARKIT_POSES_JSON, n)
     a = align_phone_to_tag(T_arkit_phone, track.T_world_tag[:, 0])
     arrays = {"T_world_arkit": a.T_world_arkit, "R_offset": a.R_offset, "t_offset": a.t_offset,
               "pos_err_m": a.pos_err_m, "rot_err_deg": a.rot_err_deg, "frames": a.frames}

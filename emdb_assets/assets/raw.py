@@ -1,48 +1,78 @@
-"""Raw-capture assets: the validated inventory of the raw root and a demo-frame preview."""
+"""Raw inputs as observable source assets: their data version is the content hash of their files,
+so changing one subject's raw files marks exactly that subject's downstream partitions stale, and
+switching the body model (``EMDB_SMPL_DIR``) exactly the assets that pose a body.
 
-
-import json
+``raw_subject_studio`` is keyed by sequence (see :mod:`emdb_assets.partitions`): every sequence
+of a subject carries that subject's fingerprint, so the subject-level calibration feeds exactly
+the subject's own sequences."""
 
 import dagster as dg
 
-from emdb_assets.metadata import markdown_table, png_md
-from emdb_assets.resources import CaptureRoots
-from emdb_core.atomic import atomic_write_json
-from emdb_core.ingest.inventory import inventory
-from emdb_core.io.images import write_image
-from emdb_core.render.preview import preview_frame
+from emdb_assets.partitions import sequence_partitions, subject_partitions
+from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_core.ingest import layout
+from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.ingest.layout import check_subject, split_sequence_key
 
-INVENTORY_FILE = "raw_capture_inventory.json"
-
-
-@dg.asset(group_name="ingest", code_version="1")
-def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
-    """Every sequence of the raw root, each file opened and validated by its reader."""
-    rows = inventory(roots.raw)
-    context.log.info(f"{len(rows)} sequences validated under {roots.raw}")
-    atomic_write_json(roots.outputs / INVENTORY_FILE, rows)
-    return dg.MaterializeResult(metadata={
-        "sequences": len(rows),
-        "frames": sum(r["n_frames"] for r in rows),
-        "inventory": markdown_table(list(rows[0]) if rows else [], [list(r.values()) for r in rows]),
-        "path": dg.MetadataValue.path(str(roots.outputs / INVENTORY_FILE)),
-    })
+SUBJECT_FOLDERS = (layout.STUDIO_DIR, layout.CALIBRATION_DIR)
 
 
-@dg.asset(group_name="ingest", deps=[raw_capture_inventory], code_version="1")
-def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
-    """RGB (with OpenPose keypoints) | depth | mask of frame 60 of the first sequence, as PNG."""
-    rows = json.loads((roots.outputs / INVENTORY_FILE).read_text())
-    if not rows:
-        raise dg.Failure(f"no sequences under {roots.raw}")
-    first = rows[0]
-    seq_dir = roots.raw / first["subject"] / first["sequence"]
-    frame = min(60, first["n_frames"] - 1)
-    panel = preview_frame(seq_dir, None, frame)
-    out = roots.outputs / "previews" / f"{first['subject']}_{first['sequence']}_{frame:05d}.png"
-    write_image(out, panel)
-    context.log.info(f"preview written to {out}")
-    return dg.MaterializeResult(metadata={
-        "preview": dg.MetadataValue.path(str(out)),
-        "image": png_md(out.read_bytes(), "preview"),
-    })
+def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
+    """Content hash of a subject's studio scan, body-calibration recording and ``subject.json``."""
+    parts = [folder_fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
+    return "-".join(parts + [file_sha256(roots.raw / subject / layout.SUBJECT_JSON)[:16]])
+
+
+@dg.observable_source_asset(group_name="raw")
+def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
+    """The body model's files: real SMPL from ``EMDB_SMPL_DIR``, else the embedded procedural model.
+    Version: the SMPL files' content hash (the generator version for the procedural model); a bad
+    SMPL folder fails the observation with what was looked for and where SMPL is obtained."""
+    return dg.DataVersion(body_model.version())
+
+
+@dg.observable_source_asset(group_name="raw")
+def raw_rig_recording(roots: CaptureRoots) -> dg.DataVersion:
+    """The rig's Apriltag recording (images, EM log, cameras)."""
+    return dg.DataVersion(folder_fingerprint(roots.raw / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR))
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
+def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """The studio scan and body-calibration recording of each sequence's subject."""
+    by_subject: dict[str, str] = {}
+    versions = {}
+    for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
+        subject, _ = split_sequence_key(key)
+        if subject not in by_subject:
+            by_subject[subject] = subject_fingerprint(roots, subject)
+        versions[key] = by_subject[subject]
+    return dg.DataVersionsByPartition(versions)
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=subject_partitions)
+def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
+    return dg.DataVersionsByPartition({s: folder_fingerprint(roots.raw / check_subject(s) / layout.PHONE_TAG_DIR)
+                                       for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
+def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """Each sequence's EM log, phone recording, audio, keypoints and masks."""
+    versions = {}
+    for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
+        subject, sequence = split_sequence_key(key)
+        versions[key] = folder_fingerprint(roots.raw / subject / sequence)
+    return dg.DataVersionsByPartition(versions)
+
+
+@dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
+def raw_ground_truth(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
+    """Each sequence's studio ground truth (EMDB pickle), "none" where the sequence has none."""
+    versions = {}
+    for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
+        subject, sequence = split_sequence_key(key)
+        folder = roots.ground_truth / subject / sequence
+        versions[key] = folder_fingerprint(folder) if folder.is_dir() else "none"
+    return dg.DataVersionsByPartition(versions)

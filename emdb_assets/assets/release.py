@@ -13,32 +13,33 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.artefacts import as_sequence, location, sequence_keys, sequence_paths
-from emdb_assets.assets.refinement import PRESET_KEY, emp_fit, stage3_fit
-from emdb_assets.assets.sources import body_model_files
+from emdb_assets.assets.fitting.refinement import PRESET_KEY, emp_fit, stage3_fit
+from emdb_assets.assets.raw import body_model_files
 from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table, overlay_md, png_md
-from emdb_assets.partitions import sequence_partitions
+from emdb_assets.partitions import sequence_keys, sequence_partitions
+from emdb_assets.paths import location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes, atomic_write_json
-from emdb_core.evaluation.smpl_sequence import pose
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence, pose
 from emdb_core.evaluation.against_reference import reference_sequence
 from emdb_core.geometry.camera import project
+from emdb_core.ingest import layout
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
-from emdb_core.ingest.naming import sequence_key, split_sequence_key
+from emdb_core.ingest.layout import sequence_key, split_sequence_key
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.record3d import R3DReader
+from emdb_core.io.release_reader import SPLITS, load_sequence, sequence_roots
 from emdb_core.release.compatibility import layout_problems
 from emdb_core.release.export import export_sequence, release_record
 from emdb_core.release.provenance import code_version
-from emdb_core.io.release_reader import SPLITS, load_sequence, sequence_roots
 from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
 from emdb_core.release.visibility import mask_visibility
 from emdb_core.render.plots import histogram_png
+from emdb_core.sync.streams import SyncedStreams
 
 RELEASED_FIT = emp_fit.key.to_user_string()
 RELEASE_CHAIN = ["stage1_fit", "stage2_fit", stage3_fit.key.to_user_string(), RELEASED_FIT]  # the fits EMP is made from
@@ -63,22 +64,21 @@ SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequence
 
 
 @dg.multi_asset(group_name="release", outs={
-    f"{split}_split": dg.AssetOut(code_version="3", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
+    f"{split}_split": dg.AssetOut(code_version="4", io_manager_key="table_io_manager", metadata={FOLDER_KEY: "reports"},
                                   description=SPLIT_DESCRIPTIONS[split]) for split in SPLITS},
                 ins={"released_fit": dg.AssetIn(RELEASED_FIT)}, deps=[body_model_files])
 def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: CaptureRoots,
-                body_model: BodyModelResource, released_fit: dict[str, BodyFit], subject_shape: dict[str, dict],
-                synced_streams: dict[str, dict]):
+                body_model: BodyModelResource, released_fit: dict[str, SmplSequence],
+                synced_streams: dict[str, SyncedStreams]):
     """Both splits from one table of per-sequence criteria of the released fit; each split's table
     holds the criteria rows of its members (``reports/emdb{1,2}_split.parquet``)."""
     cfg = SplitConfig(config.emdb1_fraction, config.min_root_path_m, config.min_camera_path_m)
     model_for = body_model.loader()
     features = []
-    for key, fit in released_fit.items():
-        seq = as_sequence(fit, str(subject_shape[key]["gender"]))
-        r3d = R3DReader(sequence_paths(roots, key)["raw"] / "phone.r3d")
+    for key, seq in released_fit.items():
+        r3d = R3DReader(sequence_paths(roots, key)["raw"] / layout.PHONE_R3D)
         features.append(sequence_features(key, location(roots, key), seq.poses_body, pose(seq, model_for).joints,
-                                          r3d.T_cam_world(), synced_streams[key]["keypoints_2d"], r3d.meta.fps, cfg))
+                                          r3d.T_cam_world(), synced_streams[key].keypoints_2d, r3d.meta.fps, cfg))
     rows = choose_splits(features, cfg)
     header = ["name", "location", "difficulty", "pose_spread_rad", "occlusion", "local_speed_m_s", "root_path_m",
               "camera_path_m", "emdb1", "emdb2"]
@@ -91,10 +91,10 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
             "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
 
 
-@dg.asset(group_name="release", code_version="4", partitions_def=sequence_partitions,
+@dg.asset(group_name="release", code_version="5", partitions_def=sequence_partitions,
           ins={"released_fit": dg.AssetIn(RELEASED_FIT)}, deps=[body_model_files])
 def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                     released_fit: BodyFit, subject_shape: dict, emdb1_split: pa.Table,
+                     released_fit: SmplSequence, emdb1_split: pa.Table,
                      emdb2_split: pa.Table) -> dg.MaterializeResult:
     """The sequence's EMDB release folder: ``images/%05d.jpg``, ``{name}_data.pkl`` (the released
     fit in the phone's world, ARKit cameras, kp2d from its joints, visibility from the masks, the
@@ -104,11 +104,11 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
     release_gate(context.instance, key, RELEASE_CHAIN)
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
-    seq = as_sequence(released_fit, str(subject_shape["gender"]))
+    seq = released_fit
     model_for = body_model.loader()
     model = model_for(seq.gender)
-    r3d = R3DReader(p["raw"] / "phone.r3d")
-    good, bboxes, _ = mask_visibility(p["raw"] / "masks", r3d.n_frames, (r3d.meta.height, r3d.meta.width))
+    r3d = R3DReader(p["raw"] / layout.PHONE_R3D)
+    good, bboxes, _ = mask_visibility(p["raw"] / layout.MASKS_DIR, r3d.n_frames, (r3d.meta.height, r3d.meta.width))
     flags = {split: key in split_members(table) for split, table in zip(SPLITS, (emdb1_split, emdb2_split))}
     record = release_record(key, seq, pose(seq, model_for).joints, r3d.meta.K, r3d.T_cam_world(),
                             (r3d.meta.width, r3d.meta.height), good, bboxes, flags["emdb1"], flags["emdb2"])
@@ -139,7 +139,9 @@ def kp2d_reprojection_px(data: dict, model_for) -> float:
     good = data["good_frames_mask"]
     if not good.any():
         return 0.0
-    return float(np.linalg.norm(project(data["camera"]["intrinsics"], joints[good]) - data["kp2d"][good], axis=-1).max())
+    return float(
+        np.linalg.norm(project(data["camera"]["intrinsics"], joints[good]) - data["kp2d"][good], axis=-1).max()
+    )
 
 
 def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> list[dict]:
@@ -166,7 +168,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
     tools assume (:func:`emdb_core.release.compatibility.layout_problems`); ``release/index.json`` lists it
     and ``release/release.json`` says what made each sequence (:func:`release_provenance`)."""
     model_for = body_model.loader()
-    expected = set(sequence_keys(context))
+    expected = set(sequence_keys(context.instance))
     index, worst = [], 0.0
     for folder in sequence_roots(roots.release):
         data = load_sequence(folder)
@@ -181,9 +183,13 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                       "kp2d_max_error_px": err, "sha256": file_sha256(pkl)})
     missing = expected - {r["name"] for r in index}
     if missing:
-        raise InputFileError(roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence")
+        raise InputFileError(
+            roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence"
+        )
     atomic_write_json(roots.release / "index.json", index)
-    atomic_write_json(roots.release / "release.json", {"sequences": release_provenance(context, [r["name"] for r in index])})
+    atomic_write_json(
+        roots.release / "release.json", {"sequences": release_provenance(context, [r["name"] for r in index])}
+    )
     splits = {s: [r for r in index if r[s]] for s in SPLITS}
     problems = layout_problems(roots.release)
     return dg.MaterializeResult(

@@ -29,8 +29,8 @@ from smplx.lbs import batch_rigid_transform, batch_rodrigues
 from emdb_core.body import procedural
 from emdb_core.body.model_files import ModelFileError, load_model_dict, write_model_pkl
 from emdb_core.body.posed_subset import PosedSubset
-from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.body.skeleton import NUM_JOINTS
+from emdb_core.ingest.fingerprint import file_sha256
 
 GENDERS = ("neutral", "male", "female")
 SMPL_DIR_ENV = "EMDB_SMPL_DIR"
@@ -164,12 +164,15 @@ class BodyModel(torch.nn.Module):
     def J_regressor(self) -> torch.Tensor:
         return self.smpl.J_regressor
 
+    def tensor(self, x: np.ndarray | torch.Tensor) -> torch.Tensor:
+        """``x`` as a tensor of the model's float type on its device (no copy where it is one)."""
+        return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, dtype=self.smpl.v_template.dtype,
+                               device=self.device)
+
     def _prepare(self, poses_root, poses_body, trans, betas):
-        dt = self.smpl.v_template.dtype
-        as_t = lambda x: torch.as_tensor(x, dtype=dt, device=self.device)  # noqa: E731
-        poses_root, poses_body, trans = as_t(poses_root), as_t(poses_body), as_t(trans)
+        poses_root, poses_body, trans = self.tensor(poses_root), self.tensor(poses_body), self.tensor(trans)
         B = poses_root.shape[0]
-        betas = as_t(np.zeros(10) if betas is None else betas)
+        betas = self.tensor(np.zeros(10) if betas is None else betas)
         betas = betas[None] if betas.dim() == 1 else betas  # (1, 10) when shared by all frames
         if poses_body.shape != (B, 69) or poses_root.shape != (B, 3) or trans.shape != (B, 3):
             raise ValueError(f"expected poses_root (B,3), poses_body (B,69), trans (B,3); got "
@@ -179,7 +182,9 @@ class BodyModel(torch.nn.Module):
     def forward(self, poses_root, poses_body, trans, betas=None) -> BodyOutput:
         """Dense forward over B frames (axis-angle poses [rad], trans [m], betas (10,) or (B, 10))."""
         poses_root, poses_body, trans, betas = self._prepare(poses_root, poses_body, trans, betas)
-        out = self.smpl(betas=betas.expand(poses_root.shape[0], -1), global_orient=poses_root, body_pose=poses_body, transl=trans)
+        out = self.smpl(
+            betas=betas.expand(poses_root.shape[0], -1), global_orient=poses_root, body_pose=poses_body, transl=trans
+        )
         vertices = out.vertices
         joints = out.joints[:, :NUM_JOINTS]
         rot_global = self._rigid(poses_root, poses_body, betas)[1][..., :3, :3]
@@ -198,12 +203,18 @@ class BodyModel(torch.nn.Module):
     def forward_sparse(self, poses_root, poses_body, trans, betas, vertex_ids) -> BodyOutput:
         """Pose only ``vertex_ids`` ((K,) or per frame (B, K)): vertices (B, K, 3); joints and
         rot_global as in :meth:`forward` (see :mod:`posed_subset`)."""
-        return BodyOutput(*self.posed_subset(betas, vertex_ids)(*self._prepare(poses_root, poses_body, trans, None)[:3]))
+        return BodyOutput(
+            *self.posed_subset(betas, vertex_ids)(*self._prepare(poses_root, poses_body, trans, None)[:3])
+        )
 
     def posed_subset(self, betas, vertex_ids) -> PosedSubset:
         """A reusable :class:`PosedSubset` of ``vertex_ids`` for fixed ``betas`` (10,)."""
         dt = self.smpl.v_template.dtype
-        b = torch.zeros(10, dtype=dt, device=self.device) if betas is None else torch.as_tensor(betas, dtype=dt, device=self.device)
+        b = (
+            torch.zeros(10, dtype=dt, device=self.device)
+            if betas is None
+            else torch.as_tensor(betas, dtype=dt, device=self.device)
+        )
         if b.dim() != 1:
             raise ValueError(f"the sparse forward needs one betas (10,) for all frames, got {tuple(b.shape)}")
         return PosedSubset(self.smpl, b, vertex_ids)
@@ -213,7 +224,11 @@ class BodyModel(torch.nn.Module):
         b = torch.zeros(1, 10, dtype=self.smpl.v_template.dtype, device=self.device)
         if betas is not None:
             b[0] = torch.as_tensor(betas, dtype=b.dtype)
-        return self._rigid(torch.zeros(1, 3, device=self.device), torch.zeros(1, 69, device=self.device), b)[2][0].cpu().numpy()
+        return (
+            self._rigid(torch.zeros(1, 3, device=self.device), torch.zeros(1, 69, device=self.device), b)[2][0]
+            .cpu()
+            .numpy()
+        )
 
 
 def numpy_forward(model: BodyModel, poses_root: np.ndarray, poses_body: np.ndarray, trans: np.ndarray,

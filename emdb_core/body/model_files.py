@@ -119,9 +119,3 @@ def write_model_pkl(path: str | os.PathLike, data: dict[str, Any]) -> None:
     data["J_regressor"] = scipy.sparse.csc_matrix(J if scipy.sparse.issparse(J) else np.asarray(J))
     atomic_write(path, lambda fh: pickle.dump(data, fh, protocol=2))
 
-
-def write_model_npz(path: str | os.PathLike, data: dict[str, Any]) -> None:
-    """Write an SMPL-layout model dict as ``.npz`` (dense arrays), atomically."""
-    arrays = {k: np.asarray(v.toarray() if scipy.sparse.issparse(v) else v) for k, v in data.items()}
-    atomic_write(path, lambda fh: np.savez(fh, **arrays))
-

@@ -29,7 +29,9 @@ class KinematicChain:
             depth[j] = depth[parents[j]] + 1
         levels = [[j for j in range(len(parents)) if depth[j] == d] for d in range(max(depth) + 1)]
         dev = J_rest.device
-        as_index = lambda x: torch.as_tensor(x, dtype=torch.long, device=dev)  # noqa: E731
+        def as_index(x):
+            return torch.as_tensor(x, dtype=torch.long, device=dev)
+
         # Per level after the root's: its joints, and their parents' positions in the level above.
         self.levels = [(as_index(level), as_index([levels[d - 1].index(parents[j]) for j in level]))
                        for d, level in enumerate(levels) if d]

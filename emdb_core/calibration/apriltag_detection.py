@@ -40,14 +40,6 @@ class TagDetection:
     margin: float
     poses: list[tuple[np.ndarray, np.ndarray]]
 
-    @property
-    def R_cam_tag(self) -> np.ndarray:
-        return self.poses[0][0]
-
-    @property
-    def t_cam_tag(self) -> np.ndarray:
-        return self.poses[0][1]
-
 
 def square_poses(corners_px: np.ndarray, K: np.ndarray, size_m: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Both IPPE solutions (R_cam_tag, t_cam_tag) of a square tag, best reprojection first."""
@@ -84,7 +76,7 @@ class TagDetector:
             det.tag_detector_ptr = None
         self._det = None
 
-    def __enter__(self) -> "TagDetector":
+    def __enter__(self) -> TagDetector:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -11,6 +11,7 @@ from emdb_core.calibration.rig import frame_times, read_recording_meta
 from emdb_core.calibration.skin_offsets import SkinOffsets, em_to_world, solve_skin_offsets
 from emdb_core.calibration.source_offsets import SourceOffsets
 from emdb_core.calibration.tag_tracking import track_tags
+from emdb_core.ingest import layout
 from emdb_core.io.em_log import read_em_log
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.studio import read_studio_cameras
@@ -30,7 +31,7 @@ def read_registration(path: Path, n_frames: int) -> dict[str, np.ndarray]:
         raise InputFileError(path, "file not found") from None
     except KeyError as exc:
         raise InputFileError(path, "missing array", str(exc)) from None
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - numpy's zip and format readers fail in many ways on a bad file
         raise InputFileError(path, f"cannot read registration ({type(exc).__name__}: {exc})") from None
     for key, width in zip(REGISTRATION_KEYS, (3, 69, 3)):
         if reg[key].shape != (n_frames, width) or not np.all(np.isfinite(reg[key])):
@@ -45,12 +46,14 @@ def calibrate_skin_offsets(folder: Path, cameras_json: Path, sensors: BodySensor
     meta = read_recording_meta(folder)
     n = int(meta["n_frames"])
     cams = read_studio_cameras(cameras_json)
-    log = read_em_log(folder / "em.parquet")
+    log = read_em_log(folder / layout.EM_LOG)
     if log.sensor_names != sensors.names:
-        raise InputFileError(folder / "em.parquet", f"sensors {log.sensor_names} differ from the placement "
+        raise InputFileError(folder / layout.EM_LOG, f"sensors {log.sensor_names} differ from the placement "
                                                     f"{sensors.names}", "sensor_names")
     track = track_tags(folder / "source_tag", cams, n, [int(meta["source_tag_id"])], float(meta["tag_size_m"]))
-    em = resample_to_frames(log, float(meta["em_time_of_frame0_s"]), frame_times(meta), max_gap_s=1.5 / float(meta["fps"]))
+    em = resample_to_frames(
+        log, float(meta["em_time_of_frame0_s"]), frame_times(meta), max_gap_s=1.5 / float(meta["fps"])
+    )
     p_w, R_w = em_to_world(rig.source_pose(track.T_world_tag[:, 0]), em.p, em.R)
     reg = read_registration(folder / "registration.npz", n)
     weights = np.where(track.views[:, 0] >= 2, 1.0, single_view_weight)

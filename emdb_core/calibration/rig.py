@@ -11,6 +11,7 @@ import numpy as np
 
 from emdb_core.calibration.source_offsets import SourceOffsets, solve_source_offsets
 from emdb_core.calibration.tag_tracking import TagTrack, track_tags
+from emdb_core.ingest import layout
 from emdb_core.io.em_log import read_em_log
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.studio import read_studio_cameras
@@ -19,7 +20,7 @@ from emdb_core.sync.resample import resample_to_frames
 
 def read_recording_meta(folder: Path) -> dict:
     """``meta.json`` of a studio recording, with the keys every recording needs checked."""
-    path = folder / "meta.json"
+    path = folder / layout.META_JSON
     try:
         meta = json.loads(path.read_text())
         float(meta["fps"]), int(meta["n_frames"]), float(meta["tag_size_m"])
@@ -39,8 +40,8 @@ def calibrate_rig(folder: Path, progress: Callable[[int, int], None] | None = No
     """O_0 and O_s from the rig's Apriltag recording. Tag poses seen by one camera only (mirror
     ambiguity, depth from the tag's apparent size) weigh ``single_view_weight``."""
     meta = read_recording_meta(folder)
-    cams = read_studio_cameras(folder / "cameras.json")
-    log = read_em_log(folder / "em.parquet")
+    cams = read_studio_cameras(folder / layout.CAMERAS_JSON)
+    log = read_em_log(folder / layout.EM_LOG)
     ids = meta["tag_ids"]
     sensor_tags = [int(ids[name]) for name in log.sensor_names]
     track = track_tags(folder / "images", cams, int(meta["n_frames"]), [int(ids["source"])] + sensor_tags,

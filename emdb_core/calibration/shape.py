@@ -15,7 +15,7 @@ to Multi-View Data"), in two stages:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -23,30 +23,52 @@ from scipy.spatial import cKDTree
 
 from emdb_core.body.model import BodyModel
 from emdb_core.body.openpose import body25_from_body
+from emdb_core.geometry.robust import geman_mcclure
 from emdb_core.geometry.triangulation import projection_matrix, triangulate
+from emdb_core.io.artefacts import require
 from emdb_core.io.studio import StudioCamera
 
 A_POSE_SHOULDER_RAD = 0.8
 
 
 @dataclass
-class ShapeFit:
-    """Registered ``betas`` (10,), pose (``poses_root`` (3,), ``poses_body`` (69,), ``trans`` (3,)),
-    residuals: keypoint RMS [m], scan-to-model and model-to-scan mean |distance| [m], and the loss
-    per iteration."""
+class SubjectShape:
+    """The registered shape, the subject-level artefact: ``betas`` (10,) fixed for the subject, the
+    body model's ``gender``, the registered A-pose (``poses_root`` (3,), ``poses_body`` (69,),
+    ``trans`` (3,) [m], studio frame); residuals: keypoint RMS [m], scan-to-model and model-to-scan
+    mean |distance| [m]; the keypoints used, and the loss per iteration (not stored)."""
 
     betas: np.ndarray
+    gender: str
     poses_root: np.ndarray
     poses_body: np.ndarray
     trans: np.ndarray
     keypoint_rms_m: float
     scan_to_model_m: float
     model_to_scan_m: float
-    n_keypoints: int
-    losses: list[float]
+    keypoints_used: int
+    losses: list[float] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat arrays for an ``.npz`` artefact (:meth:`from_arrays` reads them back)."""
+        return {"betas": self.betas, "gender": np.asarray(self.gender), "poses_root": self.poses_root,
+                "poses_body": self.poses_body, "trans": self.trans,
+                "residuals_m": np.array([self.keypoint_rms_m, self.scan_to_model_m, self.model_to_scan_m]),
+                "keypoints_used": np.asarray(self.keypoints_used)}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> SubjectShape:
+        require(a, ("betas", "gender", "poses_root", "poses_body", "trans", "residuals_m", "keypoints_used"))
+        if a["betas"].shape != (10,) or not np.all(np.isfinite(a["betas"])):
+            raise ValueError(f"betas must be 10 finite numbers, got shape {a['betas'].shape}")
+        kp, s2m, m2s = (float(x) for x in a["residuals_m"])
+        return cls(a["betas"].astype(np.float64), str(a["gender"]), a["poses_root"], a["poses_body"], a["trans"], kp,
+                   s2m, m2s, int(a["keypoints_used"]))
 
 
-def triangulate_keypoints(cameras: list[StudioCamera], keypoints: list[np.ndarray], min_conf: float = 0.3) -> np.ndarray:
+def triangulate_keypoints(
+    cameras: list[StudioCamera], keypoints: list[np.ndarray], min_conf: float = 0.3
+) -> np.ndarray:
     """BODY_25 points (25, 3) from one detection (25, 3) per camera (NaN where < 2 views)."""
     P = np.stack([projection_matrix(c.K, c.T_cam_world) for c in cameras])
     uv = np.stack([k[:, :2] for k in keypoints])
@@ -54,9 +76,28 @@ def triangulate_keypoints(cameras: list[StudioCamera], keypoints: list[np.ndarra
     return triangulate(P, uv, w)[0]
 
 
-def _gm(x2: torch.Tensor, sigma2: float) -> torch.Tensor:
-    """Geman-McClure of squared residuals."""
-    return x2 / (x2 + sigma2)
+SURFACE_SIGMA_M = 0.01  # the Geman-McClure scale of E_S's point-to-plane distances
+
+
+def e_j(kp: torch.Tensor, kp_target: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """E_J: the w-weighted mean of ‖x̂_j − x_j‖² [m²] of the model's BODY_25 keypoints (25, 3)
+    against the triangulated ones (25, 3); ``w`` (25,) is 0 where a keypoint was not triangulated."""
+    return ((kp - kp_target) ** 2).sum(-1).mul(w).sum() / w.sum()
+
+
+def e_s(d_scan_to_model: torch.Tensor, d_model_to_scan: torch.Tensor, inside_weight: float,
+        sigma_m: float = SURFACE_SIGMA_M) -> torch.Tensor:
+    """E_S, two-sided: the mean Geman-McClure ρ(d)/σ² (in [0, 1)) of the signed point-to-plane
+    distances [m] of scan points to the model (> 0 outside it) and of model vertices to the scan
+    (> 0 outside it). Scan points inside the model and model vertices outside the scan weigh
+    ``inside_weight`` times more, so the model moves inside the scan."""
+    w_s2m = torch.where(d_scan_to_model < 0, inside_weight, 1.0)
+    w_m2s = torch.where(d_model_to_scan > 0, inside_weight, 1.0)
+
+    def rho(d: torch.Tensor) -> torch.Tensor:
+        return geman_mcclure(d ** 2, sigma_m) / sigma_m ** 2
+
+    return (w_s2m * rho(d_scan_to_model)).mean() + (w_m2s * rho(d_model_to_scan)).mean()
 
 
 def _signed_plane_distance(points: np.ndarray, surface: np.ndarray, normals: np.ndarray,
@@ -65,9 +106,18 @@ def _signed_plane_distance(points: np.ndarray, surface: np.ndarray, normals: np.
     return idx, np.einsum("ij,ij->i", points - surface[idx], normals[idx])
 
 
-def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np.ndarray, kp3d: np.ndarray,
-                   clothing_m: float = 0.004, inside_weight: float = 5.0, iters: tuple[int, int] = (150, 250),
-                   n_scan_points: int = 20000, seed: int = 0, log: Callable[[str], None] = lambda _: None) -> ShapeFit:
+def register_shape(
+    model: BodyModel,
+    scan_vertices: np.ndarray,
+    scan_normals: np.ndarray,
+    kp3d: np.ndarray,
+    clothing_m: float = 0.004,
+    inside_weight: float = 5.0,
+    iters: tuple[int, int] = (150, 250),
+    n_scan_points: int = 20000,
+    seed: int = 0,
+    log: Callable[[str], None] = lambda _: None,
+) -> SubjectShape:
     """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3);
     ``log`` gets a line after the keypoint phase and every 50 steps of the surface phase."""
     dt = torch.float32
@@ -101,11 +151,13 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
 
     def vertex_normals(v: torch.Tensor) -> torch.Tensor:
         fn = torch.linalg.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]], dim=1)
-        n = torch.zeros_like(v).index_add_(0, faces[:, 0], fn).index_add_(0, faces[:, 1], fn).index_add_(0, faces[:, 2], fn)
+        n = (
+            torch.zeros_like(v)
+            .index_add_(0, faces[:, 0], fn)
+            .index_add_(0, faces[:, 1], fn)
+            .index_add_(0, faces[:, 2], fn)
+        )
         return torch.nn.functional.normalize(n, dim=1)
-
-    def keypoint_term(kp: torch.Tensor) -> torch.Tensor:
-        return ((kp - kp_t) ** 2).sum(-1).mul(kp_w).sum() / kp_w.sum()
 
     def priors() -> torch.Tensor:
         return 1e-3 * (params["betas"] ** 2).sum() + 1e-2 * ((params["body"] - body_init) ** 2).sum()
@@ -114,7 +166,7 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
     for _ in range(iters[0]):
         opt.zero_grad()
         _, kp = posed()
-        loss = keypoint_term(kp) * 100 + priors()
+        loss = e_j(kp, kp_t, kp_w) * 100 + priors()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
@@ -134,10 +186,7 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
         n = vertex_normals(v)
         d_s2m = ((sp - v[s2m_idx]) * n[s2m_idx]).sum(-1) - clothing_m  # > 0: scan point outside model
         d_m2s = ((v - scan_v_t[m2s_idx]) * scan_n_t[m2s_idx]).sum(-1) + clothing_m  # > 0: model vertex outside scan
-        w_s2m = torch.where(d_s2m < 0, inside_weight, 1.0)
-        w_m2s = torch.where(d_m2s > 0, inside_weight, 1.0)
-        e_s = (w_s2m * _gm(d_s2m ** 2, 0.01 ** 2)).mean() + (w_m2s * _gm(d_m2s ** 2, 0.01 ** 2)).mean()
-        loss = e_s + keypoint_term(kp) * 10 + priors()
+        loss = e_s(d_s2m, d_m2s, inside_weight) + e_j(kp, kp_t, kp_w) * 10 + priors()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
@@ -149,15 +198,17 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
         kp_err = np.linalg.norm(kp.double().numpy()[kp_ok] - kp3d[kp_ok], axis=1)
         _, d1 = _signed_plane_distance(scan_p, v_np, vertex_normals(v).double().numpy(), cKDTree(v_np))
         _, d2 = _signed_plane_distance(v_np, scan_vertices, scan_normals, scan_tree)
-    return ShapeFit(params["betas"].detach().double().numpy(), params["root"].detach().double().numpy(),
-                    params["body"].detach().double().numpy(), params["trans"].detach().double().numpy(),
-                    float(np.sqrt(np.mean(kp_err ** 2))), float(np.mean(np.abs(d1))), float(np.mean(np.abs(d2))),
-                    int(kp_ok.sum()), losses)
+    return SubjectShape(
+        params["betas"].detach().double().numpy(),
+        model.gender,
+        params["root"].detach().double().numpy(),
+        params["body"].detach().double().numpy(),
+        params["trans"].detach().double().numpy(),
+        float(np.sqrt(np.mean(kp_err**2))),
+        float(np.mean(np.abs(d1))),
+        float(np.mean(np.abs(d2))),
+        int(kp_ok.sum()),
+        losses,
+    )
 
 
-def tpose_vertex_error(model: BodyModel, betas_a: np.ndarray, betas_b: np.ndarray) -> float:
-    """Mean per-vertex distance [m] of two shapes in the T-pose, pelvis-aligned."""
-    va, vb = model.rest_vertices(betas_a), model.rest_vertices(betas_b)
-    J = model.J_regressor.cpu().numpy()
-    va, vb = va - J[0] @ va, vb - J[0] @ vb
-    return float(np.linalg.norm(va - vb, axis=1).mean())

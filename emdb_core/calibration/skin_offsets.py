@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from emdb_core.io.artefacts import require
 from emdb_core.sensors.body_sensors import BodySensors
 
 
@@ -29,6 +30,20 @@ class SkinOffsets:
     pos_rms_m: np.ndarray
     rot_rms_deg: np.ndarray
     n_frames: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat arrays for an ``.npz`` artefact (:meth:`from_arrays` reads them back)."""
+        return {"v": self.v, "Q": self.Q, "sensor_names": np.asarray(self.sensor_names), "pos_rms_m": self.pos_rms_m,
+                "rot_rms_deg": self.rot_rms_deg, "n_frames": np.asarray(self.n_frames)}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> SkinOffsets:
+        require(a, ("v", "Q", "sensor_names", "pos_rms_m", "rot_rms_deg", "n_frames"))
+        S = len(a["sensor_names"])
+        if a["v"].shape != (S, 3) or a["Q"].shape != (S, 3, 3):
+            raise ValueError(f"v {a['v'].shape} and Q {a['Q'].shape} must be ({S}, 3) and ({S}, 3, 3)")
+        return cls([str(n) for n in a["sensor_names"]], a["v"], a["Q"], a["pos_rms_m"], a["rot_rms_deg"],
+                   a["n_frames"])
 
 
 def nearest_rotation(M: np.ndarray) -> np.ndarray:
@@ -72,9 +87,15 @@ def solve_skin_offsets(sensors: BodySensors, poses_root: np.ndarray, poses_body:
             Q[s] = nearest_rotation((w[:, None, None] * local_R).sum(axis=0))
             err_p = np.linalg.norm(local_p - v[s], axis=1)
             err_r = np.degrees(np.arccos(np.clip((np.einsum("tij,ij->t", local_R, Q[s]) - 1) / 2, -1, 1)))
-            keep = (err_p <= outlier_factor * np.median(err_p) + 1e-9) & (err_r <= outlier_factor * np.median(err_r) + 1e-9)
+            keep = (err_p <= outlier_factor * np.median(err_p) + 1e-9) & (
+                err_r <= outlier_factor * np.median(err_r) + 1e-9
+            )
             idx = np.nonzero(ok)[0]
             ok = np.zeros_like(ok)
             ok[idx[keep]] = True
-        pos_rms[s], rot_rms[s], used[s] = np.sqrt(np.mean(err_p[keep] ** 2)), np.sqrt(np.mean(err_r[keep] ** 2)), keep.sum()
+        pos_rms[s], rot_rms[s], used[s] = (
+            np.sqrt(np.mean(err_p[keep] ** 2)),
+            np.sqrt(np.mean(err_r[keep] ** 2)),
+            keep.sum(),
+        )
     return SkinOffsets(list(sensors.names), v, Q, pos_rms, rot_rms, used)

@@ -37,12 +37,17 @@ class SourceOffsets:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Flat arrays for an ``.npz`` artefact (:meth:`from_arrays` reads them back)."""
-        return {"R_source": self.R_source, "t_source": self.t_source, "R_tags": self.R_tags, "t_tags": self.t_tags,
-                "stats": np.array([self.pos_rms_m, self.rot_rms_deg, self.pos_median_m, self.rot_median_deg, self.n_obs]),
-                "per_sensor_pos_median_m": self.per_sensor_pos_median_m}
+        return {
+            "R_source": self.R_source,
+            "t_source": self.t_source,
+            "R_tags": self.R_tags,
+            "t_tags": self.t_tags,
+            "stats": np.array([self.pos_rms_m, self.rot_rms_deg, self.pos_median_m, self.rot_median_deg, self.n_obs]),
+            "per_sensor_pos_median_m": self.per_sensor_pos_median_m,
+        }
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "SourceOffsets":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> SourceOffsets:
         st = a["stats"]
         return cls(a["R_source"], a["t_source"], a["R_tags"], a["t_tags"], float(st[0]), float(st[1]), float(st[2]),
                    float(st[3]), int(st[4]), a["per_sensor_pos_median_m"])

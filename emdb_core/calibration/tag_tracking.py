@@ -16,7 +16,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from emdb_core.calibration.apriltag_detection import TagDetection, TagDetector, tag_corners
-from emdb_core.geometry.camera import invert_rigid, rigid
+from emdb_core.geometry.camera import invert_rigid, project, rigid, transform
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import read_image
 from emdb_core.io.studio import StudioCamera
@@ -37,9 +37,7 @@ class TagTrack:
 
 
 def _project(cam: StudioCamera, T_world_tag: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    T = cam.T_cam_world @ T_world_tag
-    p = corners @ T[:3, :3].T + T[:3, 3]
-    return p[:, :2] / p[:, 2:3] * [cam.K[0, 0], cam.K[1, 1]] + cam.K[:2, 2]
+    return project(cam.K, transform(cam.T_cam_world @ T_world_tag, corners))
 
 
 def refine_tag_pose(observations: list[tuple[StudioCamera, TagDetection]], size_m: float,
@@ -60,7 +58,9 @@ def refine_tag_pose(observations: list[tuple[StudioCamera, TagDetection]], size_
     xs = [np.concatenate([cv2.Rodrigues(T0[:3, :3])[0].ravel(), T0[:3, 3]]) for T0 in seeds]
     x = min(xs, key=lambda x0: float(np.sum(residual(x0) ** 2)))
     if len(ranked) > 1:
-        x = least_squares(residual, x, loss="huber", f_scale=1.0, x_scale=np.r_[0.01, 0.01, 0.01, 0.001, 0.001, 0.001]).x
+        x = least_squares(
+            residual, x, loss="huber", f_scale=1.0, x_scale=np.r_[0.01, 0.01, 0.01, 0.001, 0.001, 0.001]
+        ).x
     return rigid(cv2.Rodrigues(x[:3])[0], x[3:]), float(np.sqrt(np.mean(residual(x) ** 2)))
 
 

@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from emdb_core.body.sequence import ModelFor, SmplSequence, pose, world_to_camera
 from emdb_core.evaluation.protocols import SequenceMetrics, accuracy_metrics, camera_relative_metrics, global_metrics
 from emdb_core.evaluation.results_table import Results
-from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence, pose, world_to_camera
 
 
 def reference_sequence(data: dict[str, Any]) -> tuple[SmplSequence, np.ndarray]:

@@ -23,7 +23,6 @@ from emdb_core.io.artefacts import write_table
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.release_reader import SPLITS, sequence_roots
 
-
 EXAMPLE = """example:
   emdb-evaluate --release data/release --predictions data/predictions --split emdb1 --out emdb1.parquet
 """
@@ -43,9 +42,12 @@ def parser() -> argparse.ArgumentParser:
                          "method found)")
     ap.add_argument("--out", type=Path, default=None, help="Parquet file to write (default: "
                     "emdb_evaluation_{split}.parquet in the current folder)")
-    ap.add_argument("--smpl-dir", default=os.environ.get(SMPL_DIR_ENV, ""),
-                    help=f"folder of SMPL_{{NEUTRAL,MALE,FEMALE}}.pkl (default: ${SMPL_DIR_ENV} if set, else the embedded "
-                         "procedural model, whose figures are not comparable to SMPL's)")
+    ap.add_argument(
+        "--smpl-dir",
+        default=os.environ.get(SMPL_DIR_ENV, ""),
+        help=f"folder of SMPL_{{NEUTRAL,MALE,FEMALE}}.pkl (default: ${SMPL_DIR_ENV} if set, else the embedded "
+        "procedural model, whose figures are not comparable to SMPL's)",
+    )
     ap.add_argument("--keep-trans", action="store_true",
                     help="EMDB1: keep the predicted camera-frame translation (default: zeroed as the public "
                          "code does; only jitter changes)")

@@ -53,7 +53,9 @@ def world_mpjpe100_mm(pred_joints: np.ndarray, gt_joints: np.ndarray, chunk: int
         p, g = pred_joints[s:s + chunk], gt_joints[s:s + chunk]
         n = len(p) if fit_frames is None else min(fit_frames, len(p))
         sc, R, t = umeyama(p[:n].reshape(-1, 3), g[:n].reshape(-1, 3), scale=True)
-        errors.append(1000 * np.linalg.norm(apply_similarity(sc, R, t, p.reshape(-1, 3)).reshape(p.shape) - g, axis=-1).mean(-1))
+        errors.append(
+            1000 * np.linalg.norm(apply_similarity(sc, R, t, p.reshape(-1, 3)).reshape(p.shape) - g, axis=-1).mean(-1)
+        )
     return np.concatenate(errors) if errors else np.zeros(0)
 
 

@@ -44,7 +44,9 @@ def mve_mm(pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndarray
     return 1000 * np.linalg.norm(d, axis=-1).mean(-1)
 
 
-def mve_pa_mm(pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray) -> np.ndarray:
+def mve_pa_mm(
+    pred_verts: np.ndarray, gt_verts: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray
+) -> np.ndarray:
     """Per-frame mean vertex error after the Procrustes transform fitted on the joints (T,) [mm]."""
     s, R, t = procrustes(pred_joints, gt_joints)
     return 1000 * np.linalg.norm(apply_similarity(s, R, t, pred_verts) - gt_verts, axis=-1).mean(-1)
@@ -70,7 +72,9 @@ def mpjae_deg(pred_rot: np.ndarray, gt_rot: np.ndarray, align_R: np.ndarray | No
     return geodesic_deg(pred, gt_rot[:, j]).mean(-1)
 
 
-def mpjae_pa_deg(pred_rot: np.ndarray, gt_rot: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray) -> np.ndarray:
+def mpjae_pa_deg(
+    pred_rot: np.ndarray, gt_rot: np.ndarray, pred_joints: np.ndarray, gt_joints: np.ndarray
+) -> np.ndarray:
     """MPJAE after the frame's joint Procrustes rotation (T,) [deg]."""
     return mpjae_deg(pred_rot, gt_rot, procrustes(pred_joints, gt_joints)[1])
 

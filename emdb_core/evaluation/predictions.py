@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from emdb_core.atomic import atomic_savez
-from emdb_core.evaluation.smpl_sequence import SmplSequence
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.rotations import matrix_to_aa
-from emdb_core.io.emdb_pickle import read_restricted_pickle
 from emdb_core.io.artefacts import load_npz
+from emdb_core.io.emdb_pickle import read_restricted_pickle
 from emdb_core.io.errors import InputFileError
 
 HYBRIK = "HybrIK"
@@ -36,8 +36,7 @@ def prediction_path(root: Path, method: str, subject: str, sequence: str) -> Pat
 
 def write_prediction(path: str | os.PathLike, seq: SmplSequence) -> None:
     """Atomically write ``seq`` in the project format."""
-    atomic_savez(path, poses_root=seq.poses_root, poses_body=seq.poses_body, trans=seq.trans, betas=seq.betas,
-                 frame=np.asarray(seq.frame), gender=np.asarray(seq.gender))
+    atomic_savez(path, **seq.arrays())
 
 
 def read_prediction(path: str | os.PathLike, n_frames: int | None = None) -> SmplSequence:
@@ -57,6 +56,8 @@ def _checked(path: Path, poses_root, poses_body, trans, betas, gender: str, fram
         seq = SmplSequence(poses_root, poses_body, trans, betas, gender, frame)
     except ValueError as exc:
         raise InputFileError(path, str(exc)) from None
+    if not seq.finite():
+        raise InputFileError(path, "non-finite SMPL parameters")
     if n_frames is not None and seq.n_frames != n_frames:
         raise InputFileError(path, f"{seq.n_frames} frames, the sequence has {n_frames}")
     return seq

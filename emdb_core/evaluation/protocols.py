@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from emdb_core.body.sequence import Posed
 from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
-from emdb_core.evaluation.smpl_sequence import Posed
 
 
 @dataclass

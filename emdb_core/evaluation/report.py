@@ -53,7 +53,9 @@ def paper_table(title: str, metrics: list[tuple[str, str]], ours: dict[str, Pool
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for method, pooled in ours.items():
         ref = paper.get(method)
-        cells = [_cell(pooled.get(k)) for k, _ in metrics] + [_cell(ref[i]) if ref else "–" for i in range(len(metrics))]
+        cells = [_cell(pooled.get(k)) for k, _ in metrics] + [
+            _cell(ref[i]) if ref else "–" for i in range(len(metrics))
+        ]
         lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     for method, ref in paper.items():
         if method not in ours:
@@ -67,7 +69,9 @@ def global_table(title: str, ours: dict[str, Pooled], footer: str = "") -> str:
     header = ["method"] + [label for _, label in GLOBAL_METRICS]
     lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for method, pooled in ours.items():
-        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(_cell(pooled.get(k)) for k, _ in GLOBAL_METRICS) + " |")
+        lines.append(
+            f"| {LABELS.get(method, method)} | " + " | ".join(_cell(pooled.get(k)) for k, _ in GLOBAL_METRICS) + " |"
+        )
     for name, figures in GLOBAL_PAPER.items():
         lines.append(f"| {name} | " + " | ".join(_cell(figures.get(k)) for k, _ in GLOBAL_METRICS) + " |")
     return "\n".join(lines + ([""] + [footer] if footer else [])) + "\n"

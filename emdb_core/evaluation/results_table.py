@@ -15,7 +15,9 @@ COLUMNS = ("protocol", "method", "sequence", "metric", "kind", "index", "value")
 Results = dict[tuple[str, str], list[SequenceMetrics]]  # (protocol, method) -> per-sequence results
 
 
-SCHEMA = pa.schema([(c, pa.int64() if c == "index" else pa.float64() if c == "value" else pa.string()) for c in COLUMNS])
+SCHEMA = pa.schema(
+    [(c, pa.int64() if c == "index" else pa.float64() if c == "value" else pa.string()) for c in COLUMNS]
+)
 
 
 def to_table(results: Results) -> pa.Table:

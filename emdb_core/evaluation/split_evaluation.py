@@ -13,12 +13,12 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
+from emdb_core.body.sequence import ModelFor, SmplSequence
 from emdb_core.evaluation.against_reference import evaluate_camera_relative, evaluate_global
 from emdb_core.evaluation.predictions import available_methods, load_method
 from emdb_core.evaluation.protocols import pooled
 from emdb_core.evaluation.report import TABLE3_METRICS, TABLE3_PAPER, global_table, paper_table
 from emdb_core.evaluation.results_table import Results
-from emdb_core.evaluation.smpl_sequence import ModelFor, SmplSequence
 from emdb_core.io.release_reader import SPLITS, load_sequence
 
 # (subject, sequence folder, n_frames) -> the method's prediction of that sequence, or None

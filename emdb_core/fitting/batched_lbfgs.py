@@ -49,7 +49,9 @@ def batched_lbfgs(fun: Callable[[torch.Tensor], torch.Tensor], x0: torch.Tensor,
     state = state or CurvatureHistory()
     S, Y, rho = state.S, state.Y, state.rho
     step = torch.ones_like(f) if state.step is None else state.step
-    dot = lambda a, b: (a * b).sum(-1)  # noqa: E731
+    def dot(a, b):
+        return (a * b).sum(-1)
+
     for _ in range(iterations - 1):
         fresh = first_move / g.abs().amax(-1).clamp_min(1e-12)
         q = g.clone()

@@ -12,7 +12,7 @@ with wide margins, so that they pass every healthy fit and catch a diverged one:
   at most one frame of 300 on the bench; bound 2 % of the frames.
 
 Frames: a fit's own (``"em"`` or ``"world"``); the depth check needs a world-frame fit and the
-depth points in that frame. Shapes as in :class:`~emdb_core.fitting.result.BodyFit`.
+depth points in that frame. Shapes as in :class:`~emdb_core.body.sequence.SmplSequence`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.body.skeleton import JOINT
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.terms import JOINT_BOUNDS_RAD
 
 FRAME_ENERGY_BOUND = {"stage1": 0.1, "stage2": 25.0, "stage3": 0.6}  # per-frame sum of the weighted terms
@@ -42,7 +42,7 @@ class Check:
     figures: dict[str, float | int | str]
 
 
-def finite_and_bounded(fit: BodyFit, stage: str) -> Check:
+def finite_and_bounded(fit: SmplSequence, stage: str) -> Check:
     """Every parameter and energy finite, each frame's weighted energy within the ``stage``'s
     bound (stages without energies: smoothed fits), no root step beyond :data:`MAX_ROOT_STEP_M`."""
     arrays = [fit.poses_root, fit.poses_body, fit.trans, fit.betas, *fit.energies.values()]
@@ -71,12 +71,14 @@ def joint_limit_excess_rad(poses_body: np.ndarray) -> np.ndarray:
     return np.stack(cols, axis=1)
 
 
-def within_joint_limits(fit: BodyFit) -> Check:
+def within_joint_limits(fit: SmplSequence) -> Check:
     """Frames with a joint beyond E_bp's box by more than :data:`JOINT_LIMIT_TOLERANCE_RAD`, at
     most :data:`MAX_VIOLATION_SHARE` of them."""
     excess = np.nan_to_num(joint_limit_excess_rad(fit.poses_body), nan=np.inf)
     frames = int((excess > JOINT_LIMIT_TOLERANCE_RAD).any(axis=1).sum())
-    per_joint = {f"violations_{n}": int(c) for n, c in zip(JOINT_BOUNDS_RAD, (excess > JOINT_LIMIT_TOLERANCE_RAD).sum(0))}
+    per_joint = {
+        f"violations_{n}": int(c) for n, c in zip(JOINT_BOUNDS_RAD, (excess > JOINT_LIMIT_TOLERANCE_RAD).sum(0))
+    }
     return Check(frames <= MAX_VIOLATION_SHARE * fit.n_frames,
                  {"frames_violating": frames, "max_excess_rad": float(excess.max()), **per_joint})
 

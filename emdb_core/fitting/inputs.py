@@ -7,19 +7,21 @@ World = the phone's ARKit frame (y up); cameras are OpenCV (x right, y down, z f
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid
-from emdb_core.io.artefacts import read_arrays
+from emdb_core.calibration.shape import SubjectShape
+from emdb_core.calibration.skin_offsets import SkinOffsets
+from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid, transform, unproject
+from emdb_core.ingest import layout
+from emdb_core.io.artefacts import read_artefact
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import read_mask
 from emdb_core.io.record3d import R3DReader
-
+from emdb_core.sync.streams import SyncedStreams
 
 DEPTH_POINTS = 120  # masked depth points per frame for E_pcl (400 fitted no better on the bench, at 3x the cost)
 
@@ -53,16 +55,12 @@ class SequenceInputs:
     def n_frames(self) -> int:
         return len(self.p_em)
 
-    def take(self, frames: slice | np.ndarray) -> "SequenceInputs":
+    def take(self, frames: slice | np.ndarray) -> SequenceInputs:
         """The ``frames`` (a slice or frame indices) as their own inputs."""
         per_frame = ("p_em", "R_em", "valid", "keypoints", "T_cam_world", "points_world", "n_points")
         kw = {f: getattr(self, f)[frames] if f in per_frame else getattr(self, f)
               for f in self.__dataclass_fields__}
         return SequenceInputs(**kw)
-
-    def clip(self, start: int, stop: int) -> "SequenceInputs":
-        """Frames [start, stop) as their own inputs."""
-        return self.take(slice(start, stop))
 
 
 def evenly_spread(u: np.ndarray, v: np.ndarray, n: int) -> np.ndarray:
@@ -93,60 +91,58 @@ def masked_points(depth_m: np.ndarray, confidence: np.ndarray, mask: np.ndarray,
     z = depth_m[v, u].astype(np.float64)
     x_full = (u + 0.5) * W / dw - 0.5
     y_full = (v + 0.5) * H / dh - 0.5
-    p_cam = np.stack([(x_full - K[0, 2]) / K[0, 0] * z, (y_full - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    return p_cam @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+    return transform(T_world_cam, unproject(K, x_full, y_full, z))
 
 
 def phone_point_clouds(seq_dir: Path, max_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, R3DReader]:
     """Masked depth points of every frame, at most ``max_points`` each, spread evenly over the
     person (0 reads no depth, for stage 1):
     points (T, N, 3) [m, world], counts (T,), ``T_world_cam`` (T, 4, 4) OpenCV, and the reader."""
-    r3d = R3DReader(seq_dir / "phone.r3d")
+    r3d = R3DReader(seq_dir / layout.PHONE_R3D)
     T_world_cam = gl_to_cv_pose(r3d.meta.T_world_cam_gl)
     size = (r3d.meta.width, r3d.meta.height)
     pts = np.zeros((r3d.n_frames, max_points, 3))
     counts = np.zeros(r3d.n_frames, dtype=np.int64)
     for i in range(r3d.n_frames if max_points > 0 else 0):
-        mask = read_mask(seq_dir / "masks" / f"{i:05d}.png", (r3d.meta.height, r3d.meta.width))
+        mask = read_mask(seq_dir / layout.MASKS_DIR / layout.mask_name(i), (r3d.meta.height, r3d.meta.width))
         p = masked_points(r3d.depth(i), r3d.confidence(i), mask, r3d.meta.K, T_world_cam[i], size, max_points)
         pts[i, : len(p)] = p
         counts[i] = len(p)
     return pts, counts, T_world_cam, r3d
 
 
-def _require(arrays: Mapping[str, np.ndarray], keys: tuple[str, ...], source: str) -> None:
-    missing = [k for k in keys if k not in arrays]
-    if missing:
-        raise InputFileError(source, f"missing arrays {missing}")
-
-
-def sequence_inputs(seq_dir: Path, synced: Mapping[str, np.ndarray], shape: Mapping[str, np.ndarray],
-                    offsets: Mapping[str, np.ndarray], max_points: int = DEPTH_POINTS,
-                    sources: tuple[str, str, str] = ("synced_streams", "subject_shape", "skin_to_sensor_offsets"),
-                    ) -> SequenceInputs:
-    """Assemble the inputs from the raw sequence folder and the arrays of the sync, shape and
-    offsets artefacts (``sources`` name them in errors)."""
-    _require(synced, ("p_em", "R_em", "valid", "keypoints_2d", "sensor_names"), sources[0])
-    _require(shape, ("betas", "gender"), sources[1])
-    _require(offsets, ("v", "Q", "sensor_names"), sources[2])
-    if list(synced["sensor_names"]) != list(offsets["sensor_names"]):
-        raise InputFileError(sources[2], f"sensors {list(offsets['sensor_names'])} differ from the EM log's "
-                                         f"{list(synced['sensor_names'])}", "sensor_names")
+def sequence_inputs(seq_dir: Path, synced: SyncedStreams, shape: SubjectShape, offsets: SkinOffsets,
+                    max_points: int = DEPTH_POINTS, offsets_source: str = "skin_to_sensor_offsets") -> SequenceInputs:
+    """Assemble the inputs from the raw sequence folder and the sync, shape and offsets artefacts
+    (``offsets_source`` names the offsets in errors)."""
+    if synced.em.sensor_names != offsets.sensor_names:
+        raise InputFileError(offsets_source, f"sensors {offsets.sensor_names} differ from the EM log's "
+                                             f"{synced.em.sensor_names}", "sensor_names")
     pts, counts, T_world_cam, r3d = phone_point_clouds(seq_dir, max_points)
-    T = len(synced["p_em"])
+    T = len(synced.em.p)
     if r3d.n_frames != T:
-        raise InputFileError(seq_dir / "phone.r3d", f"{r3d.n_frames} frames, synced streams have {T}")
-    valid = synced["valid"].astype(bool)
+        raise InputFileError(seq_dir / layout.PHONE_R3D, f"{r3d.n_frames} frames, synced streams have {T}")
+    valid = synced.em.valid
     return SequenceInputs(
-        name=f"{seq_dir.parent.name}_{seq_dir.name}", gender=str(shape["gender"]), betas=shape["betas"].astype(np.float64),
-        p_em=np.where(valid[..., None], synced["p_em"], 0.0), R_em=np.where(valid[..., None, None], synced["R_em"], 0.0),
-        valid=valid, v_offset=offsets["v"], Q_offset=offsets["Q"], keypoints=synced["keypoints_2d"].astype(np.float64),
-        K=r3d.meta.K, T_cam_world=invert_rigid(T_world_cam), points_world=pts, n_points=counts,
-        image_size=(r3d.meta.width, r3d.meta.height))
+        name=f"{seq_dir.parent.name}_{seq_dir.name}",
+        gender=shape.gender,
+        betas=shape.betas,
+        p_em=np.where(valid[..., None], synced.em.p, 0.0),
+        R_em=np.where(valid[..., None, None], synced.em.R, 0.0),
+        valid=valid,
+        v_offset=offsets.v,
+        Q_offset=offsets.Q,
+        keypoints=synced.keypoints_2d,
+        K=r3d.meta.K,
+        T_cam_world=invert_rigid(T_world_cam),
+        points_world=pts,
+        n_points=counts,
+        image_size=(r3d.meta.width, r3d.meta.height),
+    )
 
 
 def load_sequence_inputs(seq_dir: Path, synced_npz: Path, shape_npz: Path, offsets_npz: Path,
                          max_points: int = DEPTH_POINTS) -> SequenceInputs:
     """:func:`sequence_inputs` from the artefact files (for scripts outside Dagster)."""
-    return sequence_inputs(seq_dir, read_arrays(synced_npz), read_arrays(shape_npz), read_arrays(offsets_npz),
-                           max_points, (str(synced_npz), str(shape_npz), str(offsets_npz)))
+    return sequence_inputs(seq_dir, read_artefact(synced_npz, SyncedStreams), read_artefact(shape_npz, SubjectShape),
+                           read_artefact(offsets_npz, SkinOffsets), max_points, str(offsets_npz))

@@ -7,11 +7,19 @@ the quaternions are renormalised and converted back to axis-angle.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from scipy.signal import savgol_filter
 
-from emdb_core.fitting.result import BodyFit
-from emdb_core.geometry.rotations import aa_to_matrix, continuous_quaternions, matrix_to_aa, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.geometry.rotations import (
+    aa_to_matrix,
+    continuous_quaternions,
+    matrix_to_aa,
+    matrix_to_quat_wxyz,
+    quat_wxyz_to_matrix,
+)
 
 
 def smooth_rotations(aa: np.ndarray, window: int = 7, order: int = 2) -> np.ndarray:
@@ -22,7 +30,7 @@ def smooth_rotations(aa: np.ndarray, window: int = 7, order: int = 2) -> np.ndar
     return matrix_to_aa(quat_wxyz_to_matrix(q))
 
 
-def smooth_fit(fit: BodyFit, window: int = 7, order: int = 2) -> BodyFit:
+def smooth_fit(fit: SmplSequence, window: int = 7, order: int = 2) -> SmplSequence:
     """``fit`` with translation, root and body rotations smoothed; energies are dropped (they
     described the unsmoothed parameters)."""
     T = fit.n_frames
@@ -31,5 +39,5 @@ def smooth_fit(fit: BodyFit, window: int = 7, order: int = 2) -> BodyFit:
     rot = np.concatenate([fit.poses_root[:, None], fit.poses_body.reshape(T, 23, 3)], axis=1)
     rot = smooth_rotations(rot, window, order)
     trans = savgol_filter(fit.trans, window, order, axis=0)
-    return BodyFit(rot[:, 0], rot[:, 1:].reshape(T, 69), trans, fit.betas, fit.frame, {},
-                   {"window": window, "order": order})
+    return replace(fit, poses_root=rot[:, 0], poses_body=rot[:, 1:].reshape(T, 69), trans=trans, energies={},
+                   stats={"window": window, "order": order})

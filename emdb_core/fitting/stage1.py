@@ -27,15 +27,14 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.batched_lbfgs import batched_lbfgs
 from emdb_core.fitting.inputs import SequenceInputs
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.terms import e_bp, e_rec
 from emdb_core.geometry.alignment import umeyama
 from emdb_core.geometry.rotations import matrix_to_aa
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.virtual import apply_offsets
-
 
 MODES = ("fast", "paper")
 
@@ -65,8 +64,7 @@ class Stage1Problem:
 
     def __init__(self, sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config) -> None:
         self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
-        dt = sensors.model.smpl.v_template.dtype
-        self.t = lambda x: torch.as_tensor(np.asarray(x), dtype=dt)  # noqa: E731
+        self.t = sensors.model.tensor
         self.p_em, self.R_em, self.valid = self.t(inputs.p_em), self.t(inputs.R_em), torch.as_tensor(inputs.valid)
         self.v_offset, self.Q_offset = self.t(inputs.v_offset), self.t(inputs.Q_offset)
         self.anchors = sensors.model.posed_subset(inputs.betas, sensors.set.vertex_ids)
@@ -150,7 +148,7 @@ def keyframes(n_frames: int, step: int) -> np.ndarray:
 
 
 def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config(),
-               log: Callable[[str], None] = lambda _: None) -> BodyFit:
+               log: Callable[[str], None] = lambda _: None) -> SmplSequence:
     """Ω^S1 in EM-local space for all frames of ``inputs``; ``log`` gets a line after each phase.
     ``stats["evaluations"]``: objective evaluations (with gradient) per frame."""
     start = time.perf_counter()
@@ -160,7 +158,10 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         x = problem.aligned(np.zeros((T, 69)))
         root, trans = x[:, :3].clone().requires_grad_(True), x[:, 72:].clone().requires_grad_(True)
         body = x[:, 3:72].clone().requires_grad_(True)
-        total = lambda: problem.objective(torch.cat([root, body, trans], 1)).sum()  # noqa: E731
+
+        def total() -> torch.Tensor:
+            return problem.objective(torch.cat([root, body, trans], 1)).sum()
+
         evaluations = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
         log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({evaluations} evaluations)")
         evaluations += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
@@ -178,5 +179,5 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
     seconds = time.perf_counter() - start
     log(f"stage 1: {T} frames done in {seconds:.0f} s ({evaluations:.0f} evaluations per frame)")
     x = x.double().numpy()
-    return BodyFit(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, "em", result,
-                   {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / T})
+    return SmplSequence(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, sensors.model.gender, "em", result,
+                        {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / T})

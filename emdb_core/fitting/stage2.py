@@ -40,14 +40,14 @@ import torch
 from smplx.lbs import batch_rodrigues
 
 from emdb_core.body.openpose import BODY25_VERTEX_IDS, body25_from_landmarks
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.batched_lbfgs import CurvatureHistory, batched_lbfgs
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.terms import e_2d, e_pcl, e_prior, e_rec, project_points
 from emdb_core.geometry.alignment import umeyama
-from emdb_core.geometry.camera import invert_rigid
-from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
+from emdb_core.geometry.camera import invert_rigid, project, reroot, transform, unproject
+from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.virtual import apply_offsets
 
@@ -96,7 +96,7 @@ class FastLayout:
     the vertices of each frame's selected triangles (padded); ``tri_local`` (B, N, 3) indexes the
     triangles' corners in that subset."""
 
-    def __init__(self, problem: "Stage2Problem", face_ids: np.ndarray) -> None:
+    def __init__(self, problem: Stage2Problem, face_ids: np.ndarray) -> None:
         faces = problem.model.faces[face_ids]  # (B, N, 3)
         per_frame = [np.unique(f) for f in faces]
         width = max(len(u) for u in per_frame)
@@ -110,11 +110,11 @@ class FastLayout:
 class Stage2Problem:
     """E_S2 of one sequence given its inputs and stage 1's fit."""
 
-    def __init__(self, sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config) -> None:
+    def __init__(self, sensors: BodySensors, inputs: SequenceInputs, s1: SmplSequence, cfg: Stage2Config) -> None:
         self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
         self.model = sensors.model
-        dev, dt = self.model.device, self.model.smpl.v_template.dtype
-        self.t = lambda x: torch.as_tensor(np.asarray(x), dtype=dt, device=dev)  # noqa: E731
+        dev = self.model.device
+        self.t = self.model.tensor
         i = inputs
         self.keypoints, self.K, self.T_cam_world = self.t(i.keypoints), self.t(i.K), self.t(i.T_cam_world)
         self.points, self.n_points = self.t(i.points_world), torch.as_tensor(i.n_points, device=dev)
@@ -138,7 +138,7 @@ class Stage2Problem:
 
     def energies(self, sl: slice, root: torch.Tensor, body: torch.Tensor, trans: torch.Tensor,
                  layout: FastLayout | None) -> dict[str, torch.Tensor]:
-        """Weighted per-frame terms {"2d", "pcl", "rec", "prior"} for frames ``sl``: on the sparse
+        """Weighted per-frame terms {"2d", "pcl", "rec_star", "prior"} for frames ``sl``: on the sparse
         ``layout`` or, without one, on the dense mesh with its closest triangles selected now."""
         cfg = self.cfg
         if layout is None:
@@ -150,27 +150,31 @@ class Stage2Problem:
             verts, joints, _ = layout.subset(root, body, trans)
             n_lm, n_a = len(self.landmarks), len(self.anchor_ids)
             landmarks, anchors, tri = verts[:, :n_lm], verts[:, n_lm:n_lm + n_a], layout.tri_local
-        corner = lambda k: torch.gather(verts, 1, tri[..., k, None].expand(-1, -1, 3))  # noqa: E731
+        def corner(k):
+            return torch.gather(verts, 1, tri[..., k, None].expand(-1, -1, 3))
+
         sq = point_triangle_sq(self.points[sl], corner(0), corner(1), corner(2))
         x = project_points(self.K, self.T_cam_world[sl], body25_from_landmarks(joints, landmarks))
         zero = torch.zeros(root.shape[0], dtype=root.dtype, device=root.device)
         terms = {"2d": cfg.lambda_2d * e_2d(x, self.keypoints[sl], cfg.tau, cfg.gm_sigma, self.pixel_scale),
-                 "pcl": cfg.lambda_pcl * e_pcl(sq, self.n_points[sl]), "rec": zero, "prior": zero}
+                 "pcl": cfg.lambda_pcl * e_pcl(sq, self.n_points[sl]), "rec_star": zero, "prior": zero}
         if cfg.use_rec:
-            p_a, R_a = self.sensors.set.frames(self.with_stage1_root(anchors, root, trans, sl))
-            p_v, R_v = apply_offsets(p_a[:, :-1], R_a[:, :-1], self.v_offset, self.Q_offset)
-            terms["rec"] = cfg.lambda_rec * e_rec(p_v, R_v, self.p_em[sl], self.R_em[sl], self.valid[sl],
-                                                  cfg.lambda_p, cfg.lambda_r)
+            terms["rec_star"] = cfg.lambda_rec * self.e_rec_star(anchors, root, trans, sl)
         if cfg.use_prior:
             terms["prior"] = cfg.lambda_prior * e_prior(body, self.s1_body[sl])
         return terms
 
-    def with_stage1_root(self, v: torch.Tensor, root: torch.Tensor, trans: torch.Tensor, sl: slice) -> torch.Tensor:
-        """Posed vertices (B, K, 3) moved from the current root (orientation about the rest pelvis
-        and translation) to stage 1's: what E*_rec poses, the body pose unchanged."""
+    def e_rec_star(self, anchors: torch.Tensor, root: torch.Tensor, trans: torch.Tensor, sl: slice) -> torch.Tensor:
+        """E*_rec (T,) of frames ``sl``: eq. 1 with only the body pose θ_b optimised. The posed
+        sensor anchor vertices (B, K, 3) are moved from the current root (orientation about the rest
+        pelvis, and translation) to stage 1's, in EM-local space, before the virtual sensors are
+        compared with the measurements, so the term does not depend on the current root."""
         R_cur, R_s1 = batch_rodrigues(root), batch_rodrigues(self.s1_root[sl])
         M = R_s1 @ R_cur.transpose(1, 2)
-        return torch.einsum("bij,bkj->bki", M, v - self.J0 - trans[:, None]) + self.J0 + self.s1_trans[sl, None]
+        v = torch.einsum("bij,bkj->bki", M, anchors - self.J0 - trans[:, None]) + self.J0 + self.s1_trans[sl, None]
+        p_a, R_a = self.sensors.set.frames(v)
+        p_v, R_v = apply_offsets(p_a[:, :-1], R_a[:, :-1], self.v_offset, self.Q_offset)
+        return e_rec(p_v, R_v, self.p_em[sl], self.R_em[sl], self.valid[sl], self.cfg.lambda_p, self.cfg.lambda_r)
 
     def initial_frame(self) -> tuple[np.ndarray, np.ndarray]:
         """Frame 0's root orientation (3,) facing the camera upright and translation (3,): the mean
@@ -193,14 +197,15 @@ def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tup
     stage 1 body into the world. Frames with fewer than ``min_keypoints`` lifted keypoints take
     the previous frame's transform (frame 0: :meth:`Stage2Problem.initial_frame`)."""
     i, cfg = problem.inputs, problem.cfg
-    T = i.n_frames
     with torch.no_grad():
-        out = problem.model.forward_sparse(problem.s1_root, problem.s1_body, problem.s1_trans, i.betas, BODY25_VERTEX_IDS)
+        out = problem.model.forward_sparse(
+            problem.s1_root, problem.s1_body, problem.s1_trans, i.betas, BODY25_VERTEX_IDS
+        )
         kp_em = body25_from_landmarks(out.joints, out.vertices).double().cpu().numpy()  # (T, 25, 3)
     T_wc = invert_rigid(i.T_cam_world)
-    p_cam = np.einsum("tij,tnj->tni", i.T_cam_world[:, :3, :3], i.points_world) + i.T_cam_world[:, None, :3, 3]
+    p_cam = transform(i.T_cam_world, i.points_world)
     z = np.clip(p_cam[..., 2], 1e-6, None)
-    uv = np.stack([i.K[0, 0] * p_cam[..., 0] / z + i.K[0, 2], i.K[1, 1] * p_cam[..., 1] / z + i.K[1, 2]], -1)
+    uv = project(i.K, p_cam)
     valid_pt = np.arange(i.points_world.shape[1])[None] < i.n_points[:, None]
     d2 = np.square(i.keypoints[:, :, None, :2] - uv[:, None]).sum(-1)
     d2[~np.broadcast_to(valid_pt[:, None], d2.shape)] = np.inf
@@ -208,19 +213,15 @@ def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tup
     radius = 0.02 * i.image_size[0]
     usable = (i.keypoints[..., 2] >= cfg.tau) & (np.take_along_axis(d2, near[..., None], -1)[..., 0] < radius ** 2)
     depth = np.take_along_axis(z, near, 1) + cfg.lift_depth_m
-    ray = np.stack([(i.keypoints[..., 0] - i.K[0, 2]) / i.K[0, 0], (i.keypoints[..., 1] - i.K[1, 2]) / i.K[1, 1],
-                    np.ones((T, 25))], -1)
-    kp_world = np.einsum("tij,tnj->tni", T_wc[:, :3, :3], depth[..., None] * ray) + T_wc[:, None, :3, 3]
+    kp_world = transform(T_wc, unproject(i.K, i.keypoints[..., 0], i.keypoints[..., 1], depth))
     w = usable.astype(float)
     _, R, t = umeyama(kp_em, kp_world, w, scale=False)
     resid = np.linalg.norm(np.einsum("tij,tnj->tni", R, kp_em) + t[:, None] - kp_world, axis=-1)
     med = np.median(np.where(usable, resid, np.nan), axis=1, keepdims=True)
     w = w * (resid <= np.maximum(2.5 * np.nan_to_num(med, nan=0.0), 0.05))
     _, R, t = umeyama(kp_em, kp_world, w, scale=False)
-    R1 = aa_to_matrix(problem.s1_root.double().cpu().numpy())
-    J0 = problem.J0.double().cpu().numpy()
-    root = matrix_to_aa(R @ R1)
-    trans = np.einsum("tij,tj->ti", R, J0 + problem.s1_trans.double().cpu().numpy()) + t - J0
+    root, trans = reroot(R, t, aa_to_matrix(problem.s1_root.double().cpu().numpy()),
+                         problem.s1_trans.double().cpu().numpy(), problem.J0.double().cpu().numpy())
     ok = w.sum(1) >= min_keypoints
     if not ok[0]:
         root[0], trans[0] = problem.initial_frame()
@@ -232,7 +233,8 @@ def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tup
 
 def _progress(log: Callable[[str], None], done: int, total: int, start: float) -> None:
     elapsed = time.perf_counter() - start
-    log(f"stage 2: {done}/{total} frames in {elapsed:.0f} s (about {elapsed * (total - done) / max(done, 1):.0f} s left)")
+    left = elapsed * (total - done) / max(done, 1)
+    log(f"stage 2: {done}/{total} frames in {elapsed:.0f} s (about {left:.0f} s left)")
 
 
 def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.ndarray, ...]:
@@ -245,9 +247,11 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
         x = problem.t(x_all[sl])
         history = CurvatureHistory()
         for _ in range(cfg.refreshes):
-            layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x[:, :3], x[:, 3:72], x[:, 72:])))
+            layout = FastLayout(
+                problem, problem.select_faces(sl, problem.dense_vertices(x[:, :3], x[:, 3:72], x[:, 72:]))
+            )
 
-            def per_frame(x: torch.Tensor) -> torch.Tensor:
+            def per_frame(x: torch.Tensor, sl: slice = sl, layout: FastLayout = layout) -> torch.Tensor:
                 return sum(problem.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values())
 
             x, n, history = batched_lbfgs(per_frame, x, cfg.max_iter, state=history)
@@ -291,8 +295,8 @@ def evaluate_stage2(problem: Stage2Problem, root: np.ndarray, body: np.ndarray, 
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: Stage2Config = Stage2Config(),
-               log: Callable[[str], None] = lambda _: None) -> BodyFit:
+def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: SmplSequence, cfg: Stage2Config = Stage2Config(),
+               log: Callable[[str], None] = lambda _: None) -> SmplSequence:
     """Ω^S2 in the world frame for all frames of ``inputs`` from stage 1's ``s1``; ``log`` gets the
     progress (every batch in fast mode, every 10 frames in the paper recipe).
     ``stats["evaluations"]``: objective evaluations (with gradient) per frame."""
@@ -305,4 +309,4 @@ def fit_stage2(sensors: BodySensors, inputs: SequenceInputs, s1: BodyFit, cfg: S
     seconds = time.perf_counter() - start
     energies = evaluate_stage2(problem, root, body, trans)
     stats = {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / inputs.n_frames}
-    return BodyFit(root, body, trans, inputs.betas, "world", energies, stats)
+    return SmplSequence(root, body, trans, inputs.betas, sensors.model.gender, "world", energies, stats)

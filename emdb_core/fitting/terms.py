@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 
 from emdb_core.body.skeleton import JOINT
+from emdb_core.geometry.robust import geman_mcclure
 
 # E_bp: box limits on the axis-angle components of the body joints where anatomy is one-sided
 # (knees and elbows bend one way; SMPL's x axis flexes the knee, y/-y the elbows). Exceeding a
@@ -37,11 +38,6 @@ def e_bp(poses_body: torch.Tensor) -> torch.Tensor:
     x = poses_body[:, _BOUND_INDEX.to(poses_body.device)]
     lo, hi = _BOUND_LO.to(x), _BOUND_HI.to(x)
     return (torch.relu(lo - x).square() + torch.relu(x - hi).square()).sum(-1)
-
-
-def geman_mcclure(sq: torch.Tensor, sigma: float) -> torch.Tensor:
-    """ρ(r) = σ² r² / (σ² + r²) of squared residuals ``sq``."""
-    return sigma ** 2 * sq / (sigma ** 2 + sq)
 
 
 def project_points(K: torch.Tensor, T_cam_world: torch.Tensor, X_world: torch.Tensor) -> torch.Tensor:

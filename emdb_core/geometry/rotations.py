@@ -61,7 +61,11 @@ def geodesic_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1), np.trace(M, axis1=-2, axis2=-1) - 1.0))
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> np.ndarray:
+Y_UP = np.array([0.0, 1.0, 0.0])
+Y_UP.setflags(write=False)
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = Y_UP) -> np.ndarray:
     """Camera-to-world rotation (3, 3) of an OpenCV camera (x right, y down, z forward) at ``eye``
     looking at ``target``."""
     z = np.asarray(target, float) - np.asarray(eye, float)

@@ -6,7 +6,7 @@ import hashlib
 from pathlib import Path
 
 
-def _update(h: "hashlib._Hash", path: Path, chunk: int = 1 << 20) -> None:
+def _update(h: hashlib._Hash, path: Path, chunk: int = 1 << 20) -> None:
     with open(path, "rb") as fh:
         while block := fh.read(chunk):
             h.update(block)

@@ -6,6 +6,7 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from emdb_core.ingest import layout
 from emdb_core.io.audio import read_wav
 from emdb_core.io.em_log import read_em_log
 from emdb_core.io.errors import InputFileError
@@ -37,11 +38,11 @@ def discover_sequences(raw_root: Path) -> list[tuple[str, str]]:
 def sequence_meta(seq: Path) -> dict:
     """A raw sequence's ``meta.json`` (``location``, ``activity`` default to "unknown", "")."""
     try:
-        meta = json.loads((seq / "meta.json").read_text())
+        meta = json.loads((seq / layout.META_JSON).read_text())
     except (OSError, ValueError) as exc:
-        raise InputFileError(seq / "meta.json", f"unreadable sequence metadata ({exc})") from None
+        raise InputFileError(seq / layout.META_JSON, f"unreadable sequence metadata ({exc})") from None
     if not isinstance(meta, dict):
-        raise InputFileError(seq / "meta.json", "expected a JSON object")
+        raise InputFileError(seq / layout.META_JSON, "expected a JSON object")
     return {**meta, "location": str(meta.get("location", "unknown")), "activity": str(meta.get("activity", ""))}
 
 
@@ -49,10 +50,10 @@ def inspect_sequence(raw_root: Path, subject: str, sequence: str) -> SequenceEnt
     """Open every raw file of one sequence with its reader (raises InputFileError on bad input)."""
     seq = Path(raw_root) / subject / sequence
     meta = sequence_meta(seq)
-    r3d = R3DReader(seq / "phone.r3d")
-    em = read_em_log(seq / "em.parquet")
-    audio, rate = read_wav(seq / "audio.wav")
-    kps = read_openpose_folder(seq / "keypoints", r3d.n_frames)
+    r3d = R3DReader(seq / layout.PHONE_R3D)
+    em = read_em_log(seq / layout.EM_LOG)
+    audio, rate = read_wav(seq / layout.AUDIO_WAV)
+    kps = read_openpose_folder(seq / layout.KEYPOINTS_DIR, r3d.n_frames)
     return SequenceEntry(subject, sequence, meta["location"], meta["activity"],
                          r3d.n_frames, len(em.timestamp_s), len(em.sensor_names), len(audio) / rate,
                          sum(1 for k in kps if k))

@@ -54,7 +54,11 @@ def select_subject(frames: list[list[np.ndarray]], mask_of: Callable[[int], np.n
                 if prev is not None:
                     both = (kp[:, 2] >= min_conf) & (prev[:, 2] >= min_conf)
                     if both.any():
-                        score -= continuity_weight * float(np.linalg.norm(kp[both, :2] - prev[both, :2], axis=1).mean()) / diag
+                        score -= (
+                            continuity_weight
+                            * float(np.linalg.norm(kp[both, :2] - prev[both, :2], axis=1).mean())
+                            / diag
+                        )
                 scores.append(score)
             best = people[int(np.argmax(scores))]
         else:

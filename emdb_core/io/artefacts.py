@@ -14,6 +14,7 @@ import hashlib
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -67,6 +68,31 @@ def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[st
     if missing:
         raise InputFileError(path, f"missing arrays {missing}")
     return arrays
+
+
+class FromArrays(Protocol):
+    """A typed artefact: ``arrays()`` writes it, ``from_arrays`` reads it back (``KeyError`` or
+    ``ValueError`` for arrays that do not make one)."""
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> Any: ...
+
+
+def require(arrays: Mapping[str, np.ndarray], keys: tuple[str, ...]) -> None:
+    """``KeyError`` naming the ``keys`` that ``arrays`` lacks."""
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise KeyError(f"missing arrays {missing}")
+
+
+def read_artefact(path: str | os.PathLike, typ: type[FromArrays]) -> Any:
+    """The typed artefact ``typ`` read from ``path`` (:func:`read_arrays`, then ``from_arrays``);
+    :class:`InputFileError` naming the file when its arrays do not make one."""
+    arrays = read_arrays(path)
+    try:
+        return typ.from_arrays(arrays)
+    except (KeyError, ValueError) as exc:
+        raise InputFileError(path, f"not a {typ.__name__} artefact: {exc.args[0] if exc.args else exc}") from None
 
 
 def read_arrays(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[str, np.ndarray]:

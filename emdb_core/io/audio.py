@@ -26,7 +26,7 @@ def read_wav(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         raise InputFileError(path, "file not found")
     try:
         rate, data = scipy.io.wavfile.read(path)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - scipy's WAV parser fails in many ways on a bad file
         raise InputFileError(path, f"not a readable WAV file ({exc})") from None
     if data.size == 0 or rate <= 0:
         raise InputFileError(path, "empty audio or invalid sample rate")

@@ -115,7 +115,7 @@ def read_em_log(path: str | os.PathLike) -> EMLog:
         raise InputFileError(path, f"unsupported version {meta.get('emdb_schema_version')}", "emdb_schema_version")
     try:
         names = json.loads(meta["sensor_names"])
-    except Exception:  # noqa: BLE001
+    except Exception:  # noqa: BLE001 - any malformed sensor-name field is the same bad file
         raise InputFileError(path, "missing or malformed sensor names", "sensor_names") from None
     if (not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names)
             or len(set(names)) != len(names)):

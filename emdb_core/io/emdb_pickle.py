@@ -59,7 +59,7 @@ def read_restricted_pickle(path: str | os.PathLike) -> Any:
         data = path.read_bytes()
         _check_memo_indices(data)
         return RestrictedUnpickler(io.BytesIO(data), encoding="latin1").load()
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - the unpickler raises many kinds of error on bad bytes
         raise InputFileError(path, f"cannot load pickle ({type(exc).__name__}: {exc})") from None
 
 

@@ -33,7 +33,7 @@ def read_openpose_frame(path: str | os.PathLike) -> list[np.ndarray]:
         doc = json.loads(path.read_bytes())
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - decoding and JSON parsing fail in several ways on a bad file
         raise InputFileError(path, f"invalid JSON ({exc})") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("people"), list):
         raise InputFileError(path, "expected an object with a 'people' list", "people")
@@ -42,7 +42,7 @@ def read_openpose_frame(path: str | os.PathLike) -> list[np.ndarray]:
         kp = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
         try:
             arr = np.asarray(kp, dtype=np.float64)
-        except Exception:  # noqa: BLE001
+        except Exception:  # noqa: BLE001 - any non-numeric keypoint list is the same bad input
             arr = np.zeros(0)
         if arr.shape != (NUM_KEYPOINTS * 3,) or not np.all(np.isfinite(arr)):
             raise InputFileError(path, f"expected {NUM_KEYPOINTS * 3} finite numbers", f"people[{i}].pose_keypoints_2d")

@@ -82,7 +82,7 @@ class R3DWriter:
         self._ctx.__exit__(None, None, None)
         self._ctx = None
 
-    def __enter__(self) -> "R3DWriter":
+    def __enter__(self) -> R3DWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
@@ -130,7 +130,7 @@ class R3DReader:
     def _read(self, name: str) -> bytes:
         try:
             return self._zip.read(name) if self._zip else (self.path / name).read_bytes()
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - zipfile and the file system fail in many ways on a damaged archive
             raise InputFileError(self.path, f"cannot read ({exc})", name) from None
 
     def _parse_meta(self, raw: bytes) -> R3DMeta:
@@ -139,7 +139,7 @@ class R3DReader:
             K = np.asarray(m["K"], dtype=np.float64).reshape(3, 3).T
             poses = np.asarray(m["poses"], dtype=np.float64)
             w, h, dw, dh, fps = int(m["w"]), int(m["h"]), int(m["dw"]), int(m["dh"]), float(m["fps"])
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - any malformed metadata field is the same bad file
             raise InputFileError(self.path, f"malformed metadata ({type(exc).__name__}: {exc})", "metadata") from None
         if poses.ndim != 2 or poses.shape[1] != 7 or not np.all(np.isfinite(poses)):
             raise InputFileError(self.path, f"poses must be finite (N, 7), got {poses.shape}", "metadata.poses")
@@ -176,7 +176,7 @@ class R3DReader:
     def _lzfse(self, name: str, dtype, shape) -> np.ndarray:
         try:
             raw = lzfse.decompress(self._read(name))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - the LZFSE decoder fails in many ways on damaged bytes
             raise InputFileError(self.path, f"LZFSE decoding failed ({exc})", name) from None
         arr = np.frombuffer(raw, dtype)
         if arr.size != shape[0] * shape[1]:

@@ -31,10 +31,17 @@ def check_record(path: Path, d: dict[str, Any]) -> None:
     need(d["gender"] in GENDERS, f"gender must be one of {GENDERS}, got {d['gender']!r}")
     need(isinstance(d["name"], str) and isinstance(d["emdb1"], bool) and isinstance(d["emdb2"], bool),
          "name must be a str, emdb1/emdb2 bools")
-    arrays = {("good_frames_mask",): ((n,), np.bool_), ("camera", "intrinsics"): ((3, 3), None),
-              ("camera", "extrinsics"): ((n, 4, 4), None), ("smpl", "poses_root"): ((n, 3), None),
-              ("smpl", "poses_body"): ((n, 69), None), ("smpl", "trans"): ((n, 3), None), ("smpl", "betas"): ((10,), None),
-              ("kp2d",): ((n, 24, 2), None), ("bboxes", "bboxes"): ((n, 4), None)}
+    arrays = {
+        ("good_frames_mask",): ((n,), np.bool_),
+        ("camera", "intrinsics"): ((3, 3), None),
+        ("camera", "extrinsics"): ((n, 4, 4), None),
+        ("smpl", "poses_root"): ((n, 3), None),
+        ("smpl", "poses_body"): ((n, 69), None),
+        ("smpl", "trans"): ((n, 3), None),
+        ("smpl", "betas"): ((10,), None),
+        ("kp2d",): ((n, 24, 2), None),
+        ("bboxes", "bboxes"): ((n, 4), None),
+    }
     for keys, (shape, dtype) in arrays.items():
         a = d
         for k in keys:

@@ -40,7 +40,7 @@ def read_studio_cameras(path: str | os.PathLike) -> list[StudioCamera]:
                              int(c["width"]), int(c["height"])) for c in doc["cameras"]]
     except FileNotFoundError:
         raise InputFileError(path, "file not found") from None
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - any malformed field is the same bad file
         raise InputFileError(path, f"malformed studio calibration ({type(exc).__name__}: {exc})") from None
     for c in cams:
         if c.K.shape != (3, 3) or c.T_cam_world.shape != (4, 4):
@@ -67,7 +67,7 @@ def read_mesh(path: str | os.PathLike) -> trimesh.Trimesh:
         raise InputFileError(path, "file not found")
     try:
         mesh = trimesh.load(path, file_type=path.suffix[1:], force="mesh", process=False)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:  # noqa: BLE001 - trimesh's parsers fail in many ways on a bad mesh
         raise InputFileError(path, f"cannot parse mesh ({type(exc).__name__}: {exc})") from None
     if len(mesh.vertices) == 0 or len(mesh.faces) == 0:
         raise InputFileError(path, "mesh has no vertices or faces")

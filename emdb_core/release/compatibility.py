@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from emdb_core.ingest.naming import NamingError, check_sequence, check_subject, sequence_key
+from emdb_core.ingest.layout import NamingError, check_sequence, check_subject, sequence_key
 from emdb_core.io.emdb_pickle import F32
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.release_reader import load_sequence

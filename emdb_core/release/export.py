@@ -15,9 +15,9 @@ import numpy as np
 
 from emdb_core.atomic import atomic_directory, atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
-from emdb_core.evaluation.smpl_sequence import SmplSequence
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.camera import project
-from emdb_core.ingest.naming import sequence_key
+from emdb_core.ingest.layout import sequence_key
 from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 from emdb_core.render.overlay import overlay_body, write_side_by_side_video
@@ -26,8 +26,18 @@ BATCH = 128
 STAGING = ".staging"  # under the release root, beside the subject folders
 
 
-def release_record(name: str, seq: SmplSequence, joints_world: np.ndarray, K: np.ndarray, T_cam_world: np.ndarray,
-                   size: tuple[int, int], good: np.ndarray, bboxes: np.ndarray, emdb1: bool, emdb2: bool) -> dict[str, Any]:
+def release_record(
+    name: str,
+    seq: SmplSequence,
+    joints_world: np.ndarray,
+    K: np.ndarray,
+    T_cam_world: np.ndarray,
+    size: tuple[int, int],
+    good: np.ndarray,
+    bboxes: np.ndarray,
+    emdb1: bool,
+    emdb2: bool,
+) -> dict[str, Any]:
     """The release dict of a world-frame fit; ``kp2d`` are its joints (T, 24, 3) projected with the
     phone's camera; ``size`` is (width, height)."""
     if seq.frame != "world" or seq.betas.ndim != 1:

@@ -14,7 +14,9 @@ def code_version() -> str:
     """``{package version}+g{commit}`` (``.dirty`` with uncommitted changes) in a git checkout,
     the package version alone elsewhere."""
     def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "-C", str(REPO), *args], capture_output=True, text=True, check=True
+        ).stdout.strip()
 
     try:
         commit, changes = git("rev-parse", "--short=12", "HEAD"), git("status", "--porcelain", "--untracked-files=no")

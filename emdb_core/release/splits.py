@@ -68,7 +68,9 @@ def choose_splits(features: list[SequenceFeatures], cfg: SplitConfig = SplitConf
     """One row per sequence: its features, ``difficulty`` (NaN for studio sequences), ``emdb1``,
     ``emdb2`` and ``reason``."""
     cand = [f for f in features if f.location != STUDIO]
-    X = np.array([[getattr(f, k) for k in DIFFICULTY_FEATURES] for f in cand]).reshape(len(cand), len(DIFFICULTY_FEATURES))
+    X = np.array([[getattr(f, k) for k in DIFFICULTY_FEATURES] for f in cand]).reshape(
+        len(cand), len(DIFFICULTY_FEATURES)
+    )
     sd = X.std(0) if len(cand) else np.ones(len(DIFFICULTY_FEATURES))
     z = (X - X.mean(0)) / np.where(sd > 0, sd, 1.0) if len(cand) else X
     difficulty = dict(zip([f.name for f in cand], z.mean(1) if len(cand) else []))

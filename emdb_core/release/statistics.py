@@ -53,7 +53,9 @@ def statistics_markdown(infos: list[SequenceInfo], stats: dict) -> str:
     for key, title in (("per_location", "location (paper: MVS 15.5 %, indoor 12.7 %, outdoor 71.8 %)"),
                        ("per_gender", "gender (paper: female 55.4 %, male 44.6 % of frames)")):
         lines += [f"| {title} | sequences | frames | % of frames |", "|---|---|---|---|"]
-        lines += [f"| {k} | {v['sequences']} | {v['frames']} | {v['percent_frames']:.1f} |" for k, v in stats[key].items()]
+        lines += [
+            f"| {k} | {v['sequences']} | {v['frames']} | {v['percent_frames']:.1f} |" for k, v in stats[key].items()
+        ]
         lines.append("")
     L = stats["length_s"]
     lines += ["| length [s] | min | 1st quartile | median | 3rd quartile | max |", "|---|---|---|---|---|---|",

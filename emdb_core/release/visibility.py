@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from emdb_core.ingest import layout
 from emdb_core.io.images import read_mask
 
 MIN_VISIBLE_FRACTION = 3e-4  # of the image area: 23 px at 320x240, 622 px at 1920x1080
@@ -22,7 +23,7 @@ def mask_visibility(mask_dir: Path, n_frames: int, shape: tuple[int, int],
     counts = np.zeros(n_frames, np.int64)
     threshold = max(1, int(round(min_visible_fraction * shape[0] * shape[1])))
     for i in range(n_frames):
-        ys, xs = np.nonzero(read_mask(mask_dir / f"{i:05d}.png", shape))
+        ys, xs = np.nonzero(read_mask(mask_dir / layout.mask_name(i), shape))
         counts[i] = len(xs)
         if len(xs):
             boxes[i] = [xs.min(), ys.min(), xs.max(), ys.max()]

@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from emdb_core.geometry.camera import project
+
 _CELLS = 8  # 6x6 data + 1-cell black border on each side
 _MARGIN = 1  # white cells around the black square
 
@@ -42,7 +44,7 @@ def render_tags(image: np.ndarray, tags: list[tuple[int, np.ndarray]], K: np.nda
             continue
         drawn.append((T[2, 3], tag_id, p))
     for _, tag_id, p in sorted(drawn, key=lambda x: -x[0]):
-        uv = (p[:, :2] / p[:, 2:3]) * [K[0, 0], K[1, 1]] + K[:2, 2]
+        uv = project(K, p)
         bmp = tag_bitmap(tag_id)
         s = bmp.shape[0]
         src = np.array([[-0.5, -0.5], [s - 0.5, -0.5], [s - 0.5, s - 0.5], [-0.5, s - 0.5]], np.float32)

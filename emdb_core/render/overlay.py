@@ -79,7 +79,9 @@ def overlay_body(rgb: np.ndarray, vertices_cam: np.ndarray, faces: np.ndarray, K
         solid = cv2.morphologyEx(covered.astype(np.float32), cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))  # pinholes
         weight = alpha * cv2.warpAffine(solid, to_layer, size, flags=flags)
         crop = np.ascontiguousarray(out[y0:y1, x0:x1])
-        out[y0:y1, x0:x1] = cv2.blendLinear(crop, cv2.warpAffine(colour, to_layer, size, flags=flags), 1.0 - weight, weight)
+        out[y0:y1, x0:x1] = cv2.blendLinear(
+            crop, cv2.warpAffine(colour, to_layer, size, flags=flags), 1.0 - weight, weight
+        )
     if keypoints_px is not None:
         radius = max(2, round(max(H, W) / 200))
         kp = np.asarray(keypoints_px, dtype=np.float64)

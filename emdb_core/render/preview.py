@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from emdb_core.ingest import layout
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.images import read_mask, write_image
 from emdb_core.io.openpose import frame_name, read_openpose_frame
@@ -17,20 +18,20 @@ from emdb_core.io.record3d import R3DReader
 
 def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
     """RGB | depth | mask panel (H, 3W, 3) of ``frame``; keypoints drawn, GT kp2d as circles."""
-    r3d = R3DReader(seq_dir / "phone.r3d")
+    r3d = R3DReader(seq_dir / layout.PHONE_R3D)
     rgb = r3d.rgb(frame).copy()
     H, W = rgb.shape[:2]
     if gt_pkl is not None:
         for x, y in read_emdb_pickle(gt_pkl)["kp2d"][frame]:
             cv2.circle(rgb, (int(round(x)), int(round(y))), 3, (255, 255, 0), 1, cv2.LINE_AA)
-    for person in read_openpose_frame(seq_dir / "keypoints" / frame_name(frame)):
+    for person in read_openpose_frame(seq_dir / layout.KEYPOINTS_DIR / frame_name(frame)):
         for x, y, c in person:
             if c > 0:
                 cv2.drawMarker(rgb, (int(round(x)), int(round(y))), (255, 0, 0), cv2.MARKER_CROSS, 5, 1)
     depth = r3d.depth(frame)
     d = cv2.resize(depth, (W, H), interpolation=cv2.INTER_NEAREST)
     d_img = cv2.applyColorMap((np.clip(d / 5.0, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_VIRIDIS)[..., ::-1]
-    mask = read_mask(seq_dir / "masks" / f"{frame:05d}.png")
+    mask = read_mask(seq_dir / layout.MASKS_DIR / layout.mask_name(frame))
     m_img = np.repeat((mask * 255).astype(np.uint8)[..., None], 3, axis=2)
     return np.concatenate([rgb, d_img, m_img], axis=1)
 

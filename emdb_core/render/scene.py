@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from emdb_core.body.skeleton import JOINT
+from emdb_core.geometry.camera import pixel_rays
 from emdb_core.geometry.mesh import vertex_normals
 from emdb_core.render.rasterizer import rasterize
 
@@ -71,7 +72,7 @@ def render_view(vertices_world: np.ndarray, faces: np.ndarray, vertex_colour: np
     p_cam = vertices_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     frags = rasterize(p_cam, faces, K, width, height)
     u, v = np.meshgrid(np.arange(width), np.arange(height))
-    rays_cam = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1).reshape(-1, 3)
+    rays_cam = pixel_rays(K, u, v).reshape(-1, 3)
     R_world_cam = T_cam_world[:3, :3].T
     c_world = -R_world_cam @ T_cam_world[:3, 3]
     t_bg, col_bg = env.trace(c_world, rays_cam @ R_world_cam.T)
@@ -100,6 +101,8 @@ def body_colours(weights: np.ndarray, rest_vertices: np.ndarray, rng: np.random.
     col[np.isin(part, FEET_PARTS)] = [0.12, 0.12, 0.14]
     hair = (part == JOINT["head"]) & (rest_vertices[:, 1] > rest_vertices[:, 1].max() - 0.07)
     col[hair] = [0.2, 0.13, 0.08]
-    stripes = np.isin(part, [JOINT[n] for n in ("spine1", "spine2", "spine3")]) & (np.sin(rest_vertices[:, 1] * 60) > 0.3)
+    stripes = np.isin(part, [JOINT[n] for n in ("spine1", "spine2", "spine3")]) & (
+        np.sin(rest_vertices[:, 1] * 60) > 0.3
+    )
     col[stripes] *= 0.6
     return col

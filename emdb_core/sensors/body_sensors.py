@@ -35,5 +35,7 @@ class BodySensors:
         """Sensor and source poses (B, S+1, 3)/(B, S+1, 3, 3) in the body's world frame for offsets
         ``v_offset`` (S+1, 3) or (B, S+1, 3) [m] and ``Q_offset`` (S+1, 3, 3) or (B, S+1, 3, 3)."""
         p, R = self.anchor_frames(poses_root, poses_body, trans, betas)
-        as_t = lambda x: torch.as_tensor(x, dtype=p.dtype, device=p.device)  # noqa: E731
+        def as_t(x):
+            return torch.as_tensor(x, dtype=p.dtype, device=p.device)
+
         return apply_offsets(p, R, as_t(v_offset), as_t(Q_offset))

@@ -64,15 +64,9 @@ def apply_offsets(p_anchor: torch.Tensor, R_anchor: torch.Tensor, v_offset: torc
     return p, R_anchor @ Q_offset
 
 
-def remove_offsets(p_sensor: torch.Tensor, R_sensor: torch.Tensor, v_offset: torch.Tensor,
-                   Q_offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse of :func:`apply_offsets`: anchor pose from a sensor pose."""
-    R_anchor = R_sensor @ Q_offset.transpose(-1, -2)
-    p_anchor = p_sensor - torch.einsum("...ij,...j->...i", R_anchor, v_offset.expand_as(p_sensor))
-    return p_anchor, R_anchor
-
-
-def to_frame(p: torch.Tensor, R: torch.Tensor, p_ref: torch.Tensor, R_ref: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def to_frame(
+    p: torch.Tensor, R: torch.Tensor, p_ref: torch.Tensor, R_ref: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Express poses (p (..., S, 3), R (..., S, 3, 3)) relative to a reference pose (..., 3)/(..., 3, 3),
     e.g. world sensors -> EM-local (relative to the source)."""
     Rt = R_ref.transpose(-1, -2)

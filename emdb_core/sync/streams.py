@@ -7,7 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from emdb_core.ingest import layout
 from emdb_core.ingest.keypoints import SubjectKeypoints, select_subject
+from emdb_core.io.artefacts import require
 from emdb_core.io.audio import read_wav
 from emdb_core.io.em_log import read_em_log
 from emdb_core.io.images import read_mask
@@ -19,37 +21,69 @@ from emdb_core.sync.resample import SyncedEM, resample_to_frames
 
 @dataclass
 class SyncedStreams:
-    """Clock sync, EM at the video frames and the subject's OpenPose keypoints per frame."""
+    """The sync artefact of one sequence: ``em``, the EM-local sensor poses at the video frames;
+    ``keypoints_2d`` (T, 25, 3) the subject's OpenPose keypoints (x, y [px], confidence) per frame;
+    the clock offset (EM minus phone) [s], the clap's times on each clock [s] and the sync's
+    confidence (the weaker detection's peak/noise ratio)."""
+
+    em: SyncedEM
+    keypoints_2d: np.ndarray
+    clock_offset_s: float
+    clap_audio_s: float
+    clap_em_s: float
+    clap_confidence: float
+
+    KEYS = ("frame_times_s", "p_em", "R_em", "q_em_wxyz", "valid", "sensor_names", "clock_offset_s", "clap_audio_s",
+            "clap_em_s", "clap_confidence", "keypoints_2d")
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Flat arrays for an ``.npz`` artefact (:meth:`from_arrays` reads them back)."""
+        return {"frame_times_s": self.em.frame_times_s, "p_em": self.em.p, "R_em": self.em.R,
+                "q_em_wxyz": self.em.q_wxyz, "valid": self.em.valid, "sensor_names": np.asarray(self.em.sensor_names),
+                "clock_offset_s": np.float64(self.clock_offset_s), "clap_audio_s": np.float64(self.clap_audio_s),
+                "clap_em_s": np.float64(self.clap_em_s), "clap_confidence": np.float64(self.clap_confidence),
+                "keypoints_2d": self.keypoints_2d}
+
+    @classmethod
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> SyncedStreams:
+        require(a, cls.KEYS)
+        em = SyncedEM(a["frame_times_s"], a["p_em"], a["R_em"], a["q_em_wxyz"], a["valid"].astype(bool),
+                      [str(n) for n in a["sensor_names"]])
+        return cls(em, a["keypoints_2d"].astype(np.float64), float(a["clock_offset_s"]), float(a["clap_audio_s"]),
+                   float(a["clap_em_s"]), float(a["clap_confidence"]))
+
+
+@dataclass
+class SequenceSync:
+    """The sync of one sequence with what found it: the clap detections (``sync``), the EM at the
+    video frames, the phone's ``fps`` and the keypoint selection's counts."""
 
     sync: ClockSync
     em: SyncedEM
     fps: float
     keypoints: SubjectKeypoints
 
-    def arrays(self) -> dict[str, np.ndarray]:
-        """Flat arrays for an ``.npz`` artefact."""
-        return {"frame_times_s": self.em.frame_times_s, "p_em": self.em.p, "R_em": self.em.R,
-                "q_em_wxyz": self.em.q_wxyz, "valid": self.em.valid, "sensor_names": np.asarray(self.em.sensor_names),
-                "clock_offset_s": np.float64(self.sync.offset_s), "clap_audio_s": np.float64(self.sync.audio.time_s),
-                "clap_em_s": np.float64(self.sync.em.time_s), "clap_confidence": np.float64(self.sync.confidence),
-                "keypoints_2d": self.keypoints.keypoints}
+    def streams(self) -> SyncedStreams:
+        """What is stored and what the fits read."""
+        return SyncedStreams(self.em, self.keypoints.keypoints, self.sync.offset_s, self.sync.audio.time_s,
+                             self.sync.em.time_s, self.sync.confidence)
 
 
-def sync_sequence(seq_dir: Path, max_gap_s: float = 0.1) -> SyncedStreams:
+def sync_sequence(seq_dir: Path, max_gap_s: float = 0.1) -> SequenceSync:
     """Clock offset (clap), EM at the video frame times and the subject's keypoints of a raw
     sequence folder."""
-    r3d = R3DReader(seq_dir / "phone.r3d")
-    audio, rate = read_wav(seq_dir / "audio.wav")
-    log = read_em_log(seq_dir / "em.parquet")
-    sync = clock_offset(audio, rate, log, audio_name=str(seq_dir / "audio.wav"))
+    r3d = R3DReader(seq_dir / layout.PHONE_R3D)
+    audio, rate = read_wav(seq_dir / layout.AUDIO_WAV)
+    log = read_em_log(seq_dir / layout.EM_LOG)
+    sync = clock_offset(audio, rate, log, audio_name=str(seq_dir / layout.AUDIO_WAV))
     frames = np.arange(r3d.n_frames) / r3d.meta.fps
     shape = (r3d.meta.height, r3d.meta.width)
-    keypoints = select_subject(read_openpose_folder(seq_dir / "keypoints", r3d.n_frames),
-                               lambda i: read_mask(seq_dir / "masks" / f"{i:05d}.png", shape))
-    return SyncedStreams(sync, resample_to_frames(log, sync.offset_s, frames, max_gap_s), r3d.meta.fps, keypoints)
+    keypoints = select_subject(read_openpose_folder(seq_dir / layout.KEYPOINTS_DIR, r3d.n_frames),
+                               lambda i: read_mask(seq_dir / layout.MASKS_DIR / layout.mask_name(i), shape))
+    return SequenceSync(sync, resample_to_frames(log, sync.offset_s, frames, max_gap_s), r3d.meta.fps, keypoints)
 
 
-def clap_signals(streams: SyncedStreams, half_window_s: float = 0.4) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+def clap_signals(streams: SequenceSync, half_window_s: float = 0.4) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
     """(phone time [s], audio envelope) and (phone time [s], EM wrist kink score) within
     ``half_window_s`` of the clap, the EM shifted by the clock offset: they align when it is right."""
     a, e = streams.sync.audio, streams.sync.em

@@ -19,6 +19,7 @@ import numpy as np
 from emdb_core.atomic import atomic_write_json
 from emdb_core.geometry.camera import cv_to_gl_pose, invert_rigid, rigid
 from emdb_core.geometry.rotations import aa_to_matrix, look_at, matrix_to_quat_wxyz, random_rotation
+from emdb_core.ingest import layout
 from emdb_core.io.em_log import write_em_log
 from emdb_core.io.images import write_image
 from emdb_core.io.studio import StudioCamera, write_studio_cameras
@@ -110,12 +111,12 @@ def write_rig_recording(root: Path, gt_root: Path, cams: list[StudioCamera], sec
     T_all = np.concatenate([T_sensor, T_source[:, None]], axis=1)
     log = em_log_from_world(T_all[..., :3, 3], T_all[..., :3, :3], t + RIG_EM_TIME_OF_FRAME0_S,
                             [f"tagged_{i}" for i in range(1, n_obj)], noise.override(em_loss_enter=0.0), hardware, rng)
-    write_em_log(root / "em.parquet", log)
-    write_studio_cameras(root / "cameras.json", cams)
+    write_em_log(root / layout.EM_LOG, log)
+    write_studio_cameras(root / layout.CAMERAS_JSON, cams)
     images = TagImageWriter(root / "images", cams, rng)
     for i in range(n):
         images.write(i, [(o, T_tag[i, o]) for o in range(n_obj)])
-    atomic_write_json(root / "meta.json", {
+    atomic_write_json(root / layout.META_JSON, {
         "fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
         "tag_ids": {"source": SOURCE_TAG_ID, **{f"tagged_{o}": o for o in range(1, n_obj)}},
         "em_time_of_frame0_s": RIG_EM_TIME_OF_FRAME0_S, "sync": "LTC timecode: EM samples at the frame times"})
@@ -142,11 +143,18 @@ def write_phone_tag_recording(root: Path, gt_path: Path, cams: list[StudioCamera
     images = TagImageWriter(root / "images", cams, rng)
     for i in range(n):
         images.write(i, [(PHONE_TAG_ID, T_studio_tag[i])])
-    atomic_write_json(root / "arkit_poses.json", {
+    atomic_write_json(root / layout.ARKIT_POSES_JSON, {
         "convention": "Record3D: [qx, qy, qz, qw, tx, ty, tz] camera-to-world, ARKit frame (y up, -z forward)",
         "frame_times_s": t.tolist(),
         "poses": np.concatenate([q[:, 1:], q[:, :1], poses_gl[:, :3, 3]], axis=1).tolist()})
-    atomic_write_json(root / "meta.json", {"fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
+    atomic_write_json(root / layout.META_JSON, {"fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
                                            "phone_tag_id": PHONE_TAG_ID, "sync": "LTC timecode"})
-    atomic_write_json(gt_path, {"T_arkit_studio": T_arkit_studio.tolist(), "R_phone_to_tag": R_o.tolist(),
-                                "t_phone_to_tag": t_o.tolist(), "T_studio_phone_cv": T_studio_phone.reshape(n, 16).tolist()})
+    atomic_write_json(
+        gt_path,
+        {
+            "T_arkit_studio": T_arkit_studio.tolist(),
+            "R_phone_to_tag": R_o.tolist(),
+            "t_phone_to_tag": t_o.tolist(),
+            "T_studio_phone_cv": T_studio_phone.reshape(n, 16).tolist(),
+        },
+    )

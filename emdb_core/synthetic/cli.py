@@ -36,8 +36,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each sequence")
     ap.add_argument("--resolution", type=_resolution, default=(320, 240), help="phone RGB WIDTHxHEIGHT")
     ap.add_argument("--seed", type=int, default=0, help="random seed of the whole capture")
-    ap.add_argument("--profile", default="paper", choices=sorted(PROFILES),
-                    help="noise profile: paper (physical EM errors, model mismatch), white (the old white EM noise), clean")
+    ap.add_argument(
+        "--profile",
+        default="paper",
+        choices=sorted(PROFILES),
+        help="noise profile: paper (physical EM errors, model mismatch), white (the old white EM noise), clean",
+    )
     ap.add_argument("--motion", type=Path, nargs="+", default=[], metavar="PATH",
                     help="recorded motion files or folders (AMASS .npz, EMDB .pkl): one sequence per file, its full "
                          "length after the 2.1 s preamble, instead of the procedural activities (--subjects, "
@@ -53,13 +57,26 @@ def main(argv: list[str] | None = None) -> None:
     a = ap.parse_args(argv)
     if a.subjects < 1 or a.sequences < 1 or a.seconds < 4.0:
         ap.error("need >= 1 subject, >= 1 sequence and >= 4 s (T-pose and clap come first)")
-    cfg = SimConfig(out=a.out, gt_out=a.gt_out or a.out.parent / "ground_truth", subjects=a.subjects,
-                    sequences=a.sequences, seconds=a.seconds, width=a.resolution[0], height=a.resolution[1],
-                    seed=a.seed, profile=a.profile, studio_cameras=a.studio_cameras, studio_fps=a.studio_fps, calibration_fps=a.calibration_fps,
-                    apriltag_seconds=a.apriltag_seconds, studio_sequences=a.studio_sequences, motions=a.motion,
-                    overrides=dict(a.set))
+    cfg = SimConfig(
+        out=a.out,
+        gt_out=a.gt_out or a.out.parent / "ground_truth",
+        subjects=a.subjects,
+        sequences=a.sequences,
+        seconds=a.seconds,
+        width=a.resolution[0],
+        height=a.resolution[1],
+        seed=a.seed,
+        profile=a.profile,
+        studio_cameras=a.studio_cameras,
+        studio_fps=a.studio_fps,
+        calibration_fps=a.calibration_fps,
+        apriltag_seconds=a.apriltag_seconds,
+        studio_sequences=a.studio_sequences,
+        motions=a.motion,
+        overrides=dict(a.set),
+    )
     try:
-        cfg.noise  # validate profile, overrides and motion files before writing anything
+        _ = cfg.noise  # validate profile, overrides and motion files before writing anything
         plan = cfg.plan()
     except (ValueError, InputFileError) as exc:
         ap.exit(2, f"emdb-simulate: error: {exc}\n")

@@ -45,7 +45,7 @@ class EMHardware:
     bias_r: np.ndarray
 
     @classmethod
-    def draw(cls, noise: NoiseProfile, rng: np.random.Generator, n: int = MAX_SENSORS) -> "EMHardware":
+    def draw(cls, noise: NoiseProfile, rng: np.random.Generator, n: int = MAX_SENSORS) -> EMHardware:
         return cls(rng.normal(0, noise.em_bias_m / np.sqrt(3), (n, 3)),
                    rng.normal(0, np.radians(noise.em_bias_deg) / np.sqrt(3), (n, 3)))
 

@@ -62,7 +62,7 @@ class Person:
 
     @classmethod
     def draw(cls, rest_vertices: np.ndarray, lbs_weights: np.ndarray, noise: NoiseProfile,
-             rng: np.random.Generator) -> "Person":
+             rng: np.random.Generator) -> Person:
         """One person on the subject's rest mesh ``rest_vertices`` (V, 3) [m] with SMPL skinning
         weights ``lbs_weights`` (V, 24)."""
         surface = SmoothField.draw(rng, 3, 1, noise.body_surface_length_m, 1.0)(rest_vertices)[:, 0]

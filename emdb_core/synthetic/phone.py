@@ -42,7 +42,9 @@ def arkit_estimate(T_true: np.ndarray, fps: float, noise: NoiseProfile, rng: np.
     n = len(T_true)
     k = np.hanning(9)
     k /= np.sqrt((k ** 2).sum())
-    smooth = lambda x: np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, x)  # noqa: E731
+    def smooth(x):
+        return np.apply_along_axis(lambda c: np.convolve(c, k, mode="same"), 0, x)
+
     dp = smooth(rng.normal(0, noise.arkit_pos_sigma_m / np.sqrt(3), (n, 3)))
     drift = np.cumsum(rng.normal(0, noise.arkit_drift_m_per_s / np.sqrt(fps), (n, 3)), axis=0)
     dr = smooth(rng.normal(0, np.radians(noise.arkit_rot_sigma_deg) / np.sqrt(3), (n, 3)))
@@ -62,7 +64,9 @@ def lidar_depth(depth_full: np.ndarray, mask: np.ndarray, dw: int, dh: int, nois
     d = d * (1 + rng.normal(0, noise.depth_rel_sigma, d.shape))
     conf = np.full(d.shape, 2, np.uint8)
     conf[edges | (d > 4.0)] = 1
-    holes = cv2.dilate((rng.random(d.shape) < noise.depth_hole_fraction).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    holes = (
+        cv2.dilate((rng.random(d.shape) < noise.depth_hole_fraction).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    )
     invalid = holes | ~np.isfinite(d) | (d > 5.0)
     d[invalid] = 0.0
     conf[invalid] = 0

@@ -49,7 +49,7 @@ class NoiseProfile:
     registration_sigma_deg: float = 0.5
     scan_noise_m: float = 0.002
 
-    def override(self, **kwargs: float) -> "NoiseProfile":
+    def override(self, **kwargs: float) -> NoiseProfile:
         known = {f.name for f in fields(self)}
         bad = set(kwargs) - known
         if bad:

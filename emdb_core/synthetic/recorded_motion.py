@@ -31,8 +31,16 @@ from scipy.spatial.transform import Rotation
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
-from emdb_core.synthetic.motion import (ACTIVITIES, BLEND_S, BLEND_START_S, MotionFrames, ProceduralMotion, fade_in,
-                                        foot_height, slerp_aa)
+from emdb_core.synthetic.motion import (
+    ACTIVITIES,
+    BLEND_S,
+    BLEND_START_S,
+    MotionFrames,
+    ProceduralMotion,
+    fade_in,
+    foot_height,
+    slerp_aa,
+)
 from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.subject import body_track, make_subject
 
@@ -60,7 +68,7 @@ class RecordedMotion:
     def seconds(self) -> float:
         return (len(self.poses) - 1) / self.fps
 
-    def placed(self, model: BodyModel) -> "RecordedMotion":
+    def placed(self, model: BodyModel) -> RecordedMotion:
         """The motion in y-up world coordinates, turned about the vertical so its first frame faces +z,
         moved so its first root position is at x = z = 0, with the feet's 5th-percentile lowest
         height at y = 0 (``model`` gives the rest pelvis the root turns about)."""
@@ -191,7 +199,7 @@ def read_motion(path: str | Path) -> RecordedMotion:
         try:
             with np.load(path, allow_pickle=False) as z:
                 data = {k: z[k] for k in z.files}
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:  # noqa: BLE001 - numpy's zip and format readers fail in many ways on a bad file
             raise InputFileError(path, f"cannot read .npz ({type(exc).__name__}: {exc})") from None
     elif path.suffix == ".pkl":
         data = read_emdb_pickle(path)

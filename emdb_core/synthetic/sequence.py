@@ -10,6 +10,7 @@ import numpy as np
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import numpy_forward
 from emdb_core.geometry.camera import cv_to_gl_pose, intrinsics, invert_rigid, project
+from emdb_core.ingest import layout
 from emdb_core.io.audio import write_wav
 from emdb_core.io.em_log import write_em_log
 from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
@@ -19,8 +20,14 @@ from emdb_core.render.scene import Environment, body_colours, render_view
 from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.em_stream import em_log_from_world, sensor_poses
 from emdb_core.synthetic.motion import CLAP_S
-from emdb_core.synthetic.phone import (AUDIO_RATE_HZ, arkit_estimate, clap_audio, lidar_depth, phone_trajectory,
-                                       write_keypoints)
+from emdb_core.synthetic.phone import (
+    AUDIO_RATE_HZ,
+    arkit_estimate,
+    clap_audio,
+    lidar_depth,
+    phone_trajectory,
+    write_keypoints,
+)
 from emdb_core.synthetic.profiles import NoiseProfile
 from emdb_core.synthetic.subject import MotionSource, Subject, body_track
 
@@ -42,7 +49,7 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, motion: Mot
     phase = rng.uniform(0, 1.0 / noise.em_rate_hz) if noise.em_random_phase else 0.0
     t_em_phone = np.arange(-EM_MARGIN_S, seconds + EM_MARGIN_S, 1.0 / noise.em_rate_hz) + phase
     p_w, R_w = sensor_poses(subject, body_track(subject, motion, t_em_phone, START_XZ, ground_y), noise, rng)
-    write_em_log(seq / "em.parquet", em_log_from_world(p_w, R_w, t_em_phone + clock_offset, subject.sensors.names,
+    write_em_log(seq / layout.EM_LOG, em_log_from_world(p_w, R_w, t_em_phone + clock_offset, subject.sensors.names,
                                                        noise, hardware, rng))
     T_world_cam = phone_trajectory(track.trans, t, rng)
     T_arkit = arkit_estimate(T_world_cam, fps, noise, rng)
@@ -51,24 +58,26 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, motion: Mot
     dw, dh = min(width, 256), min(height, 192)
     body = numpy_forward(subject.model, track.poses_root, track.poses_body, track.trans, subject.betas)
     env = Environment(ground_y, START_XZ, seed=seed % 97)
-    colours = body_colours(subject.model.smpl.lbs_weights.cpu().numpy(), subject.model.rest_vertices(subject.betas), rng)
+    colours = body_colours(
+        subject.model.smpl.lbs_weights.cpu().numpy(), subject.model.rest_vertices(subject.betas), rng
+    )
     kp25 = subject.person.keypoints(body["joints"], body["vertices"], body["rot_global"])
     good = np.zeros(n, bool)
     bboxes = np.zeros((n, 4))
-    with R3DWriter(seq / "phone.r3d") as writer:
+    with R3DWriter(seq / layout.PHONE_R3D) as writer:
         for i in range(n):
             dressed = subject.person.clothed(body["vertices"][i], subject.model.faces, t[i])
             view = render_view(dressed, subject.model.faces, colours, env, K, T_cam_world[i], width, height)
             writer.add(view.rgb, *lidar_depth(view.depth, view.mask, dw, dh, noise, rng))
-            write_image(seq / "masks" / f"{i:05d}.png", view.mask.astype(np.uint8) * 255)
+            write_image(seq / layout.MASKS_DIR / layout.mask_name(i), view.mask.astype(np.uint8) * 255)
             ys, xs = np.nonzero(view.mask)
             if len(xs) > 20:
                 good[i] = True
                 bboxes[i] = [xs.min(), ys.min(), xs.max(), ys.max()]
-            write_keypoints(seq / "keypoints", i, kp25[i], T_cam_world[i], K, width, height, noise, rng)
+            write_keypoints(seq / layout.KEYPOINTS_DIR, i, kp25[i], T_cam_world[i], K, width, height, noise, rng)
         writer.close(R3DMeta(K, width, height, dw, dh, fps, cv_to_gl_pose(T_arkit)))
-    write_wav(seq / "audio.wav", clap_audio(seconds, CLAP_S, noise, rng), AUDIO_RATE_HZ)
-    atomic_write_json(seq / "meta.json", {"subject": subject.name, "sequence": name, "activity": activity,
+    write_wav(seq / layout.AUDIO_WAV, clap_audio(seconds, CLAP_S, noise, rng), AUDIO_RATE_HZ)
+    atomic_write_json(seq / layout.META_JSON, {"subject": subject.name, "sequence": name, "activity": activity,
                                           "location": location, "fps": fps, "n_frames": n})
     kp2d = project(K, np.einsum("nij,nkj->nki", T_cam_world[:, :3, :3], body["joints"]) + T_cam_world[:, None, :3, 3])
     write_emdb_pickle(gt / f"{subject.name}_{name}_data.pkl", emdb_record(

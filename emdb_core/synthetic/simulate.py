@@ -30,7 +30,8 @@ import numpy as np
 
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import BodyModel
-from emdb_core.ingest.naming import sequence_folder
+from emdb_core.ingest import layout
+from emdb_core.ingest.layout import sequence_folder
 from emdb_core.synthetic.apriltag_recordings import studio_cameras, write_phone_tag_recording, write_rig_recording
 from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.motion import BLEND_START_S, ProceduralMotion
@@ -79,7 +80,7 @@ class SimConfig:
             raise ValueError(f"unknown profile {self.profile!r}; known: {sorted(PROFILES)}")
         return PROFILES[self.profile].override(**self.overrides)
 
-    def plan(self) -> list["PlannedSubject"]:
+    def plan(self) -> list[PlannedSubject]:
         """Subjects and their sequences: N × M procedural ones, or one per recorded motion (read and
         checked here, before anything is written); each subject's first ``studio_sequences`` are
         studio sequences."""
@@ -100,10 +101,24 @@ class SimConfig:
                     lengths = self.sequence_seconds or (self.seconds,)
                     seqs.append((activity, activity, activity, lengths[(k * self.sequences + s) % len(lengths)]))
                 subjects.append(("male" if k % 2 == 0 else "female", None, seqs))
-        return [PlannedSubject(f"P{k}", gender, betas, [
-            PlannedSequence(sequence_folder(s, label), motion, activity, "MVS" if s < self.studio_sequences else "outdoor",
-                            seconds) for s, (label, motion, activity, seconds) in enumerate(seqs)])
-            for k, (gender, betas, seqs) in enumerate(subjects)]
+        return [
+            PlannedSubject(
+                f"P{k}",
+                gender,
+                betas,
+                [
+                    PlannedSequence(
+                        sequence_folder(s, label),
+                        motion,
+                        activity,
+                        "MVS" if s < self.studio_sequences else "outdoor",
+                        seconds,
+                    )
+                    for s, (label, motion, activity, seconds) in enumerate(seqs)
+                ],
+            )
+            for k, (gender, betas, seqs) in enumerate(subjects)
+        ]
 
 
 @dataclass
@@ -132,8 +147,16 @@ def simulate(cfg: SimConfig) -> Iterator[str]:
     models = {g: BodyModel(g) for g in sorted({p.gender for p in plan})}
     cams = studio_cameras(cfg.studio_cameras, cfg.studio_width, cfg.studio_height)
     hardware = EMHardware.draw(noise, np.random.default_rng([cfg.seed, 3]))
-    rig = write_rig_recording(cfg.out / "rig" / "apriltag_recording", cfg.gt_out / "rig", cams, cfg.apriltag_seconds,
-                              cfg.studio_fps, noise, hardware, np.random.default_rng([cfg.seed, 1]))
+    rig = write_rig_recording(
+        cfg.out / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR,
+        cfg.gt_out / layout.RIG_DIR,
+        cams,
+        cfg.apriltag_seconds,
+        cfg.studio_fps,
+        noise,
+        hardware,
+        np.random.default_rng([cfg.seed, 1]),
+    )
     yield "rig apriltag recording"
     for k, planned in enumerate(plan):
         model = models[planned.gender]
@@ -141,12 +164,22 @@ def simulate(cfg: SimConfig) -> Iterator[str]:
                                SOURCE_V_OFFSET_M, planned.betas)
         base, gt = cfg.out / subject.name, cfg.gt_out / subject.name
         rng = np.random.default_rng([cfg.seed, k, 1])
-        atomic_write_json(base / "subject.json", {"name": subject.name, "gender": subject.gender,
+        atomic_write_json(base / layout.SUBJECT_JSON, {"name": subject.name, "gender": subject.gender,
                                                   "sensor_names": subject.sensors.names})
-        write_scan(base / "studio", subject, cams, noise, rng)
-        write_calibration(base / "calibration", gt / "calibration_truth.json", subject, cams, rig, cfg.calibration_seconds,
-                          cfg.calibration_fps, noise, hardware, rng)
-        write_phone_tag_recording(base / "phone_tag", gt / "phone_tag_truth.json", cams, cfg.apriltag_seconds,
+        write_scan(base / layout.STUDIO_DIR, subject, cams, noise, rng)
+        write_calibration(
+            base / layout.CALIBRATION_DIR,
+            gt / "calibration_truth.json",
+            subject,
+            cams,
+            rig,
+            cfg.calibration_seconds,
+            cfg.calibration_fps,
+            noise,
+            hardware,
+            rng,
+        )
+        write_phone_tag_recording(base / layout.PHONE_TAG_DIR, gt / "phone_tag_truth.json", cams, cfg.apriltag_seconds,
                                   cfg.studio_fps, noise, rng)
         atomic_write_json(gt / "truth.json", {
             "gender": subject.gender, "betas": subject.betas.tolist(), "sensor_names": subject.sensors.names,

@@ -25,7 +25,7 @@ class SmoothField:
 
     @classmethod
     def draw(cls, rng: np.random.Generator, dim: int, components: int, length_m: float, rms: float,
-             n_features: int = 256) -> "SmoothField":
+             n_features: int = 256) -> SmoothField:
         """One field with ``components`` outputs, each of spatial RMS ``rms``, length scale ``length_m``."""
         if length_m <= 0 or rms < 0:
             raise ValueError(f"a smooth field needs length_m > 0 and rms >= 0, got {length_m}, {rms}")

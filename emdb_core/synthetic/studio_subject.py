@@ -10,9 +10,10 @@ import trimesh
 
 from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import numpy_forward
-from emdb_core.geometry.mesh import vertex_normals
 from emdb_core.geometry.camera import invert_rigid, project, rigid
+from emdb_core.geometry.mesh import vertex_normals
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa
+from emdb_core.ingest import layout
 from emdb_core.io.em_log import write_em_log
 from emdb_core.io.openpose import write_openpose_frame
 from emdb_core.io.studio import StudioCamera, write_mesh, write_studio_cameras
@@ -41,13 +42,15 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
     normals = vertex_normals(v, subject.model.faces)
     cloth = 0.004 + 0.002 * np.sin(v[:, 1] * 9)
     v_scan = v + normals * cloth[:, None] + rng.normal(0, noise.scan_noise_m, v.shape)
-    write_mesh(folder / "scan.ply", *trimesh.remesh.subdivide(v_scan, subject.model.faces))
-    write_studio_cameras(folder / "cameras.json", cams)
+    write_mesh(folder / layout.SCAN_PLY, *trimesh.remesh.subdivide(v_scan, subject.model.faces))
+    write_studio_cameras(folder / layout.CAMERAS_JSON, cams)
     kp3d = subject.person.keypoints(out["joints"] + lift, out["vertices"] + lift, out["rot_global"])[0]
     for cam in cams:
         p_cam = kp3d @ cam.T_cam_world[:3, :3].T + cam.T_cam_world[:3, 3]
         uv = project(cam.K, p_cam) + rng.normal(0, noise.kp_pixel_sigma, (25, 2))
-        write_openpose_frame(folder / "scan_keypoints" / cam.name, 0, [np.concatenate([uv, np.full((25, 1), 0.9)], 1)])
+        write_openpose_frame(
+            folder / layout.SCAN_KEYPOINTS_DIR / cam.name, 0, [np.concatenate([uv, np.full((25, 1), 0.9)], 1)]
+        )
 
 
 def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[StudioCamera], rig: RigTruth,
@@ -61,7 +64,7 @@ def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[
     p_w, R_w = sensor_poses(subject, track, noise, rng, with_slip=False)
     log = em_log_from_world(p_w, R_w, t + CALIBRATION_EM_TIME_OF_FRAME0_S, subject.sensors.names,
                             noise.override(em_loss_enter=0.0), hardware, rng)
-    write_em_log(folder / "em.parquet", log)
+    write_em_log(folder / layout.EM_LOG, log)
     pose = np.concatenate([track.poses_root, track.poses_body], axis=1).reshape(n, 24, 3)
     jitter = aa_to_matrix(rng.normal(0, np.radians(noise.registration_sigma_deg), (n, 24, 3)))
     pose_reg = matrix_to_aa(jitter @ aa_to_matrix(pose)).reshape(n, 72)
@@ -73,6 +76,6 @@ def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[
         images.write(i, [(SOURCE_TAG_ID, T_tag0[i])])
     atomic_write_json(gt_path, {"poses_root": track.poses_root.tolist(), "poses_body": track.poses_body.tolist(),
                                 "trans": track.trans.tolist(), "T_world_tag0": T_tag0.reshape(n, 16).tolist()})
-    atomic_write_json(folder / "meta.json", {"fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
+    atomic_write_json(folder / layout.META_JSON, {"fps": fps, "n_frames": n, "tag_size_m": TAG_SIZE_M,
                                              "em_time_of_frame0_s": CALIBRATION_EM_TIME_OF_FRAME0_S,
                                              "source_tag_id": SOURCE_TAG_ID, "sync": "LTC timecode"})

@@ -4,10 +4,11 @@ merged with a linear cross-fade over each overlap (rotations through sign-aligne
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.rotations import aa_to_matrix, matrix_to_aa, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 
@@ -23,7 +24,7 @@ def chunk_ranges(n_frames: int, chunk_frames: int, overlap: int) -> list[tuple[i
     return [(int(s), int(s) + chunk_frames) for s in starts]
 
 
-def merge_chunks(parts: list[tuple[int, BodyFit]], n_frames: int) -> BodyFit:
+def merge_chunks(parts: list[tuple[int, SmplSequence]], n_frames: int) -> SmplSequence:
     """One fit of ``n_frames`` from chunk fits (start frame, fit), cross-faded where they overlap.
     Per-frame energies are merged the same way; stats are summed."""
     parts = sorted(parts, key=lambda p: p[0])
@@ -59,5 +60,12 @@ def merge_chunks(parts: list[tuple[int, BodyFit]], n_frames: int) -> BodyFit:
         raise ValueError(f"the chunks leave frames {np.nonzero(weight <= 0)[0][:10].tolist()} uncovered")
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
     aa = matrix_to_aa(quat_wxyz_to_matrix(quat))
-    return BodyFit(aa[:, 0], aa[:, 1:].reshape(n_frames, 69), trans / weight[:, None], parts[0][1].betas, parts[0][1].frame,
-                   {k: v / weight for k, v in energies.items()}, stats)
+    first = parts[0][1]
+    return replace(
+        first,
+        poses_root=aa[:, 0],
+        poses_body=aa[:, 1:].reshape(n_frames, 69),
+        trans=trans / weight[:, None],
+        energies={k: v / weight for k, v in energies.items()},
+        stats=stats,
+    )

@@ -62,12 +62,14 @@ class Stage3Config:
         if self.max_width < 0:
             raise ValueError(f"max_width must be 0 (as recorded) or positive, got {self.max_width}")
         if self.chunk_overlap * 2 >= self.chunk_frames:
-            raise ValueError(f"chunk_overlap {self.chunk_overlap} must be below half of chunk_frames {self.chunk_frames}")
+            raise ValueError(
+                f"chunk_overlap {self.chunk_overlap} must be below half of chunk_frames {self.chunk_frames}"
+            )
         if min(self.rays_per_frame, self.frames_per_batch, self.coarse_samples, self.fine_samples, self.inner_samples,
                self.outer_samples, self.epochs) < 1:
             raise ValueError("rays, frames per batch, samples and epochs must be positive")
 
-    def with_overrides(self, **kwargs: object) -> "Stage3Config":
+    def with_overrides(self, **kwargs: object) -> Stage3Config:
         unknown = set(kwargs) - set(self.__dataclass_fields__)
         if unknown:
             raise ValueError(f"unknown stage 3 settings {sorted(unknown)}")
@@ -83,11 +85,32 @@ class Stage3Config:
 # the jitter before smoothing by more than 16 %; this one costs least for 12 %.
 PRESETS = {
     "full": Stage3Config(),
-    "cpu": Stage3Config(max_width=320, rays_per_frame=384, frames_per_batch=4, person_ray_fraction=0.75, coarse_samples=12,
-                        fine_samples=12, inner_samples=8, outer_samples=4, eikonal_points=256, width=64, depth=3,
-                        background_width=48, frequencies=4, sdf_grid=96, init_beta_m=0.01, residual_m=0.04, epochs=14,
-                        lr=2e-3, pose_lr=5e-3, milestones=(8, 11), pose_warmup_epochs=3, chunk_frames=160, chunk_overlap=10,
-                        eval_frames=8),
+    "cpu": Stage3Config(
+        max_width=320,
+        rays_per_frame=384,
+        frames_per_batch=4,
+        person_ray_fraction=0.75,
+        coarse_samples=12,
+        fine_samples=12,
+        inner_samples=8,
+        outer_samples=4,
+        eikonal_points=256,
+        width=64,
+        depth=3,
+        background_width=48,
+        frequencies=4,
+        sdf_grid=96,
+        init_beta_m=0.01,
+        residual_m=0.04,
+        epochs=14,
+        lr=2e-3,
+        pose_lr=5e-3,
+        milestones=(8, 11),
+        pose_warmup_epochs=3,
+        chunk_frames=160,
+        chunk_overlap=10,
+        eval_frames=8,
+    ),
 }
 
 

@@ -20,7 +20,6 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 
-
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
     """(…, D) → (…, D (1 + 2 F)): x, sin(2^k π x), cos(2^k π x) for k < F."""
     scales = (2.0 ** torch.arange(frequencies, device=x.device, dtype=x.dtype)) * torch.pi
@@ -81,7 +80,9 @@ class SdfGrid(nn.Module):
         """SDF (…) at points (…, 3)."""
         inside = torch.maximum(torch.minimum(x, self.hi), self.lo)
         u = (2 * (inside - self.lo) / (self.hi - self.lo) - 1).reshape(1, -1, 1, 1, 3)
-        d = F.grid_sample(self.values, u, mode="bilinear", padding_mode="border", align_corners=True).reshape(x.shape[:-1])
+        d = F.grid_sample(self.values, u, mode="bilinear", padding_mode="border", align_corners=True).reshape(
+            x.shape[:-1]
+        )
         return d + torch.sqrt(((x - inside) ** 2).sum(-1) + 1e-12) - 1e-6  # differentiable at 0
 
 

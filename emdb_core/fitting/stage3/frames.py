@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import torch
 
-from emdb_core.geometry.camera import gl_to_cv_pose
+from emdb_core.geometry.camera import gl_to_cv_pose, pixel_rays
+from emdb_core.ingest import layout
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.images import read_mask
 from emdb_core.io.record3d import R3DReader
@@ -29,7 +30,9 @@ class Frames:
     K: np.ndarray
     T_world_cam: np.ndarray
     frame_ids: np.ndarray
-    _regions: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = field(default_factory=dict, init=False, repr=False)
+    _regions: dict[int, tuple[np.ndarray, tuple[int, int, int, int]]] = field(
+        default_factory=dict, init=False, repr=False
+    )
 
     @property
     def size(self) -> tuple[int, int]:
@@ -43,11 +46,12 @@ class Frames:
         W, H = self.size
         pixels = np.arange(W * H) if pixels is None else np.asarray(pixels)
         u, v = pixels % W, pixels // W
-        d_cam = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones(len(u))], -1)
-        d_world = d_cam @ self.T_world_cam[i, :3, :3].T
+        d_world = pixel_rays(self.K, u, v) @ self.T_world_cam[i, :3, :3].T
         d_world /= np.linalg.norm(d_world, axis=1, keepdims=True)
         o = np.broadcast_to(self.T_world_cam[i, :3, 3], d_world.shape)
-        as_t = lambda x: torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)  # noqa: E731
+        def as_t(x):
+            return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
+
         return as_t(o), as_t(d_world)
 
     def sample_pixels(self, i: int, n: int, person_fraction: float, rng: np.random.Generator) -> np.ndarray:
@@ -92,16 +96,16 @@ def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
 def load_frames(seq_dir: Path, start: int, stop: int, max_width: int = 0) -> Frames:
     """Frames [start, stop) of the raw sequence ``seq_dir`` (``phone.r3d`` and ``masks/``), shrunk
     to at most ``max_width`` pixels wide (0: as recorded)."""
-    r3d = R3DReader(seq_dir / "phone.r3d")
+    r3d = R3DReader(seq_dir / layout.PHONE_R3D)
     if not 0 <= start < stop <= r3d.n_frames:
-        raise InputFileError(seq_dir / "phone.r3d", f"frames [{start}, {stop}) requested, {r3d.n_frames} recorded")
+        raise InputFileError(seq_dir / layout.PHONE_R3D, f"frames [{start}, {stop}) requested, {r3d.n_frames} recorded")
     W, H = r3d.meta.width, r3d.meta.height
     scale = min(max_width / W, 1.0) if max_width else 1.0
     size = (max(int(round(W * scale)), 8), max(int(round(H * scale)), 8))
     rgb, mask = [], []
     for i in range(start, stop):
         rgb.append(cv2.resize(r3d.rgb(i), size, interpolation=cv2.INTER_AREA).astype(np.float32) / 255)
-        m = read_mask(seq_dir / "masks" / f"{i:05d}.png", (H, W)).astype(np.float32)
+        m = read_mask(seq_dir / layout.MASKS_DIR / layout.mask_name(i), (H, W)).astype(np.float32)
         mask.append(cv2.resize(m, size, interpolation=cv2.INTER_AREA) >= 0.5)
     T_world_cam = gl_to_cv_pose(r3d.meta.T_world_cam_gl)[start:stop]
     return Frames(np.stack(rgb), np.stack(mask), scaled_intrinsics(r3d.meta.K, size[0] / W), T_world_cam,

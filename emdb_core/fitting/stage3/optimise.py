@@ -1,12 +1,10 @@
 """E_S3 over one chunk of frames: the human and background fields and the SMPL parameters Ω of
-every frame optimised jointly with Adam (paper eq. E_S3):
+every frame optimised jointly with Adam (paper eq. E_S3; the terms in
+:mod:`emdb_core.fitting.stage3.terms`):
 
     E_S3 = λ_rgb E_rgb + λ_eik E_eik + E_dec + E_reg
-    E_rgb = mean |C(r) − Ĉ(r)|                    (L1 on pixel colour, per channel)
-    E_eik = mean (‖∇d(x)‖ − 1)²                   (at random human samples, world frame)
-    E_dec = λ_mask BCE(O(r), mask(r)) + λ_bce mean H(O(r))   (human opacity O vs the person mask;
-                                                  V2A's binary term, H the binary entropy)
-    E_reg = λ_reg ‖θ − θ^S2‖² + λ_trans ‖t − t^S2‖²  (per frame, mean over the frames of a step)
+
+E_reg is per frame, averaged over the frames of a step.
 
 The output is Ω^S3 of the chunk, the loss curves per epoch, the silhouette IoU of stage 2's mesh,
 stage 3's mesh and stage 3's rendered human against the mask on evenly spaced frames, and a
@@ -22,19 +20,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.profiler import record_function
 
 from emdb_core.body.model import BodyModel
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.stage3.config import Stage3Config
 from emdb_core.fitting.stage3.fields import BackgroundField, HumanField, SdfGrid
 from emdb_core.fitting.stage3.frames import Frames, load_frames
 from emdb_core.fitting.stage3.rendering import Rendered, render, sdf_gradients
 from emdb_core.fitting.stage3.silhouettes import iou, mesh_masks
 from emdb_core.fitting.stage3.skinning import PosedFrames, Skinning
+from emdb_core.fitting.stage3.terms import e_dec, e_eik, e_reg, e_rgb
 
-TERMS = ("rgb", "eik", "mask", "bce", "reg", "total")
+TERMS = ("rgb", "eik", "dec", "reg", "total")  # the weighted terms of E_S3 (paper names), and their sum
 MAX_SKIPPED = 3  # steps with a non-finite loss or gradient a chunk may skip (or 1 %) before it fails
 STEP_LABEL = "stage3.step"  # profiler label of one Adam step; its parts are labelled "stage3.<part>"
 SCENE_MARGIN_M = 2.5
@@ -49,7 +47,7 @@ class ChunkResult:
 
     start: int
     stop: int
-    fit: BodyFit
+    fit: SmplSequence
     curves: dict[str, np.ndarray]
     eval_frames: np.ndarray
     iou_stage2: np.ndarray
@@ -67,16 +65,26 @@ class ChunkResult:
         return out
 
     @classmethod
-    def from_arrays(cls, a: dict[str, np.ndarray]) -> "ChunkResult":
+    def from_arrays(cls, a: dict[str, np.ndarray]) -> ChunkResult:
         start, stop = (int(x) for x in a["range"])
-        return cls(start, stop, BodyFit.from_arrays(a), {k[6:]: a[k] for k in a if k.startswith("curve_")},
-                   a["eval_frames"], a["iou_stage2"], a["iou_mesh"], a["iou_render"], a["preview"], int(a["preview_frame"]))
+        return cls(
+            start,
+            stop,
+            SmplSequence.from_arrays(a),
+            {k[6:]: a[k] for k in a if k.startswith("curve_")},
+            a["eval_frames"],
+            a["iou_stage2"],
+            a["iou_mesh"],
+            a["iou_render"],
+            a["preview"],
+            int(a["preview_frame"]),
+        )
 
 
 class _Scene(torch.nn.Module):
     """Everything E_S3 optimises for one chunk."""
 
-    def __init__(self, model: BodyModel, stage2: BodyFit, frames: Frames, cfg: Stage3Config) -> None:
+    def __init__(self, model: BodyModel, stage2: SmplSequence, frames: Frames, cfg: Stage3Config) -> None:
         super().__init__()
         self.skin = Skinning(model, stage2.betas)
         self.human = HumanField(SdfGrid(self.skin.rest.cpu().numpy(), model.faces, cfg.sdf_grid), cfg.width, cfg.depth,
@@ -97,10 +105,9 @@ class _Scene(torch.nn.Module):
         omega = self.omega(idx)
         return self.skin.transforms(omega[:, :3], omega[:, 3:72], omega[:, 72:])
 
-    def regulariser(self, idx: torch.Tensor, cfg: Stage3Config) -> torch.Tensor:
-        """E_reg per frame (len(idx),)."""
-        change = (self.omega(idx) - self.omega_s2[idx]) ** 2
-        return cfg.lambda_reg * change[:, :72].sum(1) + cfg.lambda_trans * change[:, 72:].sum(1)
+    def e_reg(self, idx: torch.Tensor, cfg: Stage3Config) -> torch.Tensor:
+        """E_reg per frame (len(idx),) of chunk frames ``idx``."""
+        return e_reg(self.omega(idx), self.omega_s2[idx], cfg.lambda_reg, cfg.lambda_trans)
 
 
 def _render(scene: _Scene, frames: PosedFrames, f: torch.Tensor, o: torch.Tensor, d: torch.Tensor, cfg: Stage3Config,
@@ -145,15 +152,12 @@ def _step_losses(scene: _Scene, frames: Frames, idx: np.ndarray, cfg: Stage3Conf
     if len(out.samples):
         with record_function("stage3.eikonal"):
             pick = torch.randperm(len(out.samples), generator=generator, device=device)[:cfg.eikonal_points * len(idx)]
-            g = sdf_gradients(scene.human, posed, out.samples[pick], out.sample_frames[pick])
-            eik = cfg.lambda_eik * ((g.norm(dim=-1) - 1) ** 2).mean()
+            eik = cfg.lambda_eik * e_eik(sdf_gradients(scene.human, posed, out.samples[pick], out.sample_frames[pick]))
     else:
         eik = torch.zeros((), device=device)
-    terms = {"rgb": cfg.lambda_rgb * (out.rgb - torch.cat(target)).abs().mean(),
-             "eik": eik,
-             "mask": cfg.lambda_mask * F.binary_cross_entropy(opacity, torch.cat(mask)),
-             "bce": cfg.lambda_bce * -(opacity * opacity.log() + (1 - opacity) * (1 - opacity).log()).mean(),
-             "reg": scene.regulariser(torch.as_tensor(idx, device=device), cfg).mean()}
+    terms = {"rgb": cfg.lambda_rgb * e_rgb(out.rgb, torch.cat(target)), "eik": eik,
+             "dec": e_dec(opacity, torch.cat(mask), cfg.lambda_mask, cfg.lambda_bce),
+             "reg": scene.e_reg(torch.as_tensor(idx, device=device), cfg).mean()}
     terms["total"] = sum(terms.values())
     return terms
 
@@ -173,7 +177,7 @@ def _preview(frames: Frames, i: int, out: Rendered) -> np.ndarray:
     return (img.numpy() * 255).round().astype(np.uint8)
 
 
-def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop: int, cfg: Stage3Config,
+def fit_chunk(model: BodyModel, stage2: SmplSequence, seq_dir: Path, start: int, stop: int, cfg: Stage3Config,
               log: Callable[[str], None] = lambda _: None) -> ChunkResult:
     """Minimise E_S3 on frames [start, stop) of the raw sequence ``seq_dir``, initialised with the
     world-frame ``stage2`` fit of the whole sequence."""
@@ -190,9 +194,13 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
     mask_t = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(len(frames.frame_ids), -1)
     networks = [*scene.human.parameters(), *scene.background.parameters()]
     optimisers = [torch.optim.Adam(networks, lr=cfg.lr), torch.optim.SparseAdam([scene.omega.weight], lr=cfg.pose_lr)]
-    halvings = lambda epoch: 0.5 ** sum(epoch >= m for m in cfg.milestones)  # noqa: E731
-    schedules = [torch.optim.lr_scheduler.LambdaLR(optimisers[0], halvings),
-                 torch.optim.lr_scheduler.LambdaLR(optimisers[1], lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs))]
+    def halvings(epoch):
+        return 0.5 ** sum(epoch >= m for m in cfg.milestones)
+
+    schedules = [
+        torch.optim.lr_scheduler.LambdaLR(optimisers[0], halvings),
+        torch.optim.lr_scheduler.LambdaLR(optimisers[1], lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs)),
+    ]
     n = len(frames.frame_ids)
     curves = {k: np.zeros(cfg.epochs) for k in TERMS}
     steps = skipped = 0
@@ -209,11 +217,15 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
                     terms["total"].backward()
                 if not _finite(terms["total"], optimisers):
                     skipped += 1
-                    log(f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}: step {steps + 1} has a non-finite loss or "
-                        f"gradient; skipped ({skipped} so far)")
+                    log(
+                        f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}: step {steps + 1} has a non-finite "
+                        f"loss or gradient; skipped ({skipped} so far)"
+                    )
                     if skipped > max(MAX_SKIPPED, steps // 100):
-                        raise FloatingPointError(f"{seq_dir}: stage 3 on frames [{start}, {stop}) diverged: {skipped} of "
-                                                 f"{steps + 1} steps had non-finite losses or gradients")
+                        raise FloatingPointError(
+                            f"{seq_dir}: stage 3 on frames [{start}, {stop}) diverged: {skipped} of "
+                            f"{steps + 1} steps had non-finite losses or gradients"
+                        )
                 else:
                     with record_function("stage3.adam"):
                         for optimiser in optimisers:
@@ -231,20 +243,34 @@ def fit_chunk(model: BodyModel, stage2: BodyFit, seq_dir: Path, start: int, stop
     scene.eval()
     result = _evaluate(model, stage2, scene, frames, cfg, start, stop, curves)
     seconds = time.perf_counter() - began
-    result.fit.stats.update(epochs=cfg.epochs, steps=steps, skipped_steps=skipped, beta_m=float(scene.human.beta.detach()),
-                            seconds=seconds, seconds_per_frame=seconds / n)
+    result.fit.stats.update(
+        epochs=cfg.epochs,
+        steps=steps,
+        skipped_steps=skipped,
+        beta_m=float(scene.human.beta.detach()),
+        seconds=seconds,
+        seconds_per_frame=seconds / n,
+    )
     return result
 
 
-def _evaluate(model: BodyModel, stage2: BodyFit, scene: _Scene, frames: Frames, cfg: Stage3Config, start: int, stop: int,
-              curves: dict[str, np.ndarray]) -> ChunkResult:
+def _evaluate(
+    model: BodyModel,
+    stage2: SmplSequence,
+    scene: _Scene,
+    frames: Frames,
+    cfg: Stage3Config,
+    start: int,
+    stop: int,
+    curves: dict[str, np.ndarray],
+) -> ChunkResult:
     n = stop - start
     idx = torch.arange(n, device=scene.omega_s2.device)
     with torch.no_grad():
-        reg = scene.regulariser(idx, cfg).cpu().numpy().astype(np.float64)
+        reg = scene.e_reg(idx, cfg).cpu().numpy().astype(np.float64)
     omega = scene.omega.weight.detach().cpu().numpy().astype(np.float64)
-    fit = BodyFit(omega[:, :3], omega[:, 3:72], omega[:, 72:], stage2.betas, "world",
-                  {"reg": reg}, {f"final_{k}": float(v[-1]) for k, v in curves.items()})
+    fit = SmplSequence(omega[:, :3], omega[:, 3:72], omega[:, 72:], stage2.betas, stage2.gender, "world",
+                       {"reg": reg}, {f"final_{k}": float(v[-1]) for k, v in curves.items()})
     local = np.unique(np.linspace(0, n - 1, min(cfg.eval_frames, n)).round().astype(int))
     size = frames.size
     m2 = mesh_masks(model, stage2, local + start, frames.K, frames.T_world_cam[local], size)
@@ -257,5 +283,6 @@ def _evaluate(model: BodyModel, stage2: BodyFit, scene: _Scene, frames: Frames, 
         iou_r.append(iou(opacity.reshape(size[1], size[0]) > 0.5, frames.mask[i]))
     mid = n // 2
     preview = _preview(frames, mid, render_frame(scene, frames, mid, cfg))
-    return ChunkResult(start, stop, fit, curves, local + start, np.array(iou2), np.array(iou3), np.array(iou_r), preview,
-                       start + mid)
+    return ChunkResult(
+        start, stop, fit, curves, local + start, np.array(iou2), np.array(iou3), np.array(iou_r), preview, start + mid
+    )

@@ -122,7 +122,9 @@ def human_samples(human: HumanField, frames: PosedFrames, f: torch.Tensor, o: to
             w = a * transmittance(a)[:, :-1]
             t = torch.sort(torch.cat([tc, importance(tc, w, t1, n_fine, generator)], -1), -1).values
     with record_function("stage3.inverse_lbs"):
-        x_c = frames.to_canonical((o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3), f.repeat_interleave(t.shape[1]))
+        x_c = frames.to_canonical(
+            (o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3), f.repeat_interleave(t.shape[1])
+        )
     with record_function("stage3.human_fine"):
         sdf, feature = human.sdf(x_c)
         colour = human.colour(x_c, feature)
@@ -147,7 +149,9 @@ def background_samples(bg: BackgroundField, o: torch.Tensor, d: torch.Tensor, n_
     density, colour = bg.inner_field(o[:, None] + t[..., None] * d[:, None])
     alpha = alphas(density, t, t_exit)
     # R/r, descending; kept from 0, which float32 rounding of the last bin's jitter can reach (r = ∞)
-    s = (1 - stratified(torch.zeros_like(t_exit), torch.ones_like(t_exit), n_outer, generator)).clamp(min=MIN_INVERSE_RADIUS)
+    s = (1 - stratified(torch.zeros_like(t_exit), torch.ones_like(t_exit), n_outer, generator)).clamp(
+        min=MIN_INVERSE_RADIUS
+    )
     r = bg.radius / s
     oc = o[:, None] - bg.centre
     b = (oc * d[:, None]).sum(-1)

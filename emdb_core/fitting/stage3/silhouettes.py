@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from emdb_core.body.model import BodyModel, numpy_forward
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.camera import invert_rigid
 from emdb_core.render.rasterizer import rasterize
 
@@ -17,7 +17,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
-def mesh_masks(model: BodyModel, fit: BodyFit, frames: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
+def mesh_masks(model: BodyModel, fit: SmplSequence, frames: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
                size: tuple[int, int]) -> np.ndarray:
     """Masks (N, H, W) of the fitted mesh of ``frames`` (N,) seen by cameras ``T_world_cam`` (N, 4, 4)
     with intrinsics K at ``size`` (width, height)."""

@@ -45,7 +45,7 @@ class Skinning(torch.nn.Module):
         M = torch.einsum("vj,bjrc->bvrc", self.weights[vertex_ids], A)
         return torch.einsum("bvrc,vc->bvr", M[..., :3, :3], self.rest[vertex_ids]) + M[..., :3, 3]
 
-    def frames(self, A: torch.Tensor) -> "PosedFrames":
+    def frames(self, A: torch.Tensor) -> PosedFrames:
         """Frames posed by transforms A (B, 24, 4, 4), ready for inverse LBS."""
         return PosedFrames(self, A)
 
@@ -63,7 +63,9 @@ class PosedFrames:
         cluster = skin.cluster[None, :, None].expand(B, -1, 3)
         self.centres = torch.zeros(B, k, 3, device=A.device).scatter_add_(1, cluster, self.anchors) / count
         spread = (self.anchors - self.centres.gather(1, cluster)).norm(dim=-1)
-        self.radii = torch.zeros(B, k, device=A.device).scatter_reduce_(1, skin.cluster[None].expand(B, -1), spread, "amax")
+        self.radii = torch.zeros(B, k, device=A.device).scatter_reduce_(
+            1, skin.cluster[None].expand(B, -1), spread, "amax"
+        )
         on_cpu = A.device.type == "cpu"
         self.trees = [cKDTree(a) for a in self.anchors.cpu().numpy()] if on_cpu else None
 

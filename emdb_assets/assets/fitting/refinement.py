@@ -7,13 +7,14 @@ inputs like the other fits; the stage 3 preset follows the device (``Stage3Resou
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import EAGER, sequence_paths
-from emdb_assets.assets.fitting import FIT_ASSETS, fit_pictures, smoothed_fit
+from emdb_assets.assets.fitting.stages import FIT_ASSETS, fit_pictures, smoothed_fit
+from emdb_assets.automation import EAGER
 from emdb_assets.fit_checks import SILHOUETTE, check_outputs, fit_check_specs, fit_checks, silhouette_check
 from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions
+from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
-from emdb_core.fitting.result import BodyFit
+from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.optimise import TERMS, ChunkResult, fit_chunk
 from emdb_core.io.images import encode_image
@@ -28,7 +29,7 @@ CHECK_OUTS = [spec.get_python_identifier() for spec in CHECKS]  # the graph's ou
 
 @dg.op(out=dg.DynamicOut(dict, io_manager_key="step_io_manager"))
 def stage3_plan(context: dg.OpExecutionContext, stage3: Stage3Resource, body_model: BodyModelResource,
-                stage2_fit: BodyFit):
+                stage2_fit: SmplSequence):
     """One dynamic output per chunk of frames: {"range": [start, stop)}."""
     cfg = stage3.config(body_model.device)
     ranges = chunk_ranges(stage2_fit.n_frames, cfg.chunk_frames, cfg.chunk_overlap)
@@ -39,12 +40,12 @@ def stage3_plan(context: dg.OpExecutionContext, stage3: Stage3Resource, body_mod
 
 @dg.op(out=dg.Out(dict, io_manager_key="step_io_manager"))
 def stage3_chunk(context: dg.OpExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                 stage3: Stage3Resource, chunk: dict, stage2_fit: BodyFit, subject_shape: dict) -> dict:
+                 stage3: Stage3Resource, chunk: dict, stage2_fit: SmplSequence) -> dict:
     """E_S3 on one chunk (its own networks), initialised with stage 2."""
     start, stop = (int(x) for x in chunk["range"])
     cfg = stage3.config(body_model.device)
     raw = sequence_paths(roots, context.partition_key)["raw"]
-    result = fit_chunk(body_model.load(str(subject_shape["gender"])), stage2_fit, raw, start, stop, cfg, context.log.info)
+    result = fit_chunk(body_model.load(stage2_fit.gender), stage2_fit, raw, start, stop, cfg, context.log.info)
     context.log.info(f"chunk [{start}, {stop}) done in {result.fit.stats['seconds']:.0f} s; IoU stage 2 mesh "
                      f"{result.iou_stage2.mean():.3f}, stage 3 mesh {result.iou_mesh.mean():.3f}, "
                      f"rendered {result.iou_render.mean():.3f}")
@@ -62,7 +63,7 @@ def _curves_png(results: list[ChunkResult]) -> bytes:
 
 @dg.op(out={"result": dg.Out(), **{name: dg.Out(is_required=False) for name in CHECK_OUTS}})
 def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: Stage3Resource,
-                 body_model: BodyModelResource, chunks: list[dict], stage2_fit: BodyFit, subject_shape: dict):
+                 body_model: BodyModelResource, chunks: list[dict], stage2_fit: SmplSequence):
     """The chunks cross-faded into one fit of the sequence, with the preset, the IoU of every
     evaluated frame, the loss curves and the middle chunk's rendered frame in the metadata, and
     the fit's checks (:mod:`emdb_assets.fit_checks`, with stage 3's silhouette against stage 2's)."""
@@ -73,7 +74,7 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     preview = results[len(results) // 2]
     rows = [[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
             zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))]
-    model = body_model.load(str(subject_shape["gender"]))
+    model = body_model.load(fit.gender)
     checks = fit_checks(roots, context.partition_key, NAME, fit, "stage3", model,
                         extra={SILHOUETTE: silhouette_check(ious["iou_stage2"], ious["iou_mesh"])})
     check_results, failed = check_outputs(NAME, checks)
@@ -89,23 +90,23 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     yield from check_results
 
 
-@dg.graph_asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
-                check_specs=CHECKS)
-def stage3_fit(stage2_fit, subject_shape):
+@dg.graph_asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions, automation_condition=EAGER,
+                check_specs=CHECKS)  # 3: the fit carries its gender
+def stage3_fit(stage2_fit):
     """Ω^S3: the neural implicit human and background fitted to the phone's RGB frames and person
     masks jointly with the SMPL poses, chunk by chunk (one step each), merged. Follows the body
     model through stage 2 (a graph asset takes no plain dependencies)."""
-    fits = stage3_plan(stage2_fit).map(lambda chunk: stage3_chunk(chunk, stage2_fit, subject_shape))
-    merged = stage3_merge(fits.collect(), stage2_fit, subject_shape)
+    fits = stage3_plan(stage2_fit).map(lambda chunk: stage3_chunk(chunk, stage2_fit))
+    merged = stage3_merge(fits.collect(), stage2_fit)
     return {"result": merged.result, **{name: getattr(merged, name) for name in CHECK_OUTS}}
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER,
-          check_specs=fit_check_specs("emp_fit", world=True))
+@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
+          check_specs=fit_check_specs("emp_fit", world=True))  # 2: the fit carries its gender
 def emp_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-            stage3_fit: BodyFit, subject_shape: dict):
+            stage3_fit: SmplSequence):
     """The final EMP fit: stage 3 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    return smoothed_fit(context, roots, body_model, stage3_fit, str(subject_shape["gender"]))
+    return smoothed_fit(context, roots, body_model, stage3_fit)
 
 
 REFINEMENT_ASSETS = [stage3_fit, emp_fit]

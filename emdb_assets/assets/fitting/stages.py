@@ -1,6 +1,6 @@
 """Fitting assets per sequence: stage 1 (EM-local), stage 2 in the world and its two ablations
 (by default on the studio sequences only, the ones Table 1 evaluates), and the smoothed stage 2.
-Each fit is a :class:`~emdb_core.fitting.result.BodyFit` stored as ``.npz`` by the array IO
+Each fit is a :class:`~emdb_core.body.sequence.SmplSequence` stored as ``.npz`` by the array IO
 manager; the synced streams, the subject's shape and skin-to-sensor offsets and stage 1 come in as
 inputs.
 """
@@ -8,23 +8,26 @@ inputs.
 import dagster as dg
 import numpy as np
 
-from emdb_assets.artefacts import EAGER, location, sequence_paths
-from emdb_assets.assets.sources import body_model_files
+from emdb_assets.assets.raw import body_model_files
+from emdb_assets.automation import EAGER
 from emdb_assets.fit_checks import FAILED_KEY, check_outputs, fit_check_specs, fit_checks
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.metadata import markdown_table, overlay_md, png_md
 from emdb_assets.partitions import sequence_partitions
+from emdb_assets.paths import location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.calibration.shape import SubjectShape
+from emdb_core.calibration.skin_offsets import SkinOffsets
 from emdb_core.fitting.checks import Check
 from emdb_core.fitting.inputs import DEPTH_POINTS, sequence_inputs
-from emdb_core.fitting.result import BodyFit
 from emdb_core.fitting.smoothing import smooth_fit
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.fitting.stage2 import Stage2Config, ablation, fit_stage2
 from emdb_core.render.plots import line_plot_png
 from emdb_core.sensors.body_sensors import BodySensors
-
+from emdb_core.sync.streams import SyncedStreams
 
 
 class FitConfig(dg.Config):
@@ -37,7 +40,7 @@ class FitConfig(dg.Config):
     ablations_outside_studio: bool = False
 
 
-def _fit_metadata(fit: BodyFit, title: str) -> dict:
+def _fit_metadata(fit: SmplSequence, title: str) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms (fits with energies)."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
     frames = np.arange(fit.n_frames)
@@ -51,8 +54,15 @@ def _fit_metadata(fit: BodyFit, title: str) -> dict:
     return meta
 
 
-def checked_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, fit: BodyFit, stage: str, model: BodyModel,
-                metadata: dict, points: tuple[np.ndarray, np.ndarray] | None = None) -> dg.MaterializeResult[BodyFit]:
+def checked_fit(
+    context: dg.AssetExecutionContext,
+    roots: CaptureRoots,
+    fit: SmplSequence,
+    stage: str,
+    model: BodyModel,
+    metadata: dict,
+    points: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dg.MaterializeResult[SmplSequence]:
     """A fit asset's result: the fit, its metadata with the body model, and its checks
     (:mod:`emdb_assets.fit_checks`; ``points`` the depth points the fit loaded, if any)."""
     name = context.asset_key.to_user_string()
@@ -60,8 +70,16 @@ def checked_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, fit: Bod
     results, failed = check_outputs(name, checks)
     if failed[FAILED_KEY] != "none":
         context.log.error(f"{name} {context.partition_key}: blocking checks failed: {failed[FAILED_KEY]}")
-    return dg.MaterializeResult(value=fit, metadata={**metadata, **fit_pictures(roots, context.partition_key, fit, model),
-                                                     "body_model": model.describe(), **failed}, check_results=results)
+    return dg.MaterializeResult(
+        value=fit,
+        metadata={
+            **metadata,
+            **fit_pictures(roots, context.partition_key, fit, model),
+            "body_model": model.describe(),
+            **failed,
+        },
+        check_results=results,
+    )
 
 
 def not_fitted(roots: CaptureRoots, key: str, name: str, reason: str) -> dg.MaterializeResult:
@@ -69,22 +87,25 @@ def not_fitted(roots: CaptureRoots, key: str, name: str, reason: str) -> dg.Mate
     no artefact (an earlier one is removed, so nothing evaluates it), every check not evaluated."""
     artefact_path(roots.outputs, name, key, "sequence", "npz").unlink(missing_ok=True)
     figures = {"evaluated": f"no: not fitted ({reason})"}
-    results, failed = check_outputs(name, {spec.name: Check(True, figures) for spec in fit_check_specs(name, world=True)})
+    results, failed = check_outputs(
+        name, {spec.name: Check(True, figures) for spec in fit_check_specs(name, world=True)}
+    )
     return dg.MaterializeResult(metadata={"fitted": f"no: {reason}", **failed}, check_results=results)
 
 
-def fit_pictures(roots: CaptureRoots, key: str, fit: BodyFit, model: BodyModel) -> dict:
+def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyModel) -> dict:
     """The middle frame's overlay of a finite world-frame fit (an EM-local one has no camera)."""
-    if fit.frame != "world" or not all(np.isfinite(a).all() for a in (fit.poses_root, fit.poses_body, fit.trans)):
+    if fit.frame != "world" or not fit.finite():
         return {}
     return {"overlay": overlay_md(sequence_paths(roots, key)["raw"], model, fit.poses_root, fit.poses_body, fit.trans,
                                   fit.betas)}
 
 
-@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 2: keyframe starts
+@dg.asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions, deps=[body_model_files],
+          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 3: carries its gender
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
-               synced_streams: dict, subject_shape: dict, skin_to_sensor_offsets: dict):
+               synced_streams: SyncedStreams, subject_shape: SubjectShape,
+               skin_to_sensor_offsets: SkinOffsets):
     """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
     raw = sequence_paths(roots, context.partition_key)["raw"]
     inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, max_points=0)  # no depth
@@ -98,14 +119,20 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
-    @dg.asset(name=name, group_name="fitting", code_version="3" if variant == "full" else "4",  # 3/4: 120 spread depth points
-              partitions_def=sequence_partitions,
-              deps=[body_model_files], automation_condition=EAGER, check_specs=fit_check_specs(name, world=True),
-              description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}"
-                          f"{'' if variant == 'full' else ', on studio sequences unless ablations_outside_studio'}).")
+    @dg.asset(
+        name=name,
+        group_name="fitting",
+        code_version="4" if variant == "full" else "5",  # 4/5: carries its gender
+        partitions_def=sequence_partitions,
+        deps=[body_model_files],
+        automation_condition=EAGER,
+        check_specs=fit_check_specs(name, world=True),
+        description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}"
+        f"{'' if variant == 'full' else ', on studio sequences unless ablations_outside_studio'}).",
+    )
     def _stage2(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
-                body_model: BodyModelResource, stage1_fit: BodyFit, synced_streams: dict, subject_shape: dict,
-                skin_to_sensor_offsets: dict):
+                body_model: BodyModelResource, stage1_fit: SmplSequence, synced_streams: SyncedStreams,
+                subject_shape: SubjectShape, skin_to_sensor_offsets: SkinOffsets):
         key = context.partition_key
         if variant != "full" and not config.ablations_outside_studio and location(roots, key) != "MVS":
             return not_fitted(roots, key, name, f"an ablation, fitted only on studio (MVS) sequences (Table 1); "
@@ -127,24 +154,24 @@ stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 
 
 def smoothed_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                 fit: BodyFit, gender: str) -> dg.MaterializeResult[BodyFit]:
+                 fit: SmplSequence) -> dg.MaterializeResult[SmplSequence]:
     """The light Savitzky-Golay smoothing (window 7, order 2) of ``fit``, checked."""
     smoothed = smooth_fit(fit)
     step = np.linalg.norm(np.diff(smoothed.trans, axis=0), axis=1)
     raw_step = np.linalg.norm(np.diff(fit.trans, axis=0), axis=1)
-    return checked_fit(context, roots, smoothed, "smoothed", body_model.load(gender), {
+    return checked_fit(context, roots, smoothed, "smoothed", body_model.load(fit.gender), {
         "frames": smoothed.n_frames,
         "mean_translation_change_mm": 1000 * float(np.abs(smoothed.trans - fit.trans).mean()),
         "frame_to_frame_step_mm_before": 1000 * float(raw_step.mean()),
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, automation_condition=EAGER,
-          check_specs=fit_check_specs("stage2_smoothed", world=True))
+@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
+          check_specs=fit_check_specs("stage2_smoothed", world=True))  # 2: the fit carries its gender
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-                    stage2_fit: BodyFit, subject_shape: dict):
+                    stage2_fit: SmplSequence):
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    return smoothed_fit(context, roots, body_model, stage2_fit, str(subject_shape["gender"]))
+    return smoothed_fit(context, roots, body_model, stage2_fit)
 
 
 FIT_ASSETS = [stage1_fit, *stage2_fits, stage2_smoothed]  # with stage 3 and EMP: refinement.EVALUATED_FITS

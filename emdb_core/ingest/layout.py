@@ -1,4 +1,15 @@
-"""The EMDB naming rule, one for the raw capture, the simulator, the partition keys and the release.
+"""The raw capture's layout: the names of its folders and files, and the EMDB naming rule (one for
+the raw capture, the simulator, the partition keys and the release). The simulator writes this
+layout, the readers and the assets read it::
+
+    <raw>/rig/apriltag_recording/       cameras.json, meta.json, em.parquet, arkit_poses.json, views
+    <raw>/P{k}/subject.json             the subject's gender and body facts
+    <raw>/P{k}/studio/                  cameras.json, scan.ply, scan_keypoints/<camera>/
+    <raw>/P{k}/calibration/             the 3 s skin-to-sensor calibration (cameras.json, em.parquet, ...)
+    <raw>/P{k}/phone_tag/               the phone's Apriltag seen by the studio (phone pose accuracy)
+    <raw>/P{k}/{NN}_{name}/             phone.r3d, audio.wav, em.parquet, meta.json, keypoints/, masks/
+
+Naming rule:
 
 - Subject folders: ``P{k}`` (``P0`` … ``P9`` in EMDB; more digits allowed).
 - Sequence folders: ``{NN}_{name}``, two digits first (``09_outdoor_walk``). The public tools
@@ -14,6 +25,32 @@ and cannot name a folder outside the root it is joined to.
 from __future__ import annotations
 
 import re
+
+# the rig level
+RIG_DIR = "rig"
+APRILTAG_RECORDING_DIR = "apriltag_recording"
+ARKIT_POSES_JSON = "arkit_poses.json"
+# a subject's folder
+SUBJECT_JSON = "subject.json"
+STUDIO_DIR = "studio"
+CALIBRATION_DIR = "calibration"
+PHONE_TAG_DIR = "phone_tag"
+SCAN_PLY = "scan.ply"
+SCAN_KEYPOINTS_DIR = "scan_keypoints"
+# a recording's folder (sequence, calibration, rig)
+CAMERAS_JSON = "cameras.json"
+META_JSON = "meta.json"
+EM_LOG = "em.parquet"
+PHONE_R3D = "phone.r3d"
+AUDIO_WAV = "audio.wav"
+KEYPOINTS_DIR = "keypoints"
+MASKS_DIR = "masks"
+
+
+def mask_name(frame: int) -> str:
+    """The person-mask file of video frame ``frame`` in a sequence's ``masks/``."""
+    return f"{frame:05d}.png"
+
 
 SUBJECT_PATTERN = re.compile(r"P[0-9]{1,3}")
 SEQUENCE_PATTERN = re.compile(r"[0-9]{2}_[A-Za-z0-9][A-Za-z0-9_-]{0,124}")
