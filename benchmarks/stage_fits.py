@@ -70,7 +70,7 @@ def run_mode(args: tuple) -> dict:
     out = data / "outputs" / "P0" / SEQ
     inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / "synced_streams.npz", out / "subject_shape.npz",
                                   out / "skin_to_sensor_offsets.npz")
-    inputs = inputs.clip(0, frames or inputs.n_frames)
+    inputs = inputs.take(slice(0, frames or inputs.n_frames))
     gt = read_emdb_pickle(data / "ground_truth" / "P0" / SEQ / f"P0_{SEQ}_data.pkl")
     sensors = BodySensors(BodyModel(inputs.gender))
     start = time.perf_counter()

@@ -26,6 +26,7 @@ class CaptureRoots(dg.ConfigurableResource):
 
     @property
     def raw(self) -> Path:
+        """The raw capture, laid out as :mod:`emdb_core.ingest.layout` says."""
         return Path(self.raw_root)
 
     @property
@@ -34,6 +35,7 @@ class CaptureRoots(dg.ConfigurableResource):
 
     @property
     def ground_truth(self) -> Path:
+        """The studio reference (MVS; the simulator's ground truth) in the EMDB release layout."""
         return Path(self.ground_truth_root)
 
     @property

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from emdb_core.body.sequence import ModelFor, SmplSequence, pose, world_to_camera
+from emdb_core.body.sequence import ModelFor, Posed, SmplSequence, pose, world_to_camera
 from emdb_core.evaluation.protocols import SequenceMetrics, accuracy_metrics, camera_relative_metrics, global_metrics
 from emdb_core.evaluation.results_table import Results
 
@@ -21,9 +21,11 @@ def reference_sequence(data: dict[str, Any]) -> tuple[SmplSequence, np.ndarray]:
     return seq, np.asarray(data["camera"]["extrinsics"], np.float64)
 
 
-def _good(reference: dict[str, Any], pred: SmplSequence) -> tuple[np.ndarray, SmplSequence, np.ndarray]:
+def _good(reference: dict[str, Any], pred: SmplSequence | None = None) -> tuple[np.ndarray, SmplSequence, np.ndarray]:
+    """The reference's good frames (T,) bool, its sequence and extrinsics on them, after checking
+    that ``pred`` has the reference's frame count."""
     ref, T_cam_world = reference_sequence(reference)
-    if pred.n_frames != ref.n_frames:
+    if pred is not None and pred.n_frames != ref.n_frames:
         raise ValueError(f"{reference['name']}: prediction has {pred.n_frames} frames, reference {ref.n_frames}")
     good = np.asarray(reference["good_frames_mask"], bool)
     return good, ref.select(good), T_cam_world[good]
@@ -41,6 +43,11 @@ def evaluate_camera_relative(reference: dict[str, Any], pred_cam: SmplSequence, 
         pred.trans = np.zeros_like(pred.trans)
     return camera_relative_metrics(reference["name"], pose(pred, model_for),
                                    pose(ref, model_for).transformed(T_cam_world))
+
+
+def _without_translation(posed: Posed, trans: np.ndarray) -> Posed:
+    """The posed bodies with their SMPL translations ``trans`` (T, 3) [m] taken off."""
+    return Posed(posed.joints - trans[:, None], posed.vertices - trans[:, None], posed.rot_global)
 
 
 def evaluate_accuracy(reference: dict[str, Any], pred: SmplSequence, model_for: ModelFor) -> SequenceMetrics:
@@ -61,12 +68,23 @@ def evaluate_fits(reference: dict[str, Any], fits: dict[str, SmplSequence], mode
                   T_cam_world: np.ndarray) -> Results:
     """Every fit of one sequence (name → prediction) against its reference: the accuracy protocol
     (Table 1) for all, and for world-frame fits the camera-relative protocol (Table 3, the fit moved
-    into the phone's estimated cameras ``T_cam_world`` (T, 4, 4)) and the global protocols."""
+    into the phone's estimated cameras ``T_cam_world`` (T, 4, 4), its translation ignored as in
+    :func:`evaluate_camera_relative`) and the global protocols. Each body is posed once: moving a
+    posed body into the camera is the rigid motion :func:`world_to_camera` makes of its parameters."""
+    name = reference["name"]
+    good, ref, T_ref = _good(reference)
+    truth = pose(ref, model_for)
+    truth_cam = truth.transformed(T_ref)
     results: Results = {}
-    for name, seq in fits.items():
-        results["accuracy", name] = [evaluate_accuracy(reference, seq, model_for)]
+    for fit, seq in fits.items():
+        if seq.n_frames != len(good):
+            raise ValueError(f"{name}: {fit} has {seq.n_frames} frames, the reference {len(good)}")
+        seq = seq.select(good)
+        posed = pose(seq, model_for)
+        results["accuracy", fit] = [accuracy_metrics(name, posed, truth)]
         if seq.frame == "world":
-            results["camera", name] = [evaluate_camera_relative(reference, world_to_camera(seq, T_cam_world, model_for),
-                                                                model_for)]
-            results["global", name] = [evaluate_global(reference, seq, model_for)]
+            T = T_cam_world[good]
+            cam = _without_translation(posed.transformed(T), world_to_camera(seq, T, model_for).trans)
+            results["camera", fit] = [camera_relative_metrics(name, cam, truth_cam)]
+            results["global", fit] = [global_metrics(name, posed, truth)]
     return results

@@ -41,14 +41,22 @@ MODES = ("fast", "paper")
 
 @dataclass(frozen=True)
 class Stage1Config:
+    """``mode`` "fast" (keyframes from the T-pose, then every frame from their slerp, batched) or
+    "paper" (all frames at once from the T-pose, root then all parameters); the iteration counts
+    are objective evaluations; L-BFGS ``lr``, ``max_iter`` evaluations per step and ``steps`` in the
+    paper recipe; the weights of E_S1 = λ_rec E_rec + λ_bp E_bp and of E_rec's position and
+    rotation parts."""
+
     mode: str = "fast"
     fast_root_iterations: int = 10
     keyframe_step: int = 8
     keyframe_iterations: int = 400  # from the T-pose
     fast_iterations: int = 60  # from the keyframes' interpolation
+    # the paper recipe's L-BFGS
     lr: float = 1.0
     max_iter: int = 20
     steps: int = 5
+    # weights
     lambda_p: float = 1.0
     lambda_r: float = 1.0
     lambda_rec: float = 1.0

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from emdb_core.geometry.camera import project
+
 
 @dataclass
 class Fragments:
@@ -40,7 +42,7 @@ def rasterize(p_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, h
               near: float = 0.05, cull_backfaces: bool = True) -> Fragments:
     """Rasterise camera-frame vertices (V, 3) with triangle ``faces`` (F, 3) through intrinsics K."""
     z = p_cam[:, 2]
-    uv = p_cam[:, :2] / np.clip(z, 1e-6, None)[:, None] * K[[0, 1], [0, 1]] + K[:2, 2]
+    uv = project(K, p_cam)
     tri_uv = uv[faces]  # (F, 3, 2)
     tri_z = z[faces]
     ok = (tri_z > near).all(axis=1)

@@ -29,6 +29,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import rest_pelvis
+from emdb_core.geometry.camera import reroot
+from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.errors import InputFileError
 from emdb_core.synthetic.motion import (
@@ -72,13 +75,12 @@ class RecordedMotion:
         """The motion in y-up world coordinates, turned about the vertical so its first frame faces +z,
         moved so its first root position is at x = z = 0, with the feet's 5th-percentile lowest
         height at y = 0 (``model`` gives the rest pelvis the root turns about)."""
-        j0 = (model.J_regressor.detach().cpu().numpy() @ model.rest_vertices(self.betas))[0]
         R_up = Rotation.from_matrix(R_YUP_FROM_ZUP if self.z_up else np.eye(3))
         fwd = (R_up * Rotation.from_rotvec(self.poses[0, 0])).apply([0.0, 0.0, 1.0])
-        R_world = Rotation.from_rotvec([0.0, -np.arctan2(fwd[0], fwd[2]), 0.0]) * R_up
+        R_world = (Rotation.from_rotvec([0.0, -np.arctan2(fwd[0], fwd[2]), 0.0]) * R_up).as_matrix()
         poses = self.poses.copy()
-        poses[:, 0] = (R_world * Rotation.from_rotvec(self.poses[:, 0])).as_rotvec()
-        trans = R_world.apply(self.trans + j0) - j0  # a world turn moves the root about the rest pelvis
+        poses[:, 0], trans = reroot(np.broadcast_to(R_world, (len(poses), 3, 3)), np.zeros(3),
+                                    aa_to_matrix(self.poses[:, 0]), self.trans, rest_pelvis(model, self.betas))
         trans[:, [0, 2]] -= trans[0, [0, 2]]
         out = numpy_forward(model, poses[:, 0], poses[:, 1:].reshape(-1, 69), trans, self.betas)
         trans[:, 1] -= np.percentile(foot_height(out["joints"], out["vertices"]), 5)
@@ -230,10 +232,8 @@ def write_example_amass(path: Path, activity: str, seconds: float, gender: str =
     subject = make_subject("example", gender, np.random.default_rng(seed), model, PROFILES["clean"], np.zeros(3), b)
     t = BLEND_START_S + BLEND_S + np.arange(int(round(seconds * fps)) + 1) / fps
     track = body_track(subject, ProceduralMotion(activity, seed), t, np.zeros(2), 0.0)
-    j0 = (model.J_regressor.detach().cpu().numpy() @ model.rest_vertices(b))[0]
-    R_zup = Rotation.from_matrix(R_YUP_FROM_ZUP.T)
-    root = (R_zup * Rotation.from_rotvec(track.poses_root)).as_rotvec()
-    trans = R_zup.apply(track.trans + j0) - j0
+    root, trans = reroot(np.broadcast_to(R_YUP_FROM_ZUP.T, (len(t), 3, 3)), np.zeros(3), aa_to_matrix(track.poses_root),
+                         track.trans, rest_pelvis(model, b))
     hands = np.zeros((len(t), 2, 15, 3))
     body = track.poses_body.reshape(-1, 23, 3)
     hands[:, 0, SMPLH_MIDDLE1], hands[:, 1, SMPLH_MIDDLE1] = body[:, 21], body[:, 22]
