@@ -208,7 +208,9 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
         if i % 50 == 0 or i == total:
             context.log.info(f"tracking the phone's tag: frame {i}/{total}")
 
-    track = track_tags(folder / "images", cams, n, [int(meta["phone_tag_id"])], float(meta["tag_size_m"]), progress)
+    track = track_tags(
+        folder / layout.IMAGES_DIR, cams, n, [int(meta["phone_tag_id"])], float(meta["tag_size_m"]), progress
+    )
     T_arkit_phone = read_arkit_poses(folder / layout.ARKIT_POSES_JSON, n)
     a = align_phone_to_tag(T_arkit_phone, track.T_world_tag[:, 0])
     arrays = {"T_world_arkit": a.T_world_arkit, "R_offset": a.R_offset, "t_offset": a.t_offset,

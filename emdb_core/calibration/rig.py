@@ -44,7 +44,7 @@ def calibrate_rig(folder: Path, progress: Callable[[int, int], None] | None = No
     log = read_em_log(folder / layout.EM_LOG)
     ids = meta["tag_ids"]
     sensor_tags = [int(ids[name]) for name in log.sensor_names]
-    track = track_tags(folder / "images", cams, int(meta["n_frames"]), [int(ids["source"])] + sensor_tags,
+    track = track_tags(folder / layout.IMAGES_DIR, cams, int(meta["n_frames"]), [int(ids["source"])] + sensor_tags,
                        float(meta["tag_size_m"]), progress)
     em = resample_to_frames(log, float(meta["em_time_of_frame0_s"]), frame_times(meta),
                             max_gap_s=1.5 / float(meta["fps"]))

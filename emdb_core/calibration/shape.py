@@ -94,10 +94,8 @@ def e_s(d_scan_to_model: torch.Tensor, d_model_to_scan: torch.Tensor, inside_wei
     w_s2m = torch.where(d_scan_to_model < 0, inside_weight, 1.0)
     w_m2s = torch.where(d_model_to_scan > 0, inside_weight, 1.0)
 
-    def rho(d: torch.Tensor) -> torch.Tensor:
-        return geman_mcclure(d ** 2, sigma_m) / sigma_m ** 2
-
-    return (w_s2m * rho(d_scan_to_model)).mean() + (w_m2s * rho(d_model_to_scan)).mean()
+    return ((w_s2m * geman_mcclure(d_scan_to_model ** 2, sigma_m, normalised=True)).mean()
+            + (w_m2s * geman_mcclure(d_model_to_scan ** 2, sigma_m, normalised=True)).mean())
 
 
 def _signed_plane_distance(points: np.ndarray, surface: np.ndarray, normals: np.ndarray,

@@ -38,7 +38,7 @@ def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def transform(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Points (..., N, 3) moved by rigid transforms (..., 4, 4) (e.g. ``T_cam_world``: world -> camera)."""
-    return np.einsum("...ij,...nj->...ni", T[..., :3, :3], p) + T[..., None, :3, 3]
+    return p @ np.swapaxes(T[..., :3, :3], -1, -2) + T[..., None, :3, 3]
 
 
 def project(K: np.ndarray, p_cam: np.ndarray) -> np.ndarray:

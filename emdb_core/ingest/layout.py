@@ -39,6 +39,7 @@ SCAN_PLY = "scan.ply"
 SCAN_KEYPOINTS_DIR = "scan_keypoints"
 # a recording's folder (sequence, calibration, rig)
 CAMERAS_JSON = "cameras.json"
+IMAGES_DIR = "images"  # the studio cameras' frames of a recording
 META_JSON = "meta.json"
 EM_LOG = "em.parquet"
 PHONE_R3D = "phone.r3d"

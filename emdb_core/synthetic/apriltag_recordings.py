@@ -113,7 +113,7 @@ def write_rig_recording(root: Path, gt_root: Path, cams: list[StudioCamera], sec
                             [f"tagged_{i}" for i in range(1, n_obj)], noise.override(em_loss_enter=0.0), hardware, rng)
     write_em_log(root / layout.EM_LOG, log)
     write_studio_cameras(root / layout.CAMERAS_JSON, cams)
-    images = TagImageWriter(root / "images", cams, rng)
+    images = TagImageWriter(root / layout.IMAGES_DIR, cams, rng)
     for i in range(n):
         images.write(i, [(o, T_tag[i, o]) for o in range(n_obj)])
     atomic_write_json(root / layout.META_JSON, {
@@ -140,7 +140,7 @@ def write_phone_tag_recording(root: Path, gt_path: Path, cams: list[StudioCamera
     T_arkit_phone = arkit_estimate(T_arkit_studio[None] @ T_studio_phone, fps, noise, rng)
     poses_gl = cv_to_gl_pose(T_arkit_phone)
     q = matrix_to_quat_wxyz(poses_gl[:, :3, :3])
-    images = TagImageWriter(root / "images", cams, rng)
+    images = TagImageWriter(root / layout.IMAGES_DIR, cams, rng)
     for i in range(n):
         images.write(i, [(PHONE_TAG_ID, T_studio_tag[i])])
     atomic_write_json(root / layout.ARKIT_POSES_JSON, {
