@@ -10,7 +10,7 @@ from emdb_assets.resources import CaptureRoots
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.ingest.layout import split_sequence_key
-from emdb_core.io.artefacts import read_arrays
+from emdb_core.io.artefacts import read_arrays, read_artefact
 
 
 def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
@@ -33,8 +33,8 @@ def fit_exists(roots: CaptureRoots, key: str, fit_name: str) -> bool:
 
 
 def fit_sequence(roots: CaptureRoots, key: str, fit_name: str) -> SmplSequence:
-    """The fit artefact ``fit_name`` of sequence ``key``."""
-    return SmplSequence.from_arrays(read_sequence_artefact(roots, fit_name, key))
+    """The fit artefact ``fit_name`` of sequence ``key`` (a bad one is refused with its file named)."""
+    return read_artefact(artefact_path(roots.outputs, fit_name, key, "sequence", "npz"), SmplSequence)
 
 
 def location(roots: CaptureRoots, key: str) -> str:

@@ -64,9 +64,10 @@ def load_npz(path: str | os.PathLike, required: tuple[str, ...] = ()) -> dict[st
         raise InputFileError(path, "file not found") from None
     except Exception as exc:  # noqa: BLE001 -- damaged bytes fail in zipfile, zlib or numpy in many ways
         raise InputFileError(path, f"corrupt .npz ({type(exc).__name__}: {exc})") from None
-    missing = [k for k in required if k not in arrays]
-    if missing:
-        raise InputFileError(path, f"missing arrays {missing}")
+    try:
+        require(arrays, required)
+    except KeyError as exc:
+        raise InputFileError(path, exc.args[0]) from None
     return arrays
 
 
