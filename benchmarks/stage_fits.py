@@ -1,9 +1,14 @@
 """Stage 1 and stage 2, ``paper`` recipe against ``fast`` mode, on one simulated sequence.
 
+Stage 1 runs each mode twice: with E_S1 from the compiled kernel (the default on the CPU) and
+from torch autograd, the paper recipe's own evaluator and the speed-ups' reference.
+
 Simulates (once, cached) a capture with one subject and one studio sequence of ``--seconds``
 (default 34 s = 1020 frames at 30 fps, paper noise), runs the pipeline's calibration and sync
 assets on it, then fits stage 1 and stage 2 in both modes, each in its own process so the peak
-memory (max RSS) is the mode's own; ``--frames N`` fits only the first N frames. Prints one
+memory (max RSS) is the mode's own, after a 2-frame warm-up fit in that process (the per-process
+costs, such as the kernel's load of about 1 s, are ``dataset_scale.py``'s fixed costs);
+``--frames N`` fits only the first N frames. Prints one
 Markdown table and writes it to ``--out`` (default ``benchmarks/results/stage_fits.md``).
 
     .venv/bin/python benchmarks/stage_fits.py [--seconds 34] [--frames 0] [--threads 2] [--data DIR] [--out FILE]
@@ -65,7 +70,7 @@ def prepare(data: Path, seconds: float, small: bool) -> Path:
 
 def run_mode(args: tuple) -> dict:
     """One (stage, mode) in a fresh process: fit, evaluate, report its time and peak memory."""
-    data, stage, mode, threads, frames = args
+    data, stage, mode, evaluator, threads, frames = args
     torch.set_num_threads(threads)
     out = data / "outputs" / "P0" / SEQ
     inputs = load_sequence_inputs(data / "raw" / "P0" / SEQ, out / "synced_streams.npz", out / "subject_shape.npz",
@@ -73,19 +78,24 @@ def run_mode(args: tuple) -> dict:
     inputs = inputs.take(slice(0, frames or inputs.n_frames))
     gt = read_emdb_pickle(data / "ground_truth" / "P0" / SEQ / f"P0_{SEQ}_data.pkl")
     sensors = BodySensors(BodyModel(inputs.gender))
+    s1 = SmplSequence.load(data / "stage1_fast.npz") if stage == 2 else None
+
+    def run(frames: slice) -> SmplSequence:
+        if stage == 1:
+            return fit_stage1(sensors, inputs.take(frames), Stage1Config(mode=mode, compiled=evaluator == "compiled"))
+        return fit_stage2(sensors, inputs.take(frames), s1.select(frames), Stage2Config(mode=mode))
+
+    run(slice(0, 2))  # warm-up (imports, the kernel's load, first calls): s/frame is the cost per frame
     start = time.perf_counter()
-    if stage == 1:
-        fit = fit_stage1(sensors, inputs, Stage1Config(mode=mode))
-    else:
-        s1 = SmplSequence.load(data / "stage1_fast.npz")
-        fit = fit_stage2(sensors, inputs, s1, Stage2Config(mode=mode))
+    fit = run(slice(None))
     seconds = time.perf_counter() - start
-    if stage == 1 and mode == "fast":
+    if stage == 1 and mode == "fast" and evaluator == "compiled":
         write_arrays(data / "stage1_fast.npz", fit.arrays())
     g = numpy_forward(sensors.model, *(gt["smpl"][k][:fit.n_frames] for k in ("poses_root", "poses_body", "trans")),
                       gt["smpl"]["betas"])
     p = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)
-    return {"stage": stage, "mode": mode, "frames": fit.n_frames, "s_per_frame": seconds / fit.n_frames,
+    return {"stage": stage, "mode": mode, "evaluator": evaluator, "frames": fit.n_frames,
+            "s_per_frame": seconds / fit.n_frames,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "objective": fit.objective,
             "evaluations": float(fit.stats["evaluations"]),
             "mpjpe_pa": float(M.mpjpe_pa_mm(p["joints"], g["joints"]).mean()),
@@ -94,18 +104,19 @@ def run_mode(args: tuple) -> dict:
 
 
 def table(rows: list[dict], device: str) -> str:
-    paper = {r["stage"]: r["s_per_frame"] for r in rows if r["mode"] == "paper"}
+    paper = {r["stage"]: r["s_per_frame"] for r in rows if r["mode"] == "paper" and r["evaluator"] == "autograd"}
     lines = [
         f"Stage fits on one simulated sequence ({rows[0]['frames']} frames, {device}); GT jitter "
-        f"{rows[0]['gt_jitter']:.1f}",
+        f"{rows[0]['gt_jitter']:.1f}; speed-up over the paper recipe with torch autograd",
         "",
-        "| stage | mode | s/frame | peak RSS MB | objective | evaluations per frame | MPJPE-PA mm | MPJAE-PA deg | "
-        "jitter 10m/s³ | speed-up |",
-        "|" + "---|" * 10,
+        "| stage | mode | evaluator | s/frame | peak RSS MB | objective | evaluations per frame | MPJPE-PA mm | "
+        "MPJAE-PA deg | jitter 10m/s³ | speed-up |",
+        "|" + "---|" * 11,
     ]
     for r in rows:
         lines.append(
-            f"| {r['stage']} | {r['mode']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | {r['objective']:.4f} | "
+            f"| {r['stage']} | {r['mode']} | {r['evaluator']} | {r['s_per_frame']:.4f} | {r['peak_rss_mb']:.0f} | "
+            f"{r['objective']:.4f} | "
             f"{r['evaluations']:.0f} | {r['mpjpe_pa']:.2f} | {r['mpjae_pa']:.2f} | {r['jitter']:.1f} | "
             f"{paper[r['stage']] / r['s_per_frame']:.1f}× |"
         )
@@ -125,10 +136,11 @@ def main(argv: list[str] | None = None) -> None:
     device = f"CPU, {args.threads} torch threads"
     rows = []
     ctx = mp.get_context("spawn")
-    for stage, mode in ((1, "fast"), (1, "paper"), (2, "fast"), (2, "paper")):  # stage 2 starts from fast stage 1
+    runs = [(1, m, e) for m in ("fast", "paper") for e in ("compiled", "autograd")]  # stage 2 from fast stage 1
+    for stage, mode, evaluator in [*runs, (2, "fast", "autograd"), (2, "paper", "autograd")]:
         with ctx.Pool(1) as pool:
-            rows.append(pool.apply(run_mode, ((args.data, stage, mode, args.threads, args.frames),)))
-        print(f"stage {stage} {mode}: {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
+            rows.append(pool.apply(run_mode, ((args.data, stage, mode, evaluator, args.threads, args.frames),)))
+        print(f"stage {stage} {mode} ({evaluator}): {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
     text = table(rows, device)
     print(text)
     atomic_write_bytes(args.out, (text + "\n").encode())

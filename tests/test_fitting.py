@@ -154,4 +154,4 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
         for m, f in s2.items()
     }
     assert err["fast"] <= err["paper"] + 0.5
-    assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["seconds"] < s2["paper"].stats["seconds"]
+    assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["evaluations"] == 40  # speed: benchmarks/

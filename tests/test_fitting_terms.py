@@ -216,3 +216,39 @@ def test_shape_registration_terms_on_analytic_cases():
     assert float(e_s(outside, inside, 5.0)) == pytest.approx(0.5 + 0.5)  # ρ(σ)/σ² = 1/2 on either side
     assert float(e_s(inside, outside, 5.0)) == pytest.approx(5 * 0.5 + 5 * 0.5)  # the side to move inside
     assert float(e_s(torch.tensor([1.0]), torch.tensor([0.0]), 5.0)) < 1.0  # bounded for outliers
+
+
+def test_compiled_e_s1_equals_torch_in_value_and_gradient(model):
+    """The numba kernel against the torch E_S1 (float64 autograd) on poses that exercise every
+    branch: the T-pose (Rodrigues at zero), large rotations, missing sensors, joints outside
+    E_bp's box, nonzero offsets and a translated root."""
+    from emdb_core.fitting.inputs import SequenceInputs
+    from emdb_core.fitting.stage1 import Stage1Config, Stage1Problem
+    from emdb_core.sensors.body_sensors import BodySensors
+
+    rng = np.random.default_rng(3)
+    model64 = BodyModel("female").double()
+    sensors = BodySensors(model64)
+    B, S = 12, len(sensors.names)
+    x = rng.normal(0.0, 0.6, (B, 75))
+    x[0, :72] = 0.0
+    x[1, 3 * JOINT["left_knee"]] = -0.5  # below the knee's lower bound
+    x[2, 3 * JOINT["right_elbow"] + 1] = 3.1  # beyond the elbow's upper bound
+    p_em = rng.normal(0.0, 0.5, (B, S, 3))
+    R_em = random_rotation(rng, np.pi, B * S).reshape(B, S, 3, 3)
+    valid = rng.random((B, S)) > 0.2
+    inputs = SequenceInputs("test", "female", rng.normal(0, 1, 10), np.where(valid[..., None], p_em, 0.0),
+                            np.where(valid[..., None, None], R_em, 0.0), valid, rng.normal(0, 0.01, (S, 3)),
+                            random_rotation(rng, 0.3, S), np.zeros((B, 25, 3)), np.eye(3),
+                            np.tile(np.eye(4), (B, 1, 1)), np.zeros((B, 0, 3)), np.zeros(B, dtype=int), (10, 10))
+    cfg = Stage1Config(lambda_bp=0.5)  # E_bp's gradient large enough to be seen
+    reference = Stage1Problem(sensors, inputs, Stage1Config(lambda_bp=0.5, compiled=False))
+    x_t = torch.tensor(x, requires_grad=True)
+    terms = reference.energies(x_t)
+    (g_ref,) = torch.autograd.grad(sum(terms.values()).sum(), x_t)
+    rec, bp, grad = Stage1Problem(sensors, inputs, cfg).compiled(x)
+    assert bp[1] > 0.1 and bp[2] > 0.05 and bp[0] == 0.0
+    # smplx's Rodrigues takes the angle as |v + 1e-8|: relative differences of about 1e-9
+    np.testing.assert_allclose(rec, terms["rec"].detach().numpy(), rtol=1e-7)
+    np.testing.assert_allclose(bp, terms["bp"].detach().numpy(), rtol=1e-7, atol=1e-15)
+    np.testing.assert_allclose(grad, g_ref.numpy(), rtol=1e-6, atol=1e-7 * np.abs(g_ref.numpy()).max())

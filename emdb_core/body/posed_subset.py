@@ -81,6 +81,7 @@ class PosedSubset:
         else:  # (B, 207, 3K), gathered from the vertex-major copy (V, 3, 207)
             self.posedirs = posedirs_by_vertex(smpl)[self.ids].flatten(1, 2).transpose(1, 2)
         self.weights = smpl.lbs_weights[self.ids]  # (K, 24) or (B, K, 24)
+        self.parents = smpl.parents  # (24,), the root's is -1
         self.chain = KinematicChain(smpl.parents, self.J_rest)
 
     def __call__(self, poses_root: torch.Tensor, poses_body: torch.Tensor,

@@ -15,6 +15,10 @@ body pose slerped (per joint) between its two keyframes, its root aligned (Umeya
 body's virtual sensors, and all parameters get ``fast_iterations`` evaluations. Frames stay independent
 problems; only their starting points share information, as the paper's frame-to-frame warm start
 does, without its serial order.
+
+On the CPU both modes evaluate E_S1 and its gradient with the compiled kernel of
+:mod:`sensor_energy` (``compiled``, default), and ``fast``'s batched L-BFGS then runs in float64
+numpy; ``compiled=False`` (and any other device) uses torch autograd, the reference.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from emdb_core.body.sequence import SmplSequence
-from emdb_core.fitting.batched_lbfgs import batched_lbfgs
+from emdb_core.fitting.batched_lbfgs import batched_lbfgs, with_autograd
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.terms import e_bp, e_rec
 from emdb_core.geometry.alignment import umeyama
@@ -48,6 +52,7 @@ class Stage1Config:
     rotation parts."""
 
     mode: str = "fast"
+    compiled: bool = True  # E_S1 and its gradient from the compiled kernel (CPU), else torch autograd
     fast_root_iterations: int = 10
     keyframe_step: int = 8
     keyframe_iterations: int = 400  # from the T-pose
@@ -76,6 +81,12 @@ class Stage1Problem:
         self.p_em, self.R_em, self.valid = self.t(inputs.p_em), self.t(inputs.R_em), torch.as_tensor(inputs.valid)
         self.v_offset, self.Q_offset = self.t(inputs.v_offset), self.t(inputs.Q_offset)
         self.anchors = sensors.model.posed_subset(inputs.betas, sensors.set.vertex_ids)
+        self.compiled = None
+        if cfg.compiled and self.p_em.device.type == "cpu":
+            from emdb_core.fitting.sensor_energy import SensorEnergy  # numba takes 0.6 s to import: only here
+
+            self.compiled = SensorEnergy(self.anchors, sensors.set, inputs, cfg.lambda_p, cfg.lambda_r,
+                                         cfg.lambda_rec, cfg.lambda_bp)
 
     def virtual_sensors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Virtual sensor poses (B, S, 3)/(B, S, 3, 3) of the bodies ``x`` with the calibrated offsets."""
@@ -90,13 +101,23 @@ class Stage1Problem:
         return {"rec": cfg.lambda_rec * rec, "bp": cfg.lambda_bp * e_bp(x[:, 3:72])}
 
     def objective(self, x: torch.Tensor) -> torch.Tensor:
-        """E_S1 per frame (B,)."""
+        """E_S1 per frame (B,): the compiled kernel's where there is one, else torch's."""
+        if self.compiled is not None:
+            return self.compiled.objective(x)
         return sum(self.energies(x).values())
 
-    def aligned(self, poses_body: np.ndarray) -> torch.Tensor:
-        """Parameters (B, 75): each frame's body pose (B, 69) with the root orientation and
-        translation that best match its virtual sensors to the measured positions (Umeyama, no
-        scale, the root turning about the pelvis)."""
+    def value_and_grad(self, x):
+        """E_S1 per frame (B,) and its gradient (B, 75) at x (B, 75): float64 numpy arrays from the
+        compiled kernel where there is one, else the model's tensors through autograd."""
+        if self.compiled is not None:
+            rec, bp, grad = self.compiled(x)
+            return rec + bp, grad
+        return with_autograd(self.objective)(x)
+
+    def aligned(self, poses_body: np.ndarray):
+        """Parameters (B, 75), in the type :meth:`value_and_grad` takes: each frame's body pose
+        (B, 69) with the root orientation and translation that best match its virtual sensors to
+        the measured positions (Umeyama, no scale, the root turning about the pelvis)."""
         B = len(poses_body)
         with torch.no_grad():
             x = torch.cat([torch.zeros(B, 3), self.t(poses_body), torch.zeros(B, 3)], 1)
@@ -104,7 +125,8 @@ class Stage1Problem:
         _, R, t = umeyama(p_body, self.inputs.p_em, self.inputs.valid.astype(float), scale=False)
         J0 = self.anchors.J_rest[0].double().numpy()
         trans = t + np.einsum("tij,j->ti", R, J0) - J0
-        return self.t(np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1))
+        x = np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1)
+        return x if self.compiled is not None else self.t(x)
 
 
 def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: int) -> int:
@@ -126,18 +148,26 @@ def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: 
 
 
 def _fit_batched(problem: Stage1Problem, poses_body: np.ndarray, iterations: int,
-                 root_iterations: int = 0) -> tuple[torch.Tensor, int]:
+                 root_iterations: int = 0) -> tuple[np.ndarray, int]:
     """Batched L-BFGS from ``poses_body`` (B, 69) with aligned roots; with ``root_iterations``, a
     root-only pass first. Returns the parameters (B, 75) and the evaluations."""
     x = problem.aligned(poses_body)
     calls = 0
     if root_iterations:
-        body = x[:, 3:72]
-        xr, calls, _ = batched_lbfgs(lambda r: problem.objective(torch.cat([r[:, :3], body, r[:, 3:]], 1)),
-                                     x[:, [0, 1, 2, 72, 73, 74]], root_iterations)
-        x = torch.cat([xr[:, :3], body, xr[:, 3:]], 1)
-    x, n, _ = batched_lbfgs(problem.objective, x, iterations)
-    return x, calls + n
+        root = [0, 1, 2, 72, 73, 74]
+
+        def root_only(r):
+            x[:, root] = r
+            f, g = problem.value_and_grad(x)
+            return f, g[:, root]
+
+        x[:, root], calls, _ = batched_lbfgs(root_only, x[:, root], root_iterations)
+    x, n, _ = batched_lbfgs(problem.value_and_grad, x, iterations)
+    return _as_numpy(x), calls + n
+
+
+def _as_numpy(x) -> np.ndarray:
+    return x if isinstance(x, np.ndarray) else x.detach().double().cpu().numpy()
 
 
 def slerp_joints(keys: np.ndarray, poses_keys: np.ndarray, frames: np.ndarray) -> np.ndarray:
@@ -163,7 +193,7 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
     T = inputs.n_frames
     problem = Stage1Problem(sensors, inputs, cfg)
     if cfg.mode == "paper":
-        x = problem.aligned(np.zeros((T, 69)))
+        x = problem.t(problem.aligned(np.zeros((T, 69))))
         root, trans = x[:, :3].clone().requires_grad_(True), x[:, 72:].clone().requires_grad_(True)
         body = x[:, 3:72].clone().requires_grad_(True)
 
@@ -173,19 +203,18 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         evaluations = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
         log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({evaluations} evaluations)")
         evaluations += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
-        x = torch.cat([root, body, trans], 1).detach()
+        x = _as_numpy(torch.cat([root, body, trans], 1))
     else:
         keys = keyframes(T, cfg.keyframe_step)
         x_keys, n_keys = _fit_batched(Stage1Problem(sensors, inputs.take(keys), cfg), np.zeros((len(keys), 69)),
                                       cfg.keyframe_iterations, cfg.fast_root_iterations)
         log(f"stage 1: {len(keys)} keyframes done in {time.perf_counter() - start:.0f} s ({n_keys} evaluations)")
-        body0 = slerp_joints(keys, x_keys[:, 3:72].double().numpy(), np.arange(T))
+        body0 = slerp_joints(keys, x_keys[:, 3:72], np.arange(T))
         x, n = _fit_batched(problem, body0, cfg.fast_iterations)
         evaluations = n + n_keys * len(keys) / T
     with torch.no_grad():
-        result = {k: v.double().numpy() for k, v in problem.energies(x).items()}
+        result = {k: v.double().numpy() for k, v in problem.energies(problem.t(x)).items()}
     seconds = time.perf_counter() - start
     log(f"stage 1: {T} frames done in {seconds:.0f} s ({evaluations:.0f} evaluations per frame)")
-    x = x.double().numpy()
     return SmplSequence(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, sensors.model.gender, "em", result,
                         {"evaluations": evaluations, "seconds": seconds, "seconds_per_frame": seconds / T})

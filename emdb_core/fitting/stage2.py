@@ -41,7 +41,7 @@ from smplx.lbs import batch_rodrigues
 
 from emdb_core.body.openpose import BODY25_VERTEX_IDS, body25_from_landmarks
 from emdb_core.body.sequence import SmplSequence
-from emdb_core.fitting.batched_lbfgs import CurvatureHistory, batched_lbfgs
+from emdb_core.fitting.batched_lbfgs import CurvatureHistory, batched_lbfgs, with_autograd
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
 from emdb_core.fitting.terms import e_2d, e_pcl, e_prior, e_rec, project_points
@@ -254,7 +254,7 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
             def per_frame(x: torch.Tensor, sl: slice = sl, layout: FastLayout = layout) -> torch.Tensor:
                 return sum(problem.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values())
 
-            x, n, history = batched_lbfgs(per_frame, x, cfg.max_iter, state=history)
+            x, n, history = batched_lbfgs(with_autograd(per_frame), x, cfg.max_iter, state=history)
             evaluations += n * (sl.stop - sl.start)
         x_all[sl] = x.double().cpu().numpy()
         _progress(log, sl.stop, T, start)

@@ -18,9 +18,10 @@ JOINT_BOUNDS_RAD = {
     "left_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)), "right_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)),
     "left_elbow": ((-0.6, 0.6), (-2.8, 0.1), (-0.6, 0.6)), "right_elbow": ((-0.6, 0.6), (-0.1, 2.8), (-0.6, 0.6)),
 }
-_BOUND_INDEX = torch.tensor([3 * (JOINT[j] - 1) + a for j in JOINT_BOUNDS_RAD for a in range(3)])
-_BOUND_LO = torch.tensor([b[a][0] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
-_BOUND_HI = torch.tensor([b[a][1] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
+# the box as indices into the body pose (69,) and its lower and upper bounds [rad]
+BOUND_INDEX = torch.tensor([3 * (JOINT[j] - 1) + a for j in JOINT_BOUNDS_RAD for a in range(3)])
+BOUND_LO = torch.tensor([b[a][0] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
+BOUND_HI = torch.tensor([b[a][1] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
 
 
 def e_rec(p_virtual: torch.Tensor, R_virtual: torch.Tensor, p_meas: torch.Tensor, R_meas: torch.Tensor,
@@ -35,8 +36,8 @@ def e_rec(p_virtual: torch.Tensor, R_virtual: torch.Tensor, p_meas: torch.Tensor
 
 def e_bp(poses_body: torch.Tensor) -> torch.Tensor:
     """Joint-angle plausibility (T,): squared excess of :data:`JOINT_BOUNDS_RAD` [rad²]."""
-    x = poses_body[:, _BOUND_INDEX.to(poses_body.device)]
-    lo, hi = _BOUND_LO.to(x), _BOUND_HI.to(x)
+    x = poses_body[:, BOUND_INDEX.to(poses_body.device)]
+    lo, hi = BOUND_LO.to(x), BOUND_HI.to(x)
     return (torch.relu(lo - x).square() + torch.relu(x - hi).square()).sum(-1)
 
 

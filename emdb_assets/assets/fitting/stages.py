@@ -101,8 +101,8 @@ def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyMo
                                   fit.betas)}
 
 
-@dg.asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 3: carries its gender
+@dg.asset(group_name="fitting", code_version="4", partitions_def=sequence_partitions, deps=[body_model_files],
+          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 4: compiled E_S1
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
                synced_streams: SyncedStreams, subject_shape: SubjectShape,
                skin_to_sensor_offsets: SkinOffsets):
