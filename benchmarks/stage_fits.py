@@ -20,6 +20,7 @@ import argparse
 import multiprocessing as mp
 import resource
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import dagster as dg
@@ -138,8 +139,10 @@ def main(argv: list[str] | None = None) -> None:
     ctx = mp.get_context("spawn")
     runs = [(1, m, e) for m in ("fast", "paper") for e in ("compiled", "autograd")]  # stage 2 from fast stage 1
     for stage, mode, evaluator in [*runs, (2, "fast", "autograd"), (2, "paper", "autograd")]:
-        with ctx.Pool(1) as pool:
-            rows.append(pool.apply(run_mode, ((args.data, stage, mode, evaluator, args.threads, args.frames),)))
+        # an executor's workers leave when told to, where a Pool's exit would SIGTERM them: Dagster
+        # maps SIGTERM to the SIGINT handler, which a background shell's children inherit as ignored
+        with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+            rows.append(pool.submit(run_mode, (args.data, stage, mode, evaluator, args.threads, args.frames)).result())
         print(f"stage {stage} {mode} ({evaluator}): {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
     text = table(rows, device)
     print(text)

@@ -106,7 +106,7 @@ class Stage1Problem:
             return self.compiled.objective(x)
         return sum(self.energies(x).values())
 
-    def value_and_grad(self, x):
+    def value_and_grad(self, x: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray] | tuple[torch.Tensor, ...]:
         """E_S1 per frame (B,) and its gradient (B, 75) at x (B, 75): float64 numpy arrays from the
         compiled kernel where there is one, else the model's tensors through autograd."""
         if self.compiled is not None:
@@ -114,7 +114,7 @@ class Stage1Problem:
             return rec + bp, grad
         return with_autograd(self.objective)(x)
 
-    def aligned(self, poses_body: np.ndarray):
+    def aligned(self, poses_body: np.ndarray) -> np.ndarray | torch.Tensor:
         """Parameters (B, 75), in the type :meth:`value_and_grad` takes: each frame's body pose
         (B, 69) with the root orientation and translation that best match its virtual sensors to
         the measured positions (Umeyama, no scale, the root turning about the pelvis)."""
