@@ -1,7 +1,9 @@
 """Stage 1 and stage 2, ``paper`` recipe against ``fast`` mode, on one simulated sequence.
 
 Stage 1 runs each mode twice: with E_S1 from the compiled kernel (the default on the CPU) and
-from torch autograd, the paper recipe's own evaluator and the speed-ups' reference.
+from torch autograd, the paper recipe's own evaluator and the speed-ups' reference. Stage 2's fast
+mode runs with either evaluator too; its paper recipe (every iteration's closest triangles on the
+dense mesh) is torch's only.
 
 Simulates (once, cached) a capture with one subject and one studio sequence of ``--seconds``
 (default 34 s = 1020 frames at 30 fps, paper noise), runs the pipeline's calibration and sync
@@ -12,6 +14,7 @@ costs, such as the kernel's load of about 1 s, are ``dataset_scale.py``'s fixed 
 Markdown table and writes it to ``--out`` (default ``benchmarks/results/stage_fits.md``).
 
     .venv/bin/python benchmarks/stage_fits.py [--seconds 34] [--frames 0] [--threads 2] [--data DIR] [--out FILE]
+        [--in-process]
 """
 
 from __future__ import annotations
@@ -84,7 +87,8 @@ def run_mode(args: tuple) -> dict:
     def run(frames: slice) -> SmplSequence:
         if stage == 1:
             return fit_stage1(sensors, inputs.take(frames), Stage1Config(mode=mode, compiled=evaluator == "compiled"))
-        return fit_stage2(sensors, inputs.take(frames), s1.select(frames), Stage2Config(mode=mode))
+        return fit_stage2(sensors, inputs.take(frames), s1.select(frames),
+                          Stage2Config(mode=mode, compiled=evaluator == "compiled"))
 
     run(slice(0, 2))  # warm-up (imports, the kernel's load, first calls): s/frame is the cost per frame
     start = time.perf_counter()
@@ -132,17 +136,23 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--small", action="store_true", help="the studio and phone at the test suite's sizes")
     ap.add_argument("--data", type=Path, default=HERE / ".cache" / "stage_fits", help="simulated capture (cached)")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "stage_fits.md")
+    ap.add_argument("--in-process", action="store_true",
+                    help="every row in this process (a quick check: peak RSS then is the largest so far)")
     args = ap.parse_args(argv)
     prepare(args.data, args.seconds, args.small)
     device = f"CPU, {args.threads} torch threads"
     rows = []
     ctx = mp.get_context("spawn")
     runs = [(1, m, e) for m in ("fast", "paper") for e in ("compiled", "autograd")]  # stage 2 from fast stage 1
-    for stage, mode, evaluator in [*runs, (2, "fast", "autograd"), (2, "paper", "autograd")]:
+    for stage, mode, evaluator in [*runs, (2, "fast", "compiled"), (2, "fast", "autograd"), (2, "paper", "autograd")]:
+        row = (args.data, stage, mode, evaluator, args.threads, args.frames)
+        if args.in_process:
+            rows.append(run_mode(row))
+            continue
         # an executor's workers leave when told to, where a Pool's exit would SIGTERM them: Dagster
         # maps SIGTERM to the SIGINT handler, which a background shell's children inherit as ignored
         with ProcessPoolExecutor(1, mp_context=ctx) as pool:
-            rows.append(pool.submit(run_mode, (args.data, stage, mode, evaluator, args.threads, args.frames)).result())
+            rows.append(pool.submit(run_mode, row).result())
         print(f"stage {stage} {mode} ({evaluator}): {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
     text = table(rows, device)
     print(text)

@@ -28,7 +28,8 @@ SMOKE = {
     "overlay.py": (["--frames", "2", "--width", "240", "--height", "320", "--out", "{out}"], None),
     "stage3.py": (["--epochs", "1", "--profile-epochs", "1", "--threads", "1", "--data", "{data}", "--out", "{out}"],
                   "out_cpu_cpu"),
-    "stage_fits.py": (["--frames", "4", "--threads", "1", "--data", "{data}", "--out", "{out}"], "outputs"),
+    "stage_fits.py": (["--frames", "4", "--threads", "1", "--in-process", "--data", "{data}", "--out", "{out}"],
+                      "outputs"),
 }
 # reads a pipeline run's outputs: run on the session's in test_public_tools.py
 NEEDS_PIPELINE = {"independent_evaluation.py"}

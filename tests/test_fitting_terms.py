@@ -252,3 +252,59 @@ def test_compiled_e_s1_equals_torch_in_value_and_gradient(model):
     np.testing.assert_allclose(rec, terms["rec"].detach().numpy(), rtol=1e-7)
     np.testing.assert_allclose(bp, terms["bp"].detach().numpy(), rtol=1e-7, atol=1e-15)
     np.testing.assert_allclose(grad, g_ref.numpy(), rtol=1e-6, atol=1e-7 * np.abs(g_ref.numpy()).max())
+
+
+def test_compiled_e_s2_equals_torch_in_value_and_gradient():
+    """The numba E_S2 against the torch one (float64 autograd) on a fast-mode layout, with depth
+    points off the triangles' planes and beyond their edges, frames without points, keypoints below
+    the confidence threshold, keypoint outliers (Geman-McClure's flat part), missing sensors and
+    each ablation (E*_rec or E_prior off)."""
+    from emdb_core.fitting.inputs import SequenceInputs
+    from emdb_core.fitting.stage2 import FastLayout, Stage2Config, Stage2Problem, ablation
+    from emdb_core.sensors.body_sensors import BodySensors
+
+    rng = np.random.default_rng(5)
+    model64 = BodyModel("male").double()
+    sensors = BodySensors(model64)
+    B, S, N = 10, len(sensors.names), 40
+    x = np.concatenate([rng.normal(0.0, 0.4, (B, 72)), rng.normal(0.0, 0.2, (B, 3))], axis=1)
+    x[0, :72] = 0.0
+    x_s1 = x + rng.normal(0.0, 0.1, x.shape)
+    s1 = SmplSequence(x_s1[:, :3], x_s1[:, 3:72], x_s1[:, 72:], rng.normal(0, 1, 10), "male", "em")
+    betas = s1.betas
+    with torch.no_grad():
+        out = model64(x[:, :3], x[:, 3:72], x[:, 72:], betas)
+        verts = out.vertices.numpy()
+    picks = rng.integers(0, verts.shape[1], (B, N))
+    points = np.take_along_axis(verts, picks[..., None], 1) + rng.normal(0.0, 0.02, (B, N, 3))
+    n_points = rng.integers(5, N + 1, B)
+    n_points[3] = 0
+    T_cam_world = np.tile(np.eye(4), (B, 1, 1))
+    T_cam_world[:, :3, :3] = random_rotation(rng, 0.2, B)
+    T_cam_world[:, 2, 3] = 3.0
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    X_cam = np.einsum("tij,tnj->tni", T_cam_world[:, :3, :3], verts[:, :25]) + T_cam_world[:, None, :3, 3]
+    uv = np.einsum("ij,tnj->tni", K, X_cam)
+    keypoints = np.concatenate([uv[..., :2] / uv[..., 2:] + rng.normal(0, 5, (B, 25, 2)), rng.random((B, 25, 1))], -1)
+    keypoints[:, :3, :2] += 200.0  # outliers
+    keypoints[:, :3, 2] = 0.9
+    valid = rng.random((B, S)) > 0.2
+    inputs = SequenceInputs("test", "male", betas, rng.normal(0.0, 0.5, (B, S, 3)) * valid[..., None],
+                            random_rotation(rng, np.pi, B * S).reshape(B, S, 3, 3) * valid[..., None, None], valid,
+                            rng.normal(0, 0.01, (S, 3)), random_rotation(rng, 0.3, S), keypoints, K, T_cam_world,
+                            points, n_points, (640, 480))
+    for name in ("full", "no_rec", "no_prior"):
+        cfg = ablation(Stage2Config(lambda_2d=0.5, lambda_pcl=200.0), name)  # every term's gradient seen
+        reference = Stage2Problem(sensors, inputs, s1, ablation(Stage2Config(lambda_2d=0.5, lambda_pcl=200.0,
+                                                                             compiled=False), name))
+        compiled = Stage2Problem(sensors, inputs, s1, cfg)
+        faces = reference.select_faces(slice(0, B), verts)
+        x_t = torch.tensor(x, requires_grad=True)
+        terms = reference.energies(slice(0, B), x_t[:, :3], x_t[:, 3:72], x_t[:, 72:], FastLayout(reference, faces))
+        (g_ref,) = torch.autograd.grad(sum(terms.values()).sum(), x_t)
+        layout = FastLayout(compiled, faces)
+        values, grad = compiled.compiled(np.arange(B), x, layout.ids, layout.tri)
+        for k in ("2d", "pcl", "rec_star", "prior"):
+            np.testing.assert_allclose(values[k], terms[k].detach().numpy(), rtol=1e-7, atol=1e-12, err_msg=k)
+        assert values["pcl"][3] == 0.0 and (values["rec_star"] > 0).all() == (name != "no_rec")
+        np.testing.assert_allclose(grad, g_ref.numpy(), rtol=1e-6, atol=1e-7 * np.abs(g_ref.numpy()).max())

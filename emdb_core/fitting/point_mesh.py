@@ -10,6 +10,8 @@ caller's choice (every iteration in the paper recipe, every refresh in the fast 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
@@ -56,11 +58,15 @@ class ClosestFaces:
         ``vertices`` (T, V, 3); padded entries get the candidate of the frame's first point."""
         T, N = points.shape[:2]
         near = np.zeros((T, N, self.k), dtype=np.int64)
-        for t in range(T):
+
+        def nearest_vertices(t: int) -> None:
             n = int(n_points[t])
             if n:
                 tree = cKDTree(vertices[t], balanced_tree=False, compact_nodes=False)  # faster to build
                 near[t, :n] = tree.query(points[t, :n], k=self.k)[1].reshape(n, self.k)
+
+        with ThreadPoolExecutor(max(1, torch.get_num_threads())) as pool:  # scipy builds and queries without the GIL
+            list(pool.map(nearest_vertices, range(T)))
         cand = self.vertex_faces[near].reshape(T, N, -1)  # (T, N, C)
         tri = vertices[np.arange(T)[:, None, None, None], self.faces[cand]]  # (T, N, C, 3, 3)
         tri = torch.as_tensor(tri, dtype=torch.float32)

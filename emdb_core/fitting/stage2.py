@@ -26,7 +26,10 @@ Modes:
   forward (:class:`FastLayout`: keypoint landmarks, sensor anchors and the triangles each frame's
   depth points touch, joints regressed exactly), closest triangles re-selected ``refreshes``
   times. The warm start is replaced by a per-frame initialisation from the data
-  (:func:`lifted_initialisation`), so no frame waits for another.
+  (:func:`lifted_initialisation`), so no frame waits for another. On the CPU, E_S2 and its
+  gradient on the sparse layout come from the compiled kernel of :mod:`world_energy`
+  (``compiled``, default) and the batched L-BFGS runs in float64 numpy; ``compiled=False`` (and
+  any other device) uses torch autograd, the reference.
 """
 
 from __future__ import annotations
@@ -75,6 +78,7 @@ class Stage2Config:
     max_iter: int = 20  # fast mode: L-BFGS evaluations per refresh
     lift_depth_m: float = 0.04  # fast mode init: a joint lies this far behind the visible surface
     face_candidates: int = 1  # nearest vertices whose triangles are candidates
+    compiled: bool = True  # fast mode on the CPU: E_S2 and its gradient from the compiled kernel
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -92,19 +96,23 @@ def ablation(cfg: Stage2Config, name: str) -> Stage2Config:
 
 
 class FastLayout:
-    """The per-frame vertex subset of a fast-mode batch: keypoint landmarks, sensor anchors, then
-    the vertices of each frame's selected triangles (padded); ``tri_local`` (B, N, 3) indexes the
-    triangles' corners in that subset."""
+    """The per-frame vertex subset of a fast-mode batch: keypoint landmarks, sensor anchors (for the
+    torch objective only), then the vertices of each frame's selected triangles (padded); ``ids``
+    (B, K) the model's vertex ids and ``tri`` (B, N, 3) the triangles' corners in that subset, as
+    numpy arrays; ``subset`` and ``tri_local`` pose them in torch."""
 
     def __init__(self, problem: Stage2Problem, face_ids: np.ndarray) -> None:
         faces = problem.model.faces[face_ids]  # (B, N, 3)
         per_frame = [np.unique(f) for f in faces]
         width = max(len(u) for u in per_frame)
-        fixed = np.concatenate([BODY25_VERTEX_IDS, problem.sensors.set.vertex_ids])
-        ids = np.stack([np.concatenate([fixed, u, np.full(width - len(u), u[0])]) for u in per_frame])
-        tri = np.stack([len(fixed) + np.searchsorted(u, f) for u, f in zip(per_frame, faces)])
-        self.subset = problem.model.posed_subset(problem.inputs.betas, ids)
-        self.tri_local = torch.as_tensor(tri, device=problem.model.device)
+        fixed = BODY25_VERTEX_IDS
+        if problem.compiled is None:
+            fixed = np.concatenate([fixed, problem.sensors.set.vertex_ids])
+        self.ids = np.stack([np.concatenate([fixed, u, np.full(width - len(u), u[0])]) for u in per_frame])
+        self.tri = np.stack([len(fixed) + np.searchsorted(u, f) for u, f in zip(per_frame, faces)])
+        if problem.compiled is None:
+            self.subset = problem.model.posed_subset(problem.inputs.betas, self.ids)
+            self.tri_local = torch.as_tensor(self.tri, device=problem.model.device)
 
 
 class Stage2Problem:
@@ -127,10 +135,43 @@ class Stage2Problem:
         self.anchor_ids = torch.as_tensor(sensors.set.vertex_ids, device=dev)
         self.J0 = self.model.posed_subset(inputs.betas, [0]).J_rest[0]  # rest pelvis, the root's pivot
         self.pixel_scale = (cfg.keypoint_unit_px or 100.0) / i.image_size[0]
+        self.compiled = None
+        if cfg.compiled and cfg.mode == "fast" and dev.type == "cpu":
+            self.compiled = self._world_energy(s1)
 
-    def dense_vertices(self, root: torch.Tensor, body: torch.Tensor, trans: torch.Tensor) -> np.ndarray:
+    def _world_energy(self, s1: SmplSequence):
+        """The compiled E_S2 (:class:`~emdb_core.fitting.world_energy.WorldEnergy`) of this problem."""
+        from emdb_core.fitting.sensor_energy import SensorEnergy
+        from emdb_core.fitting.world_energy import WorldEnergy  # numba: imported only where it is used
+
+        cfg, i = self.cfg, self.inputs
+        w_rec = cfg.lambda_rec if cfg.use_rec else 0.0
+        anchors = self.model.posed_subset(i.betas, self.sensors.set.vertex_ids)
+        rec = SensorEnergy(anchors, self.sensors.set, i, cfg.lambda_p, cfg.lambda_r, w_rec, 0.0)
+        body = self.model.posed_subset(i.betas, np.arange(self.model.num_vertices))
+        x_s1 = np.concatenate([s1.poses_root, s1.poses_body, s1.trans], axis=1)
+        return WorldEnergy(rec, body, i, x_s1, cfg.lambda_2d, cfg.tau, cfg.gm_sigma, self.pixel_scale,
+                           cfg.lambda_pcl, cfg.lambda_prior if cfg.use_prior else 0.0, w_rec * cfg.lambda_p,
+                           w_rec * cfg.lambda_r)
+
+    def fast_objective(self, sl: slice, layout: FastLayout) -> Callable:
+        """``fun(x) -> (E_S2 (B,), gradient (B, 75))`` of frames ``sl`` on ``layout`` for
+        :func:`batched_lbfgs`: numpy from the compiled kernel where there is one, else torch."""
+        if self.compiled is not None:
+            frames = np.arange(sl.start, sl.stop)
+
+            def value_and_grad(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                terms, grad = self.compiled(frames, x, layout.ids, layout.tri)
+                return sum(terms.values()), grad
+
+            return value_and_grad
+        return with_autograd(lambda x: sum(self.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values()))
+
+    def dense_vertices(self, x: np.ndarray | torch.Tensor) -> np.ndarray:
+        """All vertices (B, V, 3) of the bodies x (B, 75)."""
         with torch.no_grad():
-            return self.model(root, body, trans, self.inputs.betas).vertices.cpu().numpy()
+            x = self.t(x)
+            return self.model(x[:, :3], x[:, 3:72], x[:, 72:], self.inputs.betas).vertices.cpu().numpy()
 
     def select_faces(self, sl: slice, vertices: np.ndarray) -> np.ndarray:
         """Closest triangle ids (len, N) of the frames' depth points to the meshes (len, V, 3)."""
@@ -244,19 +285,13 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
     evaluations = 0
     for s in range(0, T, cfg.batch):
         sl = slice(s, min(T, s + cfg.batch))
-        x = problem.t(x_all[sl])
+        x = x_all[sl].copy() if problem.compiled is not None else problem.t(x_all[sl])
         history = CurvatureHistory()
         for _ in range(cfg.refreshes):
-            layout = FastLayout(
-                problem, problem.select_faces(sl, problem.dense_vertices(x[:, :3], x[:, 3:72], x[:, 72:]))
-            )
-
-            def per_frame(x: torch.Tensor, sl: slice = sl, layout: FastLayout = layout) -> torch.Tensor:
-                return sum(problem.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values())
-
-            x, n, history = batched_lbfgs(with_autograd(per_frame), x, cfg.max_iter, state=history)
+            layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x)))
+            x, n, history = batched_lbfgs(problem.fast_objective(sl, layout), x, cfg.max_iter, state=history)
             evaluations += n * (sl.stop - sl.start)
-        x_all[sl] = x.double().cpu().numpy()
+        x_all[sl] = x if isinstance(x, np.ndarray) else x.double().cpu().numpy()
         _progress(log, sl.stop, T, start)
     return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations / T
 

@@ -122,7 +122,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     @dg.asset(
         name=name,
         group_name="fitting",
-        code_version="4" if variant == "full" else "5",  # 4/5: carries its gender
+        code_version="5" if variant == "full" else "6",  # 5/6: the compiled E_S2
         partitions_def=sequence_partitions,
         deps=[body_model_files],
         automation_condition=EAGER,
