@@ -37,6 +37,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -53,6 +54,9 @@ from emdb_core.geometry.camera import invert_rigid, project, reroot, transform, 
 from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.virtual import apply_offsets
+
+if TYPE_CHECKING:
+    from emdb_core.fitting.world_energy import WorldEnergy
 
 MODES = ("fast", "paper")
 
@@ -139,7 +143,7 @@ class Stage2Problem:
         if cfg.compiled and cfg.mode == "fast" and dev.type == "cpu":
             self.compiled = self._world_energy(s1)
 
-    def _world_energy(self, s1: SmplSequence):
+    def _world_energy(self, s1: SmplSequence) -> WorldEnergy:
         """The compiled E_S2 (:class:`~emdb_core.fitting.world_energy.WorldEnergy`) of this problem."""
         from emdb_core.fitting.sensor_energy import SensorEnergy
         from emdb_core.fitting.world_energy import WorldEnergy  # numba: imported only where it is used

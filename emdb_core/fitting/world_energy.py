@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 from emdb_core.body.openpose import BODY25_SOURCES, BODY25_VERTEX_IDS
+from emdb_core.body.posed_subset import PosedSubset
 from emdb_core.fitting.body_kernel import (
     as_array,
     chain_backward,
@@ -228,9 +229,9 @@ class WorldEnergy:
     ``model`` is the posed subset of all vertices for the subject's β; ``x_s1`` (T, 75) stage 1's
     parameters; ``pixel_scale`` multiplies pixel residuals into the unit of ``sigma``."""
 
-    def __init__(self, sensors: SensorEnergy, model, inputs: SequenceInputs, x_s1: np.ndarray, lambda_2d: float,
-                 tau: float, sigma: float, pixel_scale: float, lambda_pcl: float, lambda_prior: float,
-                 w_p: float, w_r: float) -> None:
+    def __init__(self, sensors: SensorEnergy, model: PosedSubset, inputs: SequenceInputs, x_s1: np.ndarray,
+                 lambda_2d: float, tau: float, sigma: float, pixel_scale: float, lambda_pcl: float,
+                 lambda_prior: float, w_p: float, w_r: float) -> None:
         posedirs = as_array(model.posedirs).reshape(-1, model.ids.shape[0], 3)  # (207, V, 3)
         feat = np.flatnonzero(np.abs(posedirs).max(axis=(1, 2)) > 0)  # features that move a vertex
         weights = as_array(model.weights)
