@@ -155,3 +155,30 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
     }
     assert err["fast"] <= err["paper"] + 0.5
     assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["evaluations"] == 40  # speed: benchmarks/
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA path needs a GPU (run on the device machine)")
+def test_stages_1_and_2_on_cuda_match_the_cpu(sim, fitted):
+    """Stages 1 and 2 (``fast``) on CUDA, where torch autograd evaluates the energies, against the
+    CPU's compiled kernels on a clip: objectives within 5 % (float32 against float64 L-BFGS) and MPJPE-PA
+    within 1 mm."""
+    out, _ = fitted
+    n, art = 40, out / "P0" / STUDIO
+    inputs = load_sequence_inputs(sim.out / "P0" / STUDIO, art / "synced_streams.npz", art / "subject_shape.npz",
+                                  art / "skin_to_sensor_offsets.npz").take(slice(0, n))
+    gt = read_emdb_pickle(sim.gt_out / "P0" / STUDIO / f"P0_{STUDIO}_data.pkl")
+    cpu_model = BodyModel("male")
+    g = numpy_forward(cpu_model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")),
+                      gt["smpl"]["betas"])
+    fits = {}
+    for device in ("cpu", "cuda"):
+        sensors = BodySensors(BodyModel("male", device=device))
+        s1 = fit_stage1(sensors, inputs)
+        fits[device] = (s1, fit_stage2(sensors, inputs, s1))
+    for stage in (0, 1):
+        cpu, cuda = fits["cpu"][stage], fits["cuda"][stage]
+        assert np.isfinite(cuda.poses_body).all() and abs(cuda.objective - cpu.objective) <= 0.05 * cpu.objective
+        err = [M.mpjpe_pa_mm(_joints(cpu_model, SmplSequence.arrays(f))["joints"], g["joints"]).mean()
+               for f in (cpu, cuda)]
+        assert abs(err[1] - err[0]) < 1.0, err

@@ -78,7 +78,8 @@ class Stage1Problem:
     def __init__(self, sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config) -> None:
         self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
         self.t = sensors.model.tensor
-        self.p_em, self.R_em, self.valid = self.t(inputs.p_em), self.t(inputs.R_em), torch.as_tensor(inputs.valid)
+        self.p_em, self.R_em = self.t(inputs.p_em), self.t(inputs.R_em)
+        self.valid = torch.as_tensor(inputs.valid, device=sensors.model.device)
         self.v_offset, self.Q_offset = self.t(inputs.v_offset), self.t(inputs.Q_offset)
         self.anchors = sensors.model.posed_subset(inputs.betas, sensors.set.vertex_ids)
         self.compiled = None
@@ -120,10 +121,10 @@ class Stage1Problem:
         the measured positions (Umeyama, no scale, the root turning about the pelvis)."""
         B = len(poses_body)
         with torch.no_grad():
-            x = torch.cat([torch.zeros(B, 3), self.t(poses_body), torch.zeros(B, 3)], 1)
-            p_body = self.virtual_sensors(x)[0].double().numpy()
+            x = self.t(np.concatenate([np.zeros((B, 3)), poses_body, np.zeros((B, 3))], axis=1))
+            p_body = self.virtual_sensors(x)[0].double().cpu().numpy()
         _, R, t = umeyama(p_body, self.inputs.p_em, self.inputs.valid.astype(float), scale=False)
-        J0 = self.anchors.J_rest[0].double().numpy()
+        J0 = self.anchors.J_rest[0].double().cpu().numpy()
         trans = t + np.einsum("tij,j->ti", R, J0) - J0
         x = np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1)
         return x if self.compiled is not None else self.t(x)
@@ -213,7 +214,7 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         x, n = _fit_batched(problem, body0, cfg.fast_iterations)
         evaluations = n + n_keys * len(keys) / T
     with torch.no_grad():
-        result = {k: v.double().numpy() for k, v in problem.energies(problem.t(x)).items()}
+        result = {k: v.double().cpu().numpy() for k, v in problem.energies(problem.t(x)).items()}
     seconds = time.perf_counter() - start
     log(f"stage 1: {T} frames done in {seconds:.0f} s ({evaluations:.0f} evaluations per frame)")
     return SmplSequence(x[:, :3], x[:, 3:72], x[:, 72:], inputs.betas, sensors.model.gender, "em", result,
