@@ -156,7 +156,7 @@ def rec_frame(pose, trans, parents, J_rest, v_shaped, feat, posedirs, w_joint, w
 
 
 # Compiled when this module is imported (or loaded from numba's cache: about 0.6 s; compiling takes
-# about 40 s on 2 cores, which scripts/setup.sh does once): x, model, anchors, offsets,
+# about 25 s on 2 cores, which scripts/setup.sh does once): x, model, anchors, offsets,
 # measurements, weights and bounds, outputs.
 _SIGNATURE = ("void(f8[:, ::1], i8[::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], i8[:, ::1], f8[:, ::1], "
               "i8[::1], i8[::1], i8[:, :, ::1], i8[::1], f8[:, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, :, ::1], "
