@@ -21,6 +21,11 @@ import torch
 Array = Any  # a numpy array or a torch tensor; one run of the solver keeps to one of them
 
 
+def as_numpy(x: Array) -> np.ndarray:
+    """Parameters as the solver returns them (numpy, or a tensor on any device) as a float64 array."""
+    return x if isinstance(x, np.ndarray) else x.detach().double().cpu().numpy()
+
+
 def with_autograd(objective: Callable[[torch.Tensor], torch.Tensor]) -> Callable[[torch.Tensor], tuple]:
     """``objective`` (B, n) -> (B,) as ``fun`` for :func:`batched_lbfgs`: values and gradients."""
     def value_and_grad(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,7 +32,7 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from emdb_core.body.sequence import SmplSequence
-from emdb_core.fitting.batched_lbfgs import batched_lbfgs, with_autograd
+from emdb_core.fitting.batched_lbfgs import as_numpy, batched_lbfgs, with_autograd
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.terms import e_bp, e_rec
 from emdb_core.geometry.alignment import umeyama
@@ -164,11 +164,7 @@ def _fit_batched(problem: Stage1Problem, poses_body: np.ndarray, iterations: int
 
         x[:, root], calls, _ = batched_lbfgs(root_only, x[:, root], root_iterations)
     x, n, _ = batched_lbfgs(problem.value_and_grad, x, iterations)
-    return _as_numpy(x), calls + n
-
-
-def _as_numpy(x) -> np.ndarray:
-    return x if isinstance(x, np.ndarray) else x.detach().double().cpu().numpy()
+    return as_numpy(x), calls + n
 
 
 def slerp_joints(keys: np.ndarray, poses_keys: np.ndarray, frames: np.ndarray) -> np.ndarray:
@@ -204,7 +200,7 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         evaluations = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
         log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({evaluations} evaluations)")
         evaluations += lbfgs([root, trans, body], total, cfg.lr, cfg.max_iter, cfg.steps)
-        x = _as_numpy(torch.cat([root, body, trans], 1))
+        x = as_numpy(torch.cat([root, body, trans], 1))
     else:
         keys = keyframes(T, cfg.keyframe_step)
         x_keys, n_keys = _fit_batched(Stage1Problem(sensors, inputs.take(keys), cfg), np.zeros((len(keys), 69)),

@@ -45,7 +45,7 @@ from smplx.lbs import batch_rodrigues
 
 from emdb_core.body.openpose import BODY25_VERTEX_IDS, body25_from_landmarks
 from emdb_core.body.sequence import SmplSequence
-from emdb_core.fitting.batched_lbfgs import CurvatureHistory, batched_lbfgs, with_autograd
+from emdb_core.fitting.batched_lbfgs import CurvatureHistory, as_numpy, batched_lbfgs, with_autograd
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
 from emdb_core.fitting.terms import e_2d, e_pcl, e_prior, e_rec, project_points
@@ -295,7 +295,7 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
             layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x)))
             x, n, history = batched_lbfgs(problem.fast_objective(sl, layout), x, cfg.max_iter, state=history)
             evaluations += n * (sl.stop - sl.start)
-        x_all[sl] = x if isinstance(x, np.ndarray) else x.double().cpu().numpy()
+        x_all[sl] = as_numpy(x)
         _progress(log, sl.stop, T, start)
     return x_all[:, :3], x_all[:, 3:72], x_all[:, 72:], evaluations / T
 
