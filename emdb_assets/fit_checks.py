@@ -11,6 +11,8 @@ paper's Table 1 figure of that fit as the threshold.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import dagster as dg
 import numpy as np
 
@@ -40,6 +42,7 @@ DESCRIPTIONS = {
     SILHOUETTE: "stage 3's mean silhouette IoU with the person masks not below stage 2's (0.01 tolerance)",
 }
 FAILED_KEY = "failed_blocking_checks"  # fit metadata entry that release_gate reads
+ACCEPTED_KEY = "accepted_checks"  # fit metadata entry: failed blocking checks a person accepted (CaptureRoots)
 CHECK_POINTS = 100  # depth points per frame for the depth check (fits that did not load their own)
 SILHOUETTE_TOLERANCE = 0.01
 
@@ -81,12 +84,29 @@ def fit_checks(roots: CaptureRoots, key: str, name: str, fit: SmplSequence, stag
     return checks
 
 
-def check_outputs(name: str, checks: dict[str, Check]) -> tuple[list[dg.AssetCheckResult], dict]:
-    """The check results of asset ``name`` and its metadata entry naming the failed blocking ones."""
-    results = [dg.AssetCheckResult(asset_key=name, check_name=n, passed=c.passed, metadata=c.figures)
-               for n, c in checks.items()]
-    failed = [n for n, c in checks.items() if not c.passed and n != STUDIO]
-    return results, {FAILED_KEY: ", ".join(failed) or "none"}
+def check_outputs(name: str, checks: dict[str, Check], accepted: Callable[[str], bool] = lambda _: False
+                  ) -> tuple[list[dg.AssetCheckResult], dict]:
+    """The check results of asset ``name`` and its metadata entries naming the failed blocking
+    checks and those of them ``accepted`` (by check name) as false alarms: an accepted one reports
+    its failure with severity WARN, which blocks nothing downstream."""
+    results, failed, overridden = [], [], []
+    for n, c in checks.items():
+        override = not c.passed and n != STUDIO and accepted(n)
+        figures = c.figures | ({"accepted": "yes: a person accepted this failure (EMDB_ACCEPT_CHECKS)"}
+                               if override else {})
+        severity = dg.AssetCheckSeverity.WARN if override or n == STUDIO else dg.AssetCheckSeverity.ERROR
+        results.append(dg.AssetCheckResult(asset_key=name, check_name=n, passed=c.passed, metadata=figures,
+                                           severity=severity, description=str(c.figures.get("reason", "")) or None))
+        if not c.passed and n != STUDIO:
+            (overridden if override else failed).append(n)
+    return results, {FAILED_KEY: ", ".join(failed) or "none", ACCEPTED_KEY: ", ".join(overridden) or "none"}
+
+
+def failure_lines(name: str, key: str, checks: dict[str, Check]) -> list[str]:
+    """One line per failed blocking check of asset ``name`` for sequence ``key``: the check, its
+    reason and the override that would accept it."""
+    return [f"{name} {key}: check {n} failed: {c.figures.get('reason', c.figures)} (if this is a false alarm: "
+            f"EMDB_ACCEPT_CHECKS={key}:{name}:{n})" for n, c in checks.items() if not c.passed and n != STUDIO]
 
 
 def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
@@ -95,18 +115,24 @@ def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
     return Check(s3 >= s2 - SILHOUETTE_TOLERANCE, {"iou_stage2": s2, "iou_stage3": s3})
 
 
-def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> None:
+def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> list[str]:
     """Raise :class:`dagster.Failure` when the latest materialisation of any of ``fits`` for
-    sequence ``key`` failed a blocking check. Fits this instance has no record of (artefacts made
-    by another instance) are not judged: their checks ran there."""
-    problems = []
+    sequence ``key`` failed a blocking check; else return the accepted failures ("asset:check").
+    Fits this instance has no record of (artefacts made by another instance) are not judged: their
+    checks ran there."""
+    problems, accepted = [], []
     for name in fits:
         records = instance.fetch_materializations(
             dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[key]), limit=1).records
-        entry = records[0].asset_materialization.metadata.get(FAILED_KEY) if records else None
+        metadata = records[0].asset_materialization.metadata if records else {}
+        entry = metadata.get(FAILED_KEY)
         if entry is not None and entry.value != "none":
             problems.append(f"{name}: {entry.value}")
+        ok = metadata.get(ACCEPTED_KEY)
+        if ok is not None and ok.value != "none":
+            accepted += [f"{name}:{c.strip()}" for c in ok.value.split(",")]
     if problems:
         raise dg.Failure(f"{key} is not released: its fits failed blocking checks ({'; '.join(problems)}); "
                          "see the checks in the UI and rematerialise the fits",
                          metadata={"failed": dg.MetadataValue.json(problems)})
+    return accepted

@@ -17,12 +17,24 @@ from emdb_core.fitting.stage3.config import Stage3Config, preset
 class CaptureRoots(dg.ConfigurableResource):
     """Raw capture root (read-only to the pipeline), the output root for artefacts, the studio
     ground truth in EMDB pickle format (the simulator's, standing in for the multi-view studio;
-    sequences without one are not evaluated against it) and external methods' predictions."""
+    sequences without one are not evaluated against it) and external methods' predictions.
+
+    ``accepted_checks`` (env ``EMDB_ACCEPT_CHECKS``): the blocking checks a person judged false
+    alarms for this capture, comma-separated ``ASSET:CHECK`` (every sequence) or
+    ``SEQUENCE:ASSET:CHECK`` (one), e.g. ``P0_01_jog:stage1_fit:within_joint_limits``. An accepted
+    check still runs and reports its failure, as a warning that blocks nothing; the materialisation
+    and ``release.json`` record the override."""
 
     raw_root: str = os.environ.get("EMDB_RAW_ROOT", "data/raw")
     output_root: str = os.environ.get("EMDB_OUTPUT_ROOT", "data/outputs")
     ground_truth_root: str = os.environ.get("EMDB_GT_ROOT", "data/ground_truth")
     predictions_root: str = os.environ.get("EMDB_PREDICTIONS_ROOT", "data/predictions")
+    accepted_checks: str = os.environ.get("EMDB_ACCEPT_CHECKS", "")
+
+    def accepts(self, partition: str | None, asset: str, check: str) -> bool:
+        """Whether check ``check`` of ``asset`` is accepted for ``partition`` (see the class)."""
+        entries = {e.strip() for e in self.accepted_checks.split(",") if e.strip()}
+        return f"{asset}:{check}" in entries or (partition is not None and f"{partition}:{asset}:{check}" in entries)
 
     @property
     def raw(self) -> Path:

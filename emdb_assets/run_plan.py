@@ -129,6 +129,9 @@ def _execute_all(runs: list[PlannedRun], parallel: int) -> list[PlannedRun]:
     def finished(run: PlannedRun, ok: bool, run_id: str) -> bool:
         print(f"emdb-run: {run}: {'done' if ok else 'FAILED'} after {time.monotonic() - start:.0f} s (run {run_id})",
               flush=True)
+        if not ok:
+            for line in failed_checks(run_id, run.partition):
+                print(f"emdb-run: {run}: {line}", flush=True)
         return ok
 
     for run in runs:
@@ -138,6 +141,24 @@ def _execute_all(runs: list[PlannedRun], parallel: int) -> list[PlannedRun]:
     with ProcessPoolExecutor(max_workers=parallel, mp_context=get_context("spawn")) as pool:
         futures = [(run, pool.submit(execute, run, config)) for run in runs]
         return [run for run, future in futures if not finished(run, *future.result())]
+
+
+def failed_checks(run_id: str, partition: str | None) -> list[str]:
+    """One line per blocking check that failed in run ``run_id`` (of ``partition``): the asset, the
+    check, its reason and the ``EMDB_ACCEPT_CHECKS`` entry that would accept it as a false alarm."""
+    with dg.DagsterInstance.get() as instance:
+        events = instance.all_logs(run_id, of_type=dg.DagsterEventType.ASSET_CHECK_EVALUATION)
+    lines = []
+    for record in events:
+        evaluation = record.dagster_event.event_specific_data
+        if evaluation.passed or evaluation.severity != dg.AssetCheckSeverity.ERROR:
+            continue
+        asset = evaluation.asset_key.to_user_string()
+        reason = evaluation.metadata.get("reason")
+        where = f"{partition}:" if partition else ""
+        lines.append(f"check {asset} {evaluation.check_name} failed: {reason.value if reason else 'see the UI'} "
+                     f"(a false alarm? EMDB_ACCEPT_CHECKS={where}{asset}:{evaluation.check_name})")
+    return lines
 
 
 def observe_sources() -> None:

@@ -122,6 +122,34 @@ def test_procedural_activities_are_smooth(female):
         assert j <= (5.0 if name in EVERYDAY else 15.0), (name, j)
 
 
+def test_every_activitys_truth_reaches_human_ranges_and_passes_the_fit_checks():
+    """Both genders, two seeds: the truth of every procedural activity stays inside the joint ranges
+    (no excess at all), takes no root step a person cannot, and the fast activities reach what people
+    do: a jog's knees past 100°, a full squat's past 140°, elbows past 140° and the forearm turned 75°."""
+    from scipy.spatial.transform import Rotation
+
+    from emdb_core.body.joint_ranges import JOINT_RANGES, anatomical_angles
+    from emdb_core.body.sequence import SmplSequence
+    from emdb_core.fitting import checks
+
+    t = np.arange(0, 12, 1 / 30)
+    reach = {}
+    for gender, seed in (("male", 0), ("female", 1)):
+        model = BodyModel(gender)
+        subject = make_subject("P0", gender, np.random.default_rng(seed), model, PROFILES["paper"], np.zeros(3))
+        for name in ACTIVITIES:
+            track = body_track(subject, ProceduralMotion(name, seed), t, np.zeros(2), 0.0)
+            truth = SmplSequence(track.poses_root, track.poses_body, track.trans, subject.betas, gender, "world")
+            assert checks.joint_limit_excess_rad(truth.poses_body).max() == 0, (gender, name)
+            assert checks.within_joint_limits(truth).passed and checks.finite_and_bounded(truth, "stage2").passed
+            for r in JOINT_RANGES:
+                R = Rotation.from_rotvec(track.poses_body[:, r.index:r.index + 3]).as_matrix()
+                a = np.degrees(np.abs(anatomical_angles(R, r.axes))).max(axis=0)
+                reach[name, r.joint.split("_")[1]] = np.maximum(reach.get((name, r.joint.split("_")[1]), 0), a)
+    assert reach["jog_circle", "knee"][0] > 100 and reach["crouches", "knee"][0] > 140
+    assert reach["range_of_motion", "elbow"][0] > 140 and reach["range_of_motion", "elbow"][2] > 75
+
+
 @pytest.mark.parametrize("change, field, message", [
     (dict(poses=np.zeros((361, 50))), "poses", "expected .T, 156. SMPL-H"),
     (dict(trans=np.zeros((10, 3))), "trans", "shape"),

@@ -182,3 +182,35 @@ def test_stages_1_and_2_on_cuda_match_the_cpu(sim, fitted):
         err = [M.mpjpe_pa_mm(_joints(cpu_model, SmplSequence.arrays(f))["joints"], g["joints"]).mean()
                for f in (cpu, cuda)]
         assert abs(err[1] - err[0]) < 1.0, err
+
+
+def test_neighbour_restarts_bring_back_frames_left_in_a_wrong_basin(sim, fitted):
+    """Frames whose stage 1 fit is pushed into a wrong basin (a knee and an elbow folded backwards,
+    then fitted from there) are outliers of E_S1; the restarts from their neighbours find the right
+    basin again: E_S1 back to the neighbours' level, the joints back within the human ranges."""
+    from emdb_core.fitting.checks import joint_limit_excess_rad
+    from emdb_core.fitting.stage1 import Stage1Problem, _fit_batched, _objective, neighbour_restarts, suspicious_frames
+
+    out, _ = fitted
+    art = out / "P0" / MOVING
+    inputs = load_sequence_inputs(sim.out / "P0" / MOVING, art / "synced_streams.npz", art / "subject_shape.npz",
+                                  art / "skin_to_sensor_offsets.npz").take(slice(0, 40))
+    sensors = BodySensors(BodyModel("male"))
+    cfg = Stage1Config(restart_sweeps=0)
+    good = fit_stage1(sensors, inputs, cfg)
+    x = np.concatenate([good.poses_root, good.poses_body, good.trans], axis=1)
+    f_good = _objective(sensors, inputs, cfg, x)
+    bad = np.arange(10, 14)
+    folded = x[bad, 3:72].copy()
+    folded[:, 3 * 3] = -1.4  # left knee bent 80° backwards
+    folded[:, 3 * 18 + 1] = -1.2  # right elbow bent backwards
+    x[bad], _ = _fit_batched(Stage1Problem(sensors, inputs.take(bad), cfg), folded, cfg.fast_iterations)
+    f_bad = _objective(sensors, inputs, cfg, x)
+    assert set(bad) <= set(suspicious_frames(f_bad, 12)) and f_bad[bad].min() > 3 * f_good[bad].max()
+    assert joint_limit_excess_rad(x[bad, 3:72]).max() > 0.5
+    fixed, evaluations = neighbour_restarts(sensors, inputs, Stage1Config(restart_sweeps=10), x.copy())
+    f_fixed = _objective(sensors, inputs, cfg, fixed)
+    assert f_fixed[bad].max() < 1.2 * f_good[bad].max()
+    assert joint_limit_excess_rad(fixed[bad, 3:72]).max() == 0
+    assert np.array_equal(fixed[20:], x[20:])  # frames far from the outliers are not touched
+    assert 0 < evaluations < cfg.fast_iterations * 2 * len(bad)

@@ -105,11 +105,32 @@ def test_e_rec_counts_valid_sensors_only():
     assert torch.isclose(e, torch.tensor([0.01 + 8 * np.sin(0.1) ** 2], dtype=torch.float32), rtol=1e-5).all()
 
 
-def test_e_bp_zero_inside_limits_and_quadratic_outside():
-    body = torch.zeros(2, 69)
-    assert e_bp(body)[0] == 0
-    body[1, 3 * 3] = -0.5  # left knee bent backwards by 0.4 rad beyond its bound of -0.1
-    assert torch.isclose(e_bp(body)[1], torch.tensor(0.16))
+def test_e_bp_zero_for_human_poses_and_quadratic_outside():
+    from emdb_core.body.joint_ranges import JOINT_RANGES, anatomical_angles, from_anatomical
+
+    body = torch.zeros(3, 69, dtype=torch.float64)
+    knee = 3 * (JOINT["left_knee"] - 1)
+    body[1, knee] = -0.5  # left knee bent backwards: 0.5 rad against a hyperextension of 10°
+    elbow = next(r for r in JOINT_RANGES if r.joint == "left_elbow")
+    real = np.radians([140.0, 10.0, 80.0])  # flexed 140°, carrying angle, forearm turned 80°
+    body[2, elbow.index:elbow.index + 3] = torch.as_tensor(from_anatomical(real, elbow.axes))
+    # its axis-angle lies far outside any box of ±0.6 rad off the hinge axis, yet it is a human pose
+    assert np.abs(body[2, elbow.index:elbow.index + 3].numpy()).max() > 1.5
+    e = e_bp(body)
+    assert e[0] == 0 and e[2] == 0
+    assert float(e[1]) == pytest.approx((0.5 - np.radians(10.0)) ** 2, rel=1e-7)  # smplx: angle |v + 1e-8|
+    R = aa_to_matrix(body[2, elbow.index:elbow.index + 3].numpy())
+    np.testing.assert_allclose(anatomical_angles(R, elbow.axes), real, atol=1e-12)
+
+
+def test_axis_allowance_covers_the_crosstalk_of_a_misaligned_hinge():
+    """A knee flexing 90° about an axis 15° off SMPL's shows about 15° on both off-axis angles,
+    which the ranges' allowance takes (``joint_ranges.AXIS_ALLOWANCE_DEG``)."""
+    from emdb_core.body.joint_ranges import AXIS_ALLOWANCE_DEG, crosstalk_deg
+
+    angles = crosstalk_deg(90.0, AXIS_ALLOWANCE_DEG)
+    assert angles[0] == pytest.approx(90.0, abs=0.5)
+    np.testing.assert_allclose(np.abs(angles[1:]), AXIS_ALLOWANCE_DEG, atol=0.5)
 
 
 def test_e_2d_threshold_and_geman_mcclure():
@@ -165,17 +186,24 @@ def test_fit_checks_pass_a_still_fit_and_name_what_diverged():
     assert not hot.passed and hot.figures["frames_over_bound"] == 1 and hot.figures["max_frame_energy"] == 0.2
 
 
-def test_joint_limit_check_counts_frames_beyond_e_bp_box():
+def test_joint_limit_check_counts_frames_beyond_the_human_range():
     fit = _still_fit(100)
-    knee = 3 * (JOINT["left_knee"] - 1)  # flexion about x, box (-0.1, 2.6)
-    fit.poses_body[:2, knee] = 2.6 + 0.15  # beyond the box by more than the tolerance
-    fit.poses_body[2, knee] = 2.6 + 0.05  # within the tolerance
+    knee = 3 * (JOINT["left_knee"] - 1)  # flexion about x, range -10° ... 165°
+    low, tol = -np.radians(10.0), checks.JOINT_LIMIT_TOLERANCE_RAD
+    fit.poses_body[:2, knee] = low - tol - 0.05  # hyperextended beyond the range by more than the tolerance
+    fit.poses_body[2, knee] = low - tol + 0.05  # within the tolerance
     excess = checks.joint_limit_excess_rad(fit.poses_body)
-    assert excess[:2, 0] == pytest.approx(0.15) and excess[2, 0] == pytest.approx(0.05) and excess[3:].max() == 0
+    assert excess[:2, 0] == pytest.approx(tol + 0.05) and excess[2, 0] == pytest.approx(tol - 0.05)
+    assert excess[3:].max() == 0
     result = checks.within_joint_limits(fit)
     assert result.passed and result.figures["frames_violating"] == 2 and result.figures["violations_left_knee"] == 2
-    fit.poses_body[:3, 3 * (JOINT["right_elbow"] - 1) + 1] = -0.5  # elbow hyperextended, box (-0.1, 2.8) on y
-    assert not checks.within_joint_limits(fit).passed  # 3 of 100 frames > 2 %
+    assert result.figures["frames"] == "0-1" and result.figures["worst"].startswith("left_knee at frame 0")
+    fit.poses_body[5, 3 * (JOINT["right_elbow"] - 1) + 1] = -0.6 - tol  # right elbow bent backwards (range: 15°)
+    failed = checks.within_joint_limits(fit)
+    assert not failed.passed and failed.figures["frames"] == "0-1, 5"  # 3 of 100 frames > 2.3 %
+    assert "3 of 100 frames" in failed.figures["reason"]
+    fit.poses_body[7] = np.nan
+    assert checks.joint_limit_excess_rad(fit.poses_body)[7].min() == np.inf
 
 
 def test_depth_check_measures_point_to_body_distance():
@@ -232,8 +260,8 @@ def test_compiled_e_s1_equals_torch_in_value_and_gradient(model):
     B, S = 12, len(sensors.names)
     x = rng.normal(0.0, 0.6, (B, 75))
     x[0, :72] = 0.0
-    x[1, 3 * JOINT["left_knee"]] = -0.5  # below the knee's lower bound
-    x[2, 3 * JOINT["right_elbow"] + 1] = 3.1  # beyond the elbow's upper bound
+    x[1, 3 * JOINT["left_knee"]:3 * JOINT["left_knee"] + 3] = (-0.8, 0.0, 0.0)  # hyperextended
+    x[2, 3 * JOINT["right_elbow"]:3 * JOINT["right_elbow"] + 3] = (0.0, -0.8, 0.0)  # bent backwards
     p_em = rng.normal(0.0, 0.5, (B, S, 3))
     R_em = random_rotation(rng, np.pi, B * S).reshape(B, S, 3, 3)
     valid = rng.random((B, S)) > 0.2
@@ -308,3 +336,22 @@ def test_compiled_e_s2_equals_torch_in_value_and_gradient():
             np.testing.assert_allclose(values[k], terms[k].detach().numpy(), rtol=1e-7, atol=1e-12, err_msg=k)
         assert values["pcl"][3] == 0.0 and (values["rec_star"] > 0).all() == (name != "no_rec")
         np.testing.assert_allclose(grad, g_ref.numpy(), rtol=1e-6, atol=1e-7 * np.abs(g_ref.numpy()).max())
+
+
+def test_e_rec_bound_is_the_error_models_99_9th_percentile():
+    """Monte Carlo of the error model: 12 sensors with Gaussian position errors and rotation
+    errors per axis (hardware ⊕ skin); the bound holds for 99.9 % of the frames and is not loose
+    by more than the union bound's factor."""
+    from emdb_core.fitting import error_model as em
+
+    rng = np.random.default_rng(0)
+    n, S = 200_000, 12
+    sigma_p = np.hypot(em.EM_POSITION_RMS_M, em.SKIN_POSITION_RMS_M) / np.sqrt(3)
+    sigma_r = np.radians(np.hypot(em.EM_ANGLE_RMS_DEG, em.SKIN_ANGLE_RMS_DEG)) / np.sqrt(3)
+    pos = (rng.normal(0, sigma_p, (n, S, 3)) ** 2).sum((1, 2))
+    theta = np.linalg.norm(rng.normal(0, sigma_r, (n, S, 3)), axis=2)
+    rot = (8 * np.sin(theta / 2) ** 2).sum(1)  # ‖I - R‖²_F of a rotation by θ
+    e = pos + rot
+    bound = em.e_rec_bound()
+    assert (e > bound).mean() < 1e-3
+    assert bound < 1.25 * np.quantile(e, 0.999)

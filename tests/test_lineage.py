@@ -202,3 +202,23 @@ def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage,
     with pytest.raises(dg.Failure, match=f"{key} is not released.*stage2_fit: finite_and_bounded, near_depth_points"):
         release_gate(instance, key, RELEASE_CHAIN)
     release_gate(instance, keys[0], RELEASE_CHAIN)  # the other sequence's fits passed theirs
+    # A person judges the failures false alarms: accepted, they report as warnings, block nothing,
+    # and the materialisation and the release gate name them.
+    entries = (f"{key}:stage2_fit:finite_and_bounded,stage2_fit:near_depth_points,"  # this sequence's
+               "stage2_smoothed:finite_and_bounded,stage2_smoothed:near_depth_points")  # every sequence's
+    roots = resources["roots"]
+    accepting = {**resources, "roots": CaptureRoots(raw_root=roots.raw_root, output_root=roots.output_root,
+                                                    ground_truth_root=roots.ground_truth_root,
+                                                    predictions_root=roots.predictions_root, accepted_checks=entries)}
+    result = dg.materialize(assets, selection=[stage2_fits[0], stage2_smoothed], partition_key=key,
+                            resources=accepting, instance=instance, raise_on_error=False)
+    assert result.success
+    evaluations = {e.check_name: e for e in result.get_asset_check_evaluations() if e.asset_key == stage2_fits[0].key}
+    assert not evaluations["finite_and_bounded"].passed
+    assert evaluations["finite_and_bounded"].severity == dg.AssetCheckSeverity.WARN
+    assert "frames have an energy above" in evaluations["finite_and_bounded"].metadata["reason"].value
+    assert _latest(instance, "stage2_fit", key)["accepted_checks"].value == "finite_and_bounded, near_depth_points"
+    assert {e.asset_key.to_user_string() for e in result.get_asset_materialization_events()} == {
+        "stage2_fit", "stage2_smoothed"}
+    assert release_gate(instance, key, ["stage1_fit", "stage2_fit"]) == [
+        "stage2_fit:finite_and_bounded", "stage2_fit:near_depth_points"]

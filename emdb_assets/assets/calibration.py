@@ -24,7 +24,7 @@ from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
-from emdb_core.calibration.shape import SubjectShape, register_shape, triangulate_keypoints
+from emdb_core.calibration.shape import SubjectShape, register_shape, scan_fit_check, triangulate_keypoints
 from emdb_core.calibration.skin_offsets import SkinOffsets
 from emdb_core.calibration.source_offsets import SourceOffsets
 from emdb_core.ingest import layout
@@ -45,7 +45,8 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
             context.log.info(f"tracking tags: frame {i}/{n}")
 
     offsets, track = calibrate_rig(roots.raw / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR, progress)
-    ok = offsets.pos_median_m < 0.03 and offsets.rot_median_deg < 10 and offsets.n_obs >= 100
+    ok = (offsets.pos_median_m < EM_RESIDUAL_POSITION_M and offsets.rot_median_deg < EM_RESIDUAL_ROTATION_DEG
+          and offsets.n_obs >= MIN_RIG_OBSERVATIONS)
     return dg.MaterializeResult(
         value=offsets,
         metadata={"observations": offsets.n_obs,
@@ -57,7 +58,14 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-SHAPE_VERSION = "2"  # 2: smplx joints in E_J
+SHAPE_VERSION = "3"
+# Residual bounds of the EM calibrations (docs/checks.md): 3 SD of the EM sensors' own error (the paper:
+# 1 cm and 2-3°), which the Apriltag tracking (millimetres) does not add to; enough observations for the
+# medians to mean something.
+EM_RESIDUAL_POSITION_M = 3 * 0.01
+EM_RESIDUAL_ROTATION_DEG = 3 * 3.0
+MIN_RIG_OBSERVATIONS = 100
+MIN_CALIBRATION_FRAMES = 3
 OFFSETS_VERSION = "1"
 
 
@@ -94,17 +102,22 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
     key = cache_key("subject_shape", SHAPE_VERSION, raw, model.sha256)
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "subject_shape.npz", key, compute)
     shape = SubjectShape.from_arrays(a)
-    # bounds from the capture bench: a detector's keypoints sit 3-5 cm off SMPL's joints, and 10 betas
-    # leave about 1 cm of a real person's surface unexplained
-    ok = shape.model_to_scan_m < 0.02 and shape.keypoint_rms_m < 0.06
+    ok, figures = scan_fit_check(shape)
+    accepted = not ok and roots.accepts(context.partition_key, "subject_shape", "fits_scan")
+    if not ok:
+        context.log.error(f"subject_shape {context.partition_key}: check fits_scan failed: {figures['reason']} (if "
+                          f"this is a false alarm: EMDB_ACCEPT_CHECKS={context.partition_key}:subject_shape:fits_scan)")
     return dg.MaterializeResult(
         value=shape, data_version=input_aware_version(context, raw),
         metadata={"subject": subject, "reused": reused, "gender": gender,
                   "betas": markdown_table([f"b{i}" for i in range(10)], [list(shape.betas)]),
                   "keypoint_rms_mm": 1000 * shape.keypoint_rms_m, "scan_to_model_mm": 1000 * shape.scan_to_model_m,
                   "model_to_scan_mm": 1000 * shape.model_to_scan_m, "keypoints_used": shape.keypoints_used},
-        check_results=[dg.AssetCheckResult(check_name="fits_scan", passed=bool(ok),
-                                           metadata={"model_to_scan_mm": 1000 * shape.model_to_scan_m})])
+        check_results=[dg.AssetCheckResult(
+            check_name="fits_scan", passed=bool(ok), description=figures["reason"],
+            severity=dg.AssetCheckSeverity.WARN if accepted else dg.AssetCheckSeverity.ERROR,
+            metadata=figures | ({"accepted": "yes: a person accepted this failure (EMDB_ACCEPT_CHECKS)"}
+                                if accepted else {}))])
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
@@ -134,7 +147,8 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
                     arrays_digest(rig.arrays()), model.sha256)
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "skin_to_sensor_offsets.npz", key, compute)
     skin = SkinOffsets.from_arrays(a)
-    ok = float(np.median(skin.pos_rms_m)) < 0.03 and bool(np.all(skin.n_frames >= 3))
+    ok = (float(np.median(skin.pos_rms_m)) < EM_RESIDUAL_POSITION_M
+          and bool(np.all(skin.n_frames >= MIN_CALIBRATION_FRAMES)))
     rows = [[n, 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(d), int(k)]
             for n, v, r, d, k in zip(skin.sensor_names, skin.v, skin.pos_rms_m, skin.rot_rms_deg, skin.n_frames)]
     return dg.MaterializeResult(

@@ -101,7 +101,7 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
     split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it). Refused while a fit
     EMP is made from failed a blocking check (:func:`~emdb_assets.fit_checks.release_gate`)."""
     key = context.partition_key
-    release_gate(context.instance, key, RELEASE_CHAIN)
+    accepted = release_gate(context.instance, key, RELEASE_CHAIN)
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
     seq = released_fit
@@ -123,7 +123,8 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
         dg.AssetRecordsFilter(asset_key=stage3_fit.key, asset_partitions=[key]), limit=1).records
     preset = stage3[0].asset_materialization.metadata.get(PRESET_KEY) if stage3 else None
     provenance = {"name": key, "fit": RELEASED_FIT, "stage3_preset": preset.value if preset else "unknown",
-                  "body_model": model.identity(), "code_version": code_version()}
+                  "body_model": model.identity(), "code_version": code_version(),
+                  "accepted_checks": accepted or "none"}
     return dg.MaterializeResult(metadata={
         PROVENANCE_KEY: dg.MetadataValue.json(provenance),
         "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),

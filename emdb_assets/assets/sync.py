@@ -22,6 +22,13 @@ def clap_png(streams: SequenceSync) -> bytes:
                          "clap, EM shifted by the clock offset", "phone clock [s]", "audio envelope", "EM kink score")
 
 
+# The clap must stand out of the noise (docs/checks.md): the largest of ~10⁵ noise samples of the search
+# window reaches about 6 SD at the 99.9th percentile, and 15 leaves room for a clap half as loud. The EM
+# radio loses about 2 % of its samples in bursts; a fifth missing is a failed link, not loss.
+MIN_CLAP_SNR = 15.0
+MAX_MISSING_SHARE = 0.2
+
+
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
           automation_condition=EAGER,
           check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True)])
@@ -31,7 +38,7 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
     raw = roots.raw / subject / sequence
     streams = sync_sequence(raw)
     missing = streams.em.missing_fraction
-    ok = streams.sync.confidence >= 15 and missing < 0.2
+    ok = streams.sync.confidence >= MIN_CLAP_SNR and missing < MAX_MISSING_SHARE
     return dg.MaterializeResult(
         value=streams.streams(), data_version=input_aware_version(context, folder_fingerprint(raw)),
         metadata={"clock_offset_s": streams.sync.offset_s,

@@ -29,6 +29,41 @@ from emdb_core.io.artefacts import require
 from emdb_core.io.studio import StudioCamera
 
 A_POSE_SHOULDER_RAD = 0.8
+# The registration's error model (``docs/checks.md``): what 10 betas leave of a person's surface
+# (about 1 cm RMS, smooth over about 12 cm), the tight clothing's 2-6 mm against the 4 mm assumed,
+# and the multi-view scan's noise; the detector's systematic keypoint offsets from SMPL's joints
+# (3-5 cm) and the triangulation's error (2 px at 3 m).
+SURFACE_RMS_M = 0.012
+SURFACE_LENGTH_M = 0.12
+BODY_AREA_M2 = 2.0
+CLOTHING_SPREAD_M = 0.002
+SCAN_NOISE_M = 0.002
+KEYPOINT_OFFSET_M = 0.05
+TRIANGULATION_SIGMA_M = 0.006
+
+
+def scan_fit_bounds() -> tuple[float, float]:
+    """The bounds [m] of a healthy registration's model-to-scan mean |distance| and keypoint RMS:
+    the mean |d| of a normal surface error (σ from the error model above) plus 3.09 standard errors
+    of a mean over the body's independent patches (area / (π L²)), the 99.9th percentile; the
+    keypoints' systematic offset plus 3 σ of triangulation."""
+    sigma = float(np.sqrt(SURFACE_RMS_M ** 2 + CLOTHING_SPREAD_M ** 2 / 3 + SCAN_NOISE_M ** 2))
+    patches = BODY_AREA_M2 / (np.pi * SURFACE_LENGTH_M ** 2)
+    mean_abs = sigma * np.sqrt(2 / np.pi)
+    spread = sigma * np.sqrt(1 - 2 / np.pi) / np.sqrt(patches)
+    return float(mean_abs + 3.09 * spread), KEYPOINT_OFFSET_M + 3 * TRIANGULATION_SIGMA_M
+
+
+def scan_fit_check(shape: SubjectShape) -> tuple[bool, dict[str, float | str]]:
+    """Whether ``shape`` fits its scan within :func:`scan_fit_bounds`, and the figures (with the reason)."""
+    surface, keypoints = scan_fit_bounds()
+    ok = shape.model_to_scan_m <= surface and shape.keypoint_rms_m <= keypoints
+    return ok, {"model_to_scan_mm": 1000 * shape.model_to_scan_m, "model_to_scan_bound_mm": 1000 * surface,
+                "keypoint_rms_mm": 1000 * shape.keypoint_rms_m, "keypoint_rms_bound_mm": 1000 * keypoints,
+                "reason": f"the registered body lies {1000 * shape.model_to_scan_m:.1f} mm (mean) from the scan "
+                          f"(bound {1000 * surface:.1f} mm: the body model's, clothing's and scan's errors at the "
+                          f"99.9th percentile) and its keypoints {1000 * shape.keypoint_rms_m:.0f} mm RMS from the "
+                          f"triangulated ones (bound {1000 * keypoints:.0f} mm)"}
 
 
 @dataclass
@@ -111,13 +146,18 @@ def register_shape(
     kp3d: np.ndarray,
     clothing_m: float = 0.004,
     inside_weight: float = 5.0,
-    iters: tuple[int, int] = (150, 250),
+    iters: tuple[int, int] = (150, 400),
+    keypoint_weights: tuple[float, float] = (100.0, 10.0),
+    learning_rates: tuple[float, float] = (0.02, 0.01),
     n_scan_points: int = 20000,
     seed: int = 0,
     log: Callable[[str], None] = lambda _: None,
 ) -> SubjectShape:
-    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3);
-    ``log`` gets a line after the keypoint phase and every 50 steps of the surface phase."""
+    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3):
+    Adam, ``iters`` steps of the keypoint phase and of the surface phase, E_J weighted by
+    ``keypoint_weights`` and ``learning_rates`` in each. The surface phase's 400 steps at 0.01 bring
+    a subject 1-2 SD from the mean shape to within the scan-fit bound, where 250 at 0.005 left
+    14.5 mm; ``log`` gets a line after the keypoint phase and every 50 steps of the surface phase."""
     dt = torch.float32
     rng = np.random.default_rng(seed)
     pick = rng.choice(len(scan_vertices), min(n_scan_points, len(scan_vertices)), replace=False)
@@ -160,16 +200,16 @@ def register_shape(
     def priors() -> torch.Tensor:
         return 1e-3 * (params["betas"] ** 2).sum() + 1e-2 * ((params["body"] - body_init) ** 2).sum()
 
-    opt = torch.optim.Adam(params.values(), lr=0.02)
+    opt = torch.optim.Adam(params.values(), lr=learning_rates[0])
     for _ in range(iters[0]):
         opt.zero_grad()
         _, kp = posed()
-        loss = e_j(kp, kp_t, kp_w) * 100 + priors()
+        loss = e_j(kp, kp_t, kp_w) * keypoint_weights[0] + priors()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))
     log(f"shape registration: keypoint phase done ({iters[0]} steps, loss {losses[-1]:.4g})")
-    opt = torch.optim.Adam(params.values(), lr=0.005)
+    opt = torch.optim.Adam(params.values(), lr=learning_rates[1])
     sp = torch.as_tensor(scan_p, dtype=dt)
     scan_v_t = torch.tensor(scan_vertices, dtype=dt)
     scan_n_t = torch.tensor(scan_normals, dtype=dt)
@@ -184,7 +224,7 @@ def register_shape(
         n = vertex_normals(v)
         d_s2m = ((sp - v[s2m_idx]) * n[s2m_idx]).sum(-1) - clothing_m  # > 0: scan point outside model
         d_m2s = ((v - scan_v_t[m2s_idx]) * scan_n_t[m2s_idx]).sum(-1) + clothing_m  # > 0: model vertex outside scan
-        loss = e_s(d_s2m, d_m2s, inside_weight) + e_j(kp, kp_t, kp_w) * 10 + priors()
+        loss = e_s(d_s2m, d_m2s, inside_weight) + e_j(kp, kp_t, kp_w) * keypoint_weights[1] + priors()
         loss.backward()
         opt.step()
         losses.append(float(loss.detach()))

@@ -27,12 +27,14 @@ from emdb_core.fitting.body_kernel import (
     matmul,
     matvec,
     pose_features,
+    rodrigues,
+    rodrigues_grad,
     skin,
     skin_backward,
     use_torch_threads,
 )
 from emdb_core.fitting.inputs import SequenceInputs
-from emdb_core.fitting.terms import BOUND_HI, BOUND_INDEX, BOUND_LO
+from emdb_core.fitting.terms import BOUND_AXES, BOUND_HI, BOUND_INDEX, BOUND_LO
 from emdb_core.sensors.virtual import AnchorSet
 
 
@@ -155,31 +157,64 @@ def rec_frame(pose, trans, parents, J_rest, v_shaped, feat, posedirs, w_joint, w
     return e_rec
 
 
+@njit(cache=True, inline="always")
+def _excess(angle, lo, hi) -> float:
+    return min(angle - lo, 0.0) + max(angle - hi, 0.0)
+
+
+@njit(cache=True)
+def bp_frame(pose, index, axes, lo, hi, w_bp, grad) -> float:
+    """E_bp (weight w_bp) of one frame's body pose (69,) [rad]: the squared excess of each joint's
+    anatomical angles (:func:`emdb_core.fitting.terms.anatomical_angles`) over ``lo``/``hi`` (J, 3),
+    the joint's first column ``index`` (J,) and basis ``axes`` (J, 3, 3); adds its gradient to
+    grad (69,). With M = Aᵀ R A the angles are atan2(M21, M11), asin(-M01), atan2(M02, M00), and
+    the gradient reaches R as A (dE/dM) Aᵀ."""
+    work = np.empty((6, 3, 3))
+    R, AR, M, GM, AG, G = work[0], work[1], work[2], work[3], work[4], work[5]
+    e = 0.0
+    for i in range(index.shape[0]):
+        v = pose[index[i]:index[i] + 3]
+        A = axes[i]
+        rodrigues(v, R)
+        matmul(A, R, AR, transpose_a=True)
+        matmul(AR, A, M)
+        r0, r2 = M[1, 1] ** 2 + M[2, 1] ** 2, M[0, 0] ** 2 + M[0, 2] ** 2
+        s = min(max(-M[0, 1], -1.0 + 1e-7), 1.0 - 1e-7)
+        d0 = _excess(np.arctan2(M[2, 1], M[1, 1]), lo[i, 0], hi[i, 0])
+        d1 = _excess(np.arcsin(s), lo[i, 1], hi[i, 1])
+        d2 = _excess(np.arctan2(M[0, 2], M[0, 0]), lo[i, 2], hi[i, 2])
+        if d0 == 0.0 and d1 == 0.0 and d2 == 0.0:
+            continue
+        e += d0 * d0 + d1 * d1 + d2 * d2
+        GM[:] = 0.0
+        GM[2, 1], GM[1, 1] = 2.0 * d0 * M[1, 1] / r0, -2.0 * d0 * M[2, 1] / r0
+        GM[0, 1] = -2.0 * d1 / np.sqrt(1.0 - s * s) if abs(M[0, 1]) < 1.0 - 1e-7 else 0.0
+        GM[0, 2], GM[0, 0] = 2.0 * d2 * M[0, 0] / r2, -2.0 * d2 * M[0, 2] / r2
+        matmul(A, GM, AG)
+        matmul(AG, A, G, transpose_b=True)
+        G *= w_bp
+        rodrigues_grad(v, R, G, grad[index[i]:index[i] + 3])
+    return w_bp * e
+
+
 # Compiled when this module is imported (or loaded from numba's cache: about 0.6 s; compiling takes
 # about 25 s on 2 cores, which scripts/setup.sh does once): x, model, anchors, offsets,
 # measurements, weights and bounds, outputs.
 _SIGNATURE = ("void(f8[:, ::1], i8[::1], f8[:, ::1], f8[:, ::1], i8[::1], f8[:, ::1], i8[:, ::1], f8[:, ::1], "
               "i8[::1], i8[::1], i8[:, :, ::1], i8[::1], f8[:, ::1], f8[:, :, ::1], f8[:, :, ::1], f8[:, :, :, ::1], "
-              "b1[:, ::1], f8, f8, f8, i8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[:, ::1])")
+              "b1[:, ::1], f8, f8, f8, i8[::1], f8[:, :, ::1], f8[:, ::1], f8[:, ::1], f8[::1], f8[::1], f8[:, ::1])")
 
 
 @njit(_SIGNATURE, cache=True, parallel=True, fastmath=True)
 def _energy_grad(x, parents, J_rest, v_shaped, feat, posedirs, w_joint, w_val, anchor, helper, faces, n_faces,
-                 v_off, Q_off, p_em, R_em, valid, w_p, w_r, w_bp, b_index, b_lo, b_hi, rec, bp, grad):
+                 v_off, Q_off, p_em, R_em, valid, w_p, w_r, w_bp, b_index, b_axes, b_lo, b_hi, rec, bp, grad):
     """Fill rec (B,), bp (B,) and grad (B, 75) for the parameters x (B, 75); see the module."""
     for t in prange(x.shape[0]):
         grad[t] = 0.0
         rec[t] = rec_frame(x[t, :72], x[t, 72:], parents, J_rest, v_shaped, feat, posedirs, w_joint, w_val,
                            anchor, helper, faces, n_faces, v_off, Q_off, p_em[t], R_em[t], valid[t], w_p, w_r,
                            grad[t])
-        # E_bp: squared excess of the joint-angle box
-        e_bp = 0.0
-        for i in range(b_index.shape[0]):
-            xi = x[t, 3 + b_index[i]]
-            d = min(xi - b_lo[i], 0.0) + max(xi - b_hi[i], 0.0)
-            e_bp += d * d
-            grad[t, 3 + b_index[i]] += 2.0 * w_bp * d
-        bp[t] = w_bp * e_bp
+        bp[t] = bp_frame(x[t, 3:72], b_index, b_axes, b_lo, b_hi, w_bp, grad[t, 3:72])
 
 
 class SensorEnergy:
@@ -214,7 +249,8 @@ class SensorEnergy:
                        as_array(faces_mask.sum(1), np.int64), as_array(inputs.v_offset), as_array(inputs.Q_offset))
         self.data = (as_array(inputs.p_em), as_array(inputs.R_em), as_array(inputs.valid, np.bool_))
         self._weights = (lambda_rec * lambda_p, lambda_rec * lambda_r, float(lambda_bp),
-                         as_array(BOUND_INDEX, np.int64), as_array(BOUND_LO), as_array(BOUND_HI))
+                         as_array(BOUND_INDEX, np.int64), as_array(BOUND_AXES), as_array(BOUND_LO),
+                         as_array(BOUND_HI))
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         x = np.ascontiguousarray(x, dtype=np.float64)

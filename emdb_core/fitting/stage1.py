@@ -16,6 +16,13 @@ body's virtual sensors, and all parameters get ``fast_iterations`` evaluations. 
 problems; only their starting points share information, as the paper's frame-to-frame warm start
 does, without its serial order.
 
+Fast motion (a jog's shank turns ~90° between two keyframes) and the paper recipe's T-pose start
+can leave a frame in a wrong basin (a limb folded the other way) while its neighbours are right.
+:func:`neighbour_restarts` (``restart_sweeps``; on by default in ``fast``, off in the paper recipe)
+starts each frame again from its neighbours' solutions and keeps whichever minimises E_S1 more, sweep
+after sweep over the frames next to those that improved, so a right solution spreads into a run of
+wrong ones. The objective decides, so a restart never makes a frame's E_S1 worse.
+
 On the CPU both modes evaluate E_S1 and its gradient with the compiled kernel of
 :mod:`sensor_energy` (``compiled``, default), and ``fast``'s batched L-BFGS then runs in float64
 numpy; ``compiled=False`` (and any other device) uses torch autograd, the reference.
@@ -29,10 +36,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation, Slerp
+from scipy.stats import chi2
 
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.batched_lbfgs import as_numpy, batched_lbfgs, with_autograd
+from emdb_core.fitting.error_model import QUANTILE
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.terms import e_bp, e_rec
 from emdb_core.geometry.alignment import umeyama
@@ -41,6 +51,7 @@ from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.virtual import apply_offsets
 
 MODES = ("fast", "paper")
+RESTART_WINDOW = 15  # frames either side whose E_S1 a frame is judged against (1 s at 30 fps)
 
 
 @dataclass(frozen=True)
@@ -57,6 +68,7 @@ class Stage1Config:
     keyframe_step: int = 8
     keyframe_iterations: int = 400  # from the T-pose
     fast_iterations: int = 60  # from the keyframes' interpolation
+    restart_sweeps: int | None = None  # neighbour restarts (None: 30 in fast mode, 0 in the paper recipe)
     # the paper recipe's L-BFGS
     lr: float = 1.0
     max_iter: int = 20
@@ -70,6 +82,12 @@ class Stage1Config:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"unknown stage 1 mode {self.mode!r}; expected one of {MODES}")
+
+    @property
+    def sweeps(self) -> int:
+        """Neighbour-restart sweeps at most: ``restart_sweeps``, by default 30 in fast mode and 0 in the
+        paper recipe."""
+        return self.restart_sweeps if self.restart_sweeps is not None else (30 if self.mode == "fast" else 0)
 
 
 class Stage1Problem:
@@ -182,6 +200,54 @@ def keyframes(n_frames: int, step: int) -> np.ndarray:
     return np.unique(np.r_[np.arange(0, n_frames, step), n_frames - 1])
 
 
+def suspicious_frames(f: np.ndarray, n_sensors: int) -> np.ndarray:
+    """Indices of the frames whose E_S1 ``f`` (T,) is an outlier against the frames within
+    :data:`RESTART_WINDOW` of them: above their median by the ratio that a healthy frame's E_rec, a
+    scaled χ² with 3·``n_sensors`` degrees of freedom, exceeds with probability 1 - :data:`~emdb_core.
+    fitting.error_model.QUANTILE` (about 1.9 for 12 sensors)."""
+    dof = 3 * max(n_sensors, 1)
+    ratio = chi2.ppf(QUANTILE, dof) / chi2.median(dof)
+    return np.flatnonzero(f > ratio * median_filter(f, size=2 * RESTART_WINDOW + 1, mode="nearest"))
+
+
+def neighbour_restarts(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config, x: np.ndarray,
+                       log: Callable[[str], None] = lambda _: None) -> tuple[np.ndarray, float]:
+    """Ω^S1 (T, 75) after restarting the :func:`suspicious_frames` from their neighbours' body poses
+    (``cfg.fast_iterations`` evaluations each), keeping a restart where it lowers E_S1 by more than
+    1 %; each later sweep (``cfg.sweeps`` at most) retries the suspicious neighbours of the frames
+    the last one changed. Returns the parameters and the evaluations per frame."""
+    T = len(x)
+    f = _objective(sensors, inputs, cfg, x)
+    n_sensors = int(inputs.valid.sum(1).max()) if T else 0
+    todo, evaluations, fixed, sweeps = suspicious_frames(f, n_sensors), 0.0, set(), 0
+    while len(todo) and sweeps < cfg.sweeps:
+        sweeps += 1
+        best_x, best_f = x[todo].copy(), f[todo].copy()
+        sub = inputs.take(todo)
+        for step in (-1, 1):
+            src = np.clip(todo + step, 0, T - 1)
+            x_new, n = _fit_batched(Stage1Problem(sensors, sub, cfg), x[src, 3:72], cfg.fast_iterations)
+            f_new = _objective(sensors, sub, cfg, x_new)
+            better = (src != todo) & (f_new < best_f * 0.99)
+            best_x[better], best_f[better] = x_new[better], f_new[better]
+            evaluations += n * len(todo) / T
+        changed = todo[best_f < f[todo]]
+        x[changed], f[changed] = best_x[best_f < f[todo]], best_f[best_f < f[todo]]
+        fixed.update(changed.tolist())
+        near = np.unique(np.clip(np.r_[changed - 1, changed + 1], 0, T - 1))
+        todo = np.intersect1d(near, suspicious_frames(f, n_sensors))
+    still = suspicious_frames(f, n_sensors)
+    log(f"stage 1: neighbour restarts changed {len(fixed)} frames in {sweeps} sweeps; {len(still)} remain outliers")
+    return x, evaluations
+
+
+def _objective(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config, x: np.ndarray) -> np.ndarray:
+    """E_S1 per frame (T,) of parameters x (T, 75) as float64 numpy."""
+    problem = Stage1Problem(sensors, inputs, cfg)
+    with torch.no_grad():
+        return as_numpy(problem.objective(problem.t(x)))
+
+
 def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config(),
                log: Callable[[str], None] = lambda _: None) -> SmplSequence:
     """Ω^S1 in EM-local space for all frames of ``inputs``; ``log`` gets a line after each phase.
@@ -209,6 +275,9 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         body0 = slerp_joints(keys, x_keys[:, 3:72], np.arange(T))
         x, n = _fit_batched(problem, body0, cfg.fast_iterations)
         evaluations = n + n_keys * len(keys) / T
+    if cfg.sweeps:
+        x, n = neighbour_restarts(sensors, inputs, cfg, x, log)
+        evaluations += n
     with torch.no_grad():
         result = {k: v.double().cpu().numpy() for k, v in problem.energies(problem.t(x)).items()}
     seconds = time.perf_counter() - start

@@ -6,22 +6,19 @@ returns one value per frame (T,) so callers can sum, weigh or report per frame.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from smplx.lbs import batch_rodrigues
 
-from emdb_core.body.skeleton import JOINT
+from emdb_core.body.joint_ranges import JOINT_RANGES
 from emdb_core.geometry.robust import geman_mcclure
 
-# E_bp: box limits on the axis-angle components of the body joints where anatomy is one-sided
-# (knees and elbows bend one way; SMPL's x axis flexes the knee, y/-y the elbows). Exceeding a
-# bound costs its square; inside the box the term is zero, so it only stops impossible angles.
-JOINT_BOUNDS_RAD = {
-    "left_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)), "right_knee": ((-0.1, 2.6), (-0.3, 0.3), (-0.3, 0.3)),
-    "left_elbow": ((-0.6, 0.6), (-2.8, 0.1), (-0.6, 0.6)), "right_elbow": ((-0.6, 0.6), (-0.1, 2.8), (-0.6, 0.6)),
-}
-# the box as indices into the body pose (69,) and its lower and upper bounds [rad]
-BOUND_INDEX = torch.tensor([3 * (JOINT[j] - 1) + a for j in JOINT_BOUNDS_RAD for a in range(3)])
-BOUND_LO = torch.tensor([b[a][0] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
-BOUND_HI = torch.tensor([b[a][1] for b in JOINT_BOUNDS_RAD.values() for a in range(3)])
+# E_bp's ranges: the anatomical angles of the knees and elbows (flexion, floating, axial) as
+# indices into the body pose (69,), the anatomical bases (J, 3, 3) and the bounds (J, 3) [rad]
+BOUND_INDEX = torch.tensor([r.index for r in JOINT_RANGES])
+BOUND_AXES = torch.tensor(np.stack([r.axes for r in JOINT_RANGES]))
+BOUND_LO = torch.tensor(np.stack([r.bounds_rad[:, 0] for r in JOINT_RANGES]))
+BOUND_HI = torch.tensor(np.stack([r.bounds_rad[:, 1] for r in JOINT_RANGES]))
 
 
 def e_rec(p_virtual: torch.Tensor, R_virtual: torch.Tensor, p_meas: torch.Tensor, R_meas: torch.Tensor,
@@ -34,11 +31,26 @@ def e_rec(p_virtual: torch.Tensor, R_virtual: torch.Tensor, p_meas: torch.Tensor
     return ((lambda_p * pos + lambda_r * rot) * w).sum(-1)
 
 
+def anatomical_angles(poses_body: torch.Tensor) -> torch.Tensor:
+    """(T, J, 3) flexion, floating and axial angles [rad] of the joints of
+    :data:`~emdb_core.body.joint_ranges.JOINT_RANGES` in body poses (T, 69) (the torch twin of
+    :func:`emdb_core.body.joint_ranges.anatomical_angles`)."""
+    T = len(poses_body)
+    cols = BOUND_INDEX.to(poses_body.device)[:, None] + torch.arange(3, device=poses_body.device)
+    R = batch_rodrigues(poses_body[:, cols].reshape(-1, 3)).reshape(T, -1, 3, 3)
+    A = BOUND_AXES.to(R)
+    M = A.transpose(-1, -2) @ R @ A
+    eps = 1e-7  # asin's derivative is infinite at ±1 (a floating angle of ±90°, far outside every range)
+    return torch.stack([torch.atan2(M[..., 2, 1], M[..., 1, 1]), torch.asin((-M[..., 0, 1]).clamp(-1 + eps, 1 - eps)),
+                        torch.atan2(M[..., 0, 2], M[..., 0, 0])], dim=-1)
+
+
 def e_bp(poses_body: torch.Tensor) -> torch.Tensor:
-    """Joint-angle plausibility (T,): squared excess of :data:`JOINT_BOUNDS_RAD` [rad²]."""
-    x = poses_body[:, BOUND_INDEX.to(poses_body.device)]
+    """Joint-angle plausibility (T,): squared excess [rad²] of the anatomical angles over the human
+    ranges of :data:`~emdb_core.body.joint_ranges.JOINT_RANGES`, zero inside them."""
+    x = anatomical_angles(poses_body)
     lo, hi = BOUND_LO.to(x), BOUND_HI.to(x)
-    return (torch.relu(lo - x).square() + torch.relu(x - hi).square()).sum(-1)
+    return (torch.relu(lo - x).square() + torch.relu(x - hi).square()).sum((-1, -2))
 
 
 def project_points(K: torch.Tensor, T_cam_world: torch.Tensor, X_world: torch.Tensor) -> torch.Tensor:

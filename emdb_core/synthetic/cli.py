@@ -8,6 +8,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from emdb_core.io.errors import InputFileError
+from emdb_core.synthetic.motion import ACTIVITIES
 from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.simulate import SimConfig, simulate
 
@@ -46,6 +47,9 @@ def main(argv: list[str] | None = None) -> None:
                     help="recorded motion files or folders (AMASS .npz, EMDB .pkl): one sequence per file, its full "
                          "length after the 2.1 s preamble, instead of the procedural activities (--subjects, "
                          "--sequences and --seconds then do not apply)")
+    ap.add_argument("--activities", nargs="+", default=[], choices=sorted(ACTIVITIES), metavar="ACTIVITY",
+                    help="procedural activities to cycle through, subject by subject (default: the studio activities "
+                         f"for studio sequences, the outdoor ones after; known: {', '.join(sorted(ACTIVITIES))})")
     ap.add_argument("--studio-sequences", type=int, default=1,
                     help="the first this many sequences of each subject are studio (MVS) sequences with ground truth")
     ap.add_argument("--studio-cameras", type=int, default=8, help="calibrated studio cameras around the stage")
@@ -63,6 +67,7 @@ def main(argv: list[str] | None = None) -> None:
         subjects=a.subjects,
         sequences=a.sequences,
         seconds=a.seconds,
+        activities=tuple(a.activities),
         width=a.resolution[0],
         height=a.resolution[1],
         seed=a.seed,

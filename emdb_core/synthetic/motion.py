@@ -6,7 +6,11 @@ with a velocity reversal, a wrist acceleration spike: the sync signal). From
 :data:`BLEND_START_S` the motion plays, faded in over :data:`BLEND_S` by a quintic smootherstep
 weight on every joint rotation (SLERP) and on the root position, so the transition is twice
 continuously differentiable. Activities are written as intrinsic XYZ Euler angles per joint,
-clamped to :data:`JOINT_LIMITS_DEG`; their kinks (clamps, half-wave gaits, segment switches, the
+clamped to :data:`JOINT_LIMITS_DEG`, except the knees and elbows, which are written as anatomical
+angles (flexion, floating, axial; :mod:`emdb_core.body.joint_ranges`) clamped to the human ranges
+that the fits are checked against. The activities reach those ranges (a full squat's knees, the
+elbow's flexion and the forearm's twist) at the speeds of real motion (``docs/simulator.md``:
+running gait after Novacheck 1998); their kinks (clamps, half-wave gaits, segment switches, the
 start from rest) are removed by a Gaussian low-pass of :data:`SMOOTHING_S` on a dense grid and a
 cubic spline through it, so every activity is C² in time. Root translation is horizontal here; the
 simulator sets the height from foot contact.
@@ -22,6 +26,7 @@ from scipy.interpolate import CubicSpline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation
 
+from emdb_core.body.joint_ranges import JOINT_RANGES, from_anatomical
 from emdb_core.body.openpose import BODY25_VERTEX_IDS
 from emdb_core.body.skeleton import JOINT, NUM_JOINTS
 from emdb_core.geometry.rotations import euler_xyz_to_aa
@@ -32,16 +37,16 @@ BLEND_S = 2.0  # fade-in of the motion over the preamble
 SMOOTHING_S = 0.06  # Gaussian sigma of the activities' low-pass
 GRID_HZ = 240.0
 
-# (min, max) per Euler axis, degrees; joints not listed: +-40.
+# (min, max) per Euler axis, degrees; joints not listed: +-40. Knees and elbows: anatomical angles
+# (flexion, floating, axial) within their human ranges.
+ANATOMICAL = {r.joint: r for r in JOINT_RANGES}
 JOINT_LIMITS_DEG = {
     "left_hip": ((-120, 40), (-40, 40), (-20, 60)), "right_hip": ((-120, 40), (-40, 40), (-60, 20)),
-    "left_knee": ((0, 140), (-5, 5), (-5, 5)), "right_knee": ((0, 140), (-5, 5), (-5, 5)),
     "left_ankle": ((-40, 40), (-20, 20), (-20, 20)), "right_ankle": ((-40, 40), (-20, 20), (-20, 20)),
     "left_shoulder": ((-120, 120), (-120, 40), (-100, 60)), "right_shoulder": ((-120, 120), (-40, 120), (-60, 100)),
-    "left_elbow": ((-20, 20), (-150, 0), (-10, 10)), "right_elbow": ((-20, 20), (0, 150), (-10, 10)),
     "spine1": ((-30, 50), (-30, 30), (-25, 25)), "spine2": ((-20, 30), (-25, 25), (-20, 20)),
     "spine3": ((-20, 30), (-25, 25), (-20, 20)), "neck": ((-40, 40), (-50, 50), (-30, 30)),
-}
+} | {name: (r.flexion_deg, r.floating_deg, r.axial_deg) for name, r in ANATOMICAL.items()}
 
 
 @dataclass
@@ -81,8 +86,8 @@ def _gait(m: MotionSample, phase: np.ndarray, hip: float, knee: float, arm: floa
     _arms_down(m)
     _set(m, "left_shoulder", 0, arm * s)
     _set(m, "right_shoulder", 0, -arm * s)
-    _set(m, "left_elbow", 1, -elbow)
-    _set(m, "right_elbow", 1, elbow)
+    _set(m, "left_elbow", 0, elbow)
+    _set(m, "right_elbow", 0, elbow)
     _set(m, "spine2", 1, 4 * s)
 
 
@@ -112,12 +117,19 @@ def walk_loop(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
 
 
 def jog_circle(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
+    """Jogging at 3 m/s, 2.1 m strides (1.43 Hz, a cadence of 171 steps/min): knees flex to about
+    110° in swing and 35° in stance, the elbows swing about 90° of flexion, the forearms turned
+    thumb-up (Novacheck 1998's jogging kinematics)."""
     m = _zeros(t)
-    s = _along_path(m, t, _loop(1.5, 1.5), 2.0)
-    phase = 2 * np.pi * s / 2.0
-    _gait(m, phase, 40, 95, 45, 80)
-    m.lift[:] = 0.04 * np.abs(np.sin(phase))
-    _set(m, "spine1", 0, 8)
+    s = _along_path(m, t, _loop(2.5, 2.0), 3.0)
+    phase = 2 * np.pi * s / 2.1
+    _gait(m, phase, 45, 125, 40, 90)
+    for side, sign in (("left", 1), ("right", -1)):
+        _set(m, f"{side}_knee", 0, 35 * np.clip(np.sin(sign * phase - 1.2), 0, None))  # stance: the landing's give
+        _set(m, f"{side}_elbow", 0, 15 * sign * np.sin(phase))
+        _set(m, f"{side}_elbow", 2, 40)
+    m.lift[:] = 0.05 * np.abs(np.sin(phase))
+    _set(m, "spine1", 0, 10)
     return m
 
 
@@ -163,10 +175,10 @@ def jumps(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
 def crouches(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
     m = _zeros(t)
     d = 0.5 - 0.5 * np.cos(2 * np.pi * 0.3 * t)
-    for side in ("left", "right"):
-        _set(m, f"{side}_hip", 0, -100 * d)
-        _set(m, f"{side}_knee", 0, 120 * d)
-        _set(m, f"{side}_ankle", 0, 30 * d)
+    for side in ("left", "right"):  # a full squat: knees to about 150° (Hemmerich et al. 2006)
+        _set(m, f"{side}_hip", 0, -115 * d)
+        _set(m, f"{side}_knee", 0, 150 * d)
+        _set(m, f"{side}_ankle", 0, 35 * d)
     _set(m, "spine1", 0, 25 * d)
     _arms_down(m, 80 - 70 * d)
     _set(m, "left_shoulder", 1, -60 * d)
@@ -188,10 +200,13 @@ def lunges(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
 
 def range_of_motion(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
     m = _zeros(t)
-    segments = [("spine1", 0, 40), ("spine2", 1, 25), ("neck", 1, 45), ("neck", 0, 30), ("left_shoulder", 0, -90),
-                ("right_shoulder", 0, -90), ("left_elbow", 1, -120), ("right_elbow", 1, 120), ("spine1", 2, 20),
+    # the elbows to 145°, the forearms turned 80° either way, a knee flexed heel to buttock (130°)
+    segments = [("spine1", 0, 40), ("spine2", 1, 25), ("left_elbow", 0, 145), ("right_elbow", 0, 145),
+                ("left_elbow", 2, 80), ("right_elbow", 2, -80), ("left_knee", 0, 130), ("neck", 1, 45),
+                ("left_shoulder", 0, -90),
+                ("right_shoulder", 0, -90), ("right_knee", 0, 130), ("neck", 0, 30), ("spine1", 2, 20),
                 ("left_hip", 2, 35), ("right_hip", 2, -35)]
-    seg = 1.5
+    seg = 1.2
     k = (t // seg).astype(int) % len(segments)
     u = np.sin(np.pi * (t % seg) / seg) ** 2
     for i, (joint, axis, amp) in enumerate(segments):
@@ -346,7 +361,10 @@ class ProceduralMotion:
 
 
 def to_smpl(m: MotionSample) -> tuple[np.ndarray, np.ndarray]:
-    """Body pose (T, 69) and root orientation (T, 3) axis-angle from a motion sample."""
+    """Body pose (T, 69) and root orientation (T, 3) axis-angle from a motion sample (knees and
+    elbows from their anatomical angles, the other joints from their Euler angles)."""
     aa = euler_xyz_to_aa(np.radians(m.euler_deg))
+    for name, r in ANATOMICAL.items():
+        aa[:, JOINT[name]] = from_anatomical(np.radians(m.euler_deg[:, JOINT[name]]), r.axes)
     root = np.stack([np.zeros_like(m.yaw), m.yaw, np.zeros_like(m.yaw)], axis=1)
     return aa[:, 1:].reshape(len(aa), 69), root

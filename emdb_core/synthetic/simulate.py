@@ -72,6 +72,7 @@ class SimConfig:
     calibration_seconds: float = 3.0
     studio_sequences: int = 1  # the first this many sequences of each subject are studio (MVS) sequences
     motions: list[Path] = field(default_factory=list)  # recorded motion files or folders (replace the activities)
+    activities: tuple[str, ...] = ()  # procedural activities to cycle through (default: the studio and wild pools)
     overrides: dict = field(default_factory=dict)
 
     @property
@@ -96,8 +97,8 @@ class SimConfig:
             for k in range(self.subjects):
                 seqs = []
                 for s in range(self.sequences):
-                    pool = STUDIO_ACTIVITIES if s < self.studio_sequences else WILD_ACTIVITIES
-                    activity = pool[(k + s) % len(pool)]
+                    pool = self.activities or (STUDIO_ACTIVITIES if s < self.studio_sequences else WILD_ACTIVITIES)
+                    activity = pool[(k * self.sequences + s if self.activities else k + s) % len(pool)]
                     lengths = self.sequence_seconds or (self.seconds,)
                     seqs.append((activity, activity, activity, lengths[(k * self.sequences + s) % len(lengths)]))
                 subjects.append(("male" if k % 2 == 0 else "female", None, seqs))

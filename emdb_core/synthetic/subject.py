@@ -15,6 +15,8 @@ from emdb_core.synthetic.motion import MotionFrames, foot_height, smooth_on_grid
 from emdb_core.synthetic.person import Person
 from emdb_core.synthetic.profiles import NoiseProfile
 
+BETA_LIMIT = 2.5
+
 
 @dataclass
 class Subject:
@@ -34,15 +36,17 @@ class Subject:
 
 def make_subject(name: str, gender: str, rng: np.random.Generator, model: BodyModel, noise: NoiseProfile,
                  source_v_offset: np.ndarray, betas: np.ndarray | None = None) -> Subject:
-    """Random shape (|beta| <= 2) unless ``betas`` are given, and offsets: 1.5-3 cm above the skin, up
-    to 25 deg of strap twist; the source sits ``source_v_offset`` off its anchor, untwisted."""
+    """Random shape unless ``betas`` are given, and offsets: 1.5-3 cm above the skin, up to 25 deg of
+    strap twist; the source sits ``source_v_offset`` off its anchor, untwisted. The betas are drawn
+    as real bodies spread: each shape direction is one population standard deviation per unit, so
+    N(0, 1) per direction, cut at :data:`BETA_LIMIT` (99 % of people)."""
     sensors = BodySensors(model)
     n = len(sensors.anchors)
     v = np.zeros((n, 3))
     v[:, 2] = rng.uniform(0.015, 0.03, n)
     v[:, :2] = rng.normal(0, 0.005, (n, 2))
     Q = random_rotation(rng, np.radians(25), n)
-    drawn = rng.normal(0, 0.8, 10).clip(-2, 2)
+    drawn = rng.normal(0, 1.0, 10).clip(-BETA_LIMIT, BETA_LIMIT)
     betas = drawn if betas is None else np.asarray(betas, float)[:10]
     v[-1], Q[-1] = source_v_offset, np.eye(3)
     person = Person.draw(model.rest_vertices(betas), model.smpl.lbs_weights.cpu().numpy(), noise, rng)

@@ -9,7 +9,14 @@ import numpy as np
 
 from emdb_assets.assets.fitting.stages import FIT_ASSETS, fit_pictures, smoothed_fit
 from emdb_assets.automation import EAGER
-from emdb_assets.fit_checks import SILHOUETTE, check_outputs, fit_check_specs, fit_checks, silhouette_check
+from emdb_assets.fit_checks import (
+    SILHOUETTE,
+    check_outputs,
+    failure_lines,
+    fit_check_specs,
+    fit_checks,
+    silhouette_check,
+)
 from emdb_assets.metadata import markdown_table, png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
@@ -75,9 +82,12 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     rows = [[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
             zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))]
     model = body_model.load(fit.gender)
-    checks = fit_checks(roots, context.partition_key, NAME, fit, "stage3", model,
+    key = context.partition_key
+    checks = fit_checks(roots, key, NAME, fit, "stage3", model,
                         extra={SILHOUETTE: silhouette_check(ious["iou_stage2"], ious["iou_mesh"])})
-    check_results, failed = check_outputs(NAME, checks)
+    check_results, failed = check_outputs(NAME, checks, lambda check: roots.accepts(key, NAME, check))
+    for line in failure_lines(NAME, key, checks):
+        context.log.error(line)
     yield dg.Output(value, output_name="result", metadata={
         "frames": fit.n_frames, "chunks": len(results), PRESET_KEY: stage3.describe(body_model.device),
         "body_model": model.describe(), **failed, **fit_pictures(roots, context.partition_key, fit, model),

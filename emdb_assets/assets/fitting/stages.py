@@ -10,7 +10,7 @@ import numpy as np
 
 from emdb_assets.assets.raw import body_model_files
 from emdb_assets.automation import EAGER
-from emdb_assets.fit_checks import FAILED_KEY, check_outputs, fit_check_specs, fit_checks
+from emdb_assets.fit_checks import check_outputs, failure_lines, fit_check_specs, fit_checks
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.metadata import markdown_table, overlay_md, png_md
 from emdb_assets.partitions import sequence_partitions
@@ -65,11 +65,11 @@ def checked_fit(
 ) -> dg.MaterializeResult[SmplSequence]:
     """A fit asset's result: the fit, its metadata with the body model, and its checks
     (:mod:`emdb_assets.fit_checks`; ``points`` the depth points the fit loaded, if any)."""
-    name = context.asset_key.to_user_string()
-    checks = fit_checks(roots, context.partition_key, name, fit, stage, model, points)
-    results, failed = check_outputs(name, checks)
-    if failed[FAILED_KEY] != "none":
-        context.log.error(f"{name} {context.partition_key}: blocking checks failed: {failed[FAILED_KEY]}")
+    name, key = context.asset_key.to_user_string(), context.partition_key
+    checks = fit_checks(roots, key, name, fit, stage, model, points)
+    results, failed = check_outputs(name, checks, lambda check: roots.accepts(key, name, check))
+    for line in failure_lines(name, key, checks):
+        context.log.error(line)
     return dg.MaterializeResult(
         value=fit,
         metadata={

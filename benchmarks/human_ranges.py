@@ -1,0 +1,144 @@
+"""Human ranges of motion at real speeds, through every level to the release.
+
+Simulates, per seed, a studio capture of two subjects (a man and a woman, shapes drawn over the
+population's spread) whose sequences cycle through the fast activities (a jog, jumps, a full squat,
+stairs, lunges, the range-of-motion routine with the elbows at 145° and the forearms turned 80°),
+and one capture made from example recorded-motion files in the AMASS layout
+(:func:`~emdb_core.synthetic.recorded_motion.write_example_amass`, both genders). Each capture goes
+through ``emdb-run`` (every level, its defaults: stage 1 and 2 ``fast``, stage 3's ``cpu`` preset
+unless ``--set-env`` says otherwise) on a fresh instance. Prints one row per sequence: whether it
+reached the release, the blocking checks that stopped it (from ``emdb-run``'s own lines), and
+from ``sequence_evaluation`` the per-frame worst and the mean MPJPE-PA of stage 1, stage 2 and EMP,
+and the ground truth's worst excess over the joint ranges. Writes ``benchmarks/results/human_ranges.md``.
+
+    .venv/bin/python benchmarks/human_ranges.py [--seeds 0 1] [--seconds 7] [--activities ...]
+        [--recorded-seconds 4] [--set-env NAME=VALUE ...] [--work DIR] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from emdb_core.atomic import atomic_write_bytes
+from emdb_core.body.joint_ranges import excess_rad
+from emdb_core.evaluation.results_table import from_table
+from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.synthetic.recorded_motion import write_example_amass
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
+
+REPO = Path(__file__).resolve().parents[1]
+HERE = REPO / "benchmarks"
+FAST = ("jog_circle", "jumps", "crouches", "stairs", "lunges", "range_of_motion")
+FITS = (("stage1_fit", "stage 1"), ("stage2_fit", "stage 2"), ("emp_fit", "EMP"))
+
+
+def recorded_capture(work: Path, activities: tuple[str, ...], seconds: float, seed: int) -> list[Path]:
+    """Example AMASS-layout files of ``activities``, genders alternating, betas drawn N(0, 1)."""
+    rng = np.random.default_rng(seed)
+    folder = work / "motions"
+    shutil.rmtree(folder, ignore_errors=True)
+    return [write_example_amass(folder / f"example_{a}.npz", a, seconds, ("female", "male")[i % 2],
+                                betas=rng.normal(0, 1, 10).clip(-2.5, 2.5), seed=seed + i)
+            for i, a in enumerate(activities)]
+
+
+def emdb_run(sim: SimConfig, work: Path, env: dict[str, str]) -> tuple[int, str]:
+    """``emdb-run`` (every level) on ``sim`` with a fresh instance and output root; exit code and output."""
+    home, out = work / "home", work / "out"
+    for d in (home, out):
+        shutil.rmtree(d, ignore_errors=True)
+    home.mkdir(parents=True)
+    shutil.copy(REPO / "dagster_home" / "dagster.yaml", home)
+    full_env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
+                "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(work / "no_predictions"), **env}
+    done = subprocess.run([str(REPO / ".venv" / "bin" / "emdb-run")], cwd=REPO, env=full_env, capture_output=True,
+                          text=True)
+    (work / "emdb-run.log").write_text(done.stdout + done.stderr)
+    return done.returncode, done.stdout + done.stderr
+
+
+def sequence_rows(sim: SimConfig, work: Path, log: str, capture: str) -> list[list[str]]:
+    """One row per sequence of ``sim`` (see the module)."""
+    rows = []
+    for subject in sim.plan():
+        for seq in subject.sequences:
+            key = f"{subject.name}_{seq.name}"
+            out = work / "out" / subject.name / seq.name
+            released = (work / "out" / "release" / subject.name / seq.name / f"{key}_data.pkl").is_file()
+            stops = sorted({m.group(1) for m in re.finditer(rf"emdb-run: \S+ {key}: check (\S+ \S+) failed", log)})
+            truth = read_emdb_pickle(sim.gt_out / subject.name / seq.name / f"{key}_data.pkl")["smpl"]
+            cells = [capture, key, subject.gender, seq.activity, "yes" if released else "no",
+                     "; ".join(stops) or "none", f"{np.degrees(excess_rad(truth['poses_body']).max()):.1f}"]
+            table = out / "sequence_evaluation.parquet"
+            results = from_table(pq.read_table(table)) if table.is_file() else {}
+            for name, _ in FITS:
+                err = results[("accuracy", name)][0].per_frame["mpjpe_pa_mm"] if ("accuracy", name) in results \
+                    else None
+                cells.append("–" if err is None else f"{np.max(err):.1f} / {np.mean(err):.1f}")
+            rows.append(cells)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="one procedural capture per seed")
+    ap.add_argument("--seconds", type=float, default=7.0, help="each procedural sequence (2.1 s preamble, 2 s fade-in)")
+    ap.add_argument("--sequences", type=int, default=3, help="per subject (two subjects: a man and a woman)")
+    ap.add_argument("--activities", nargs="+", default=list(FAST), help="cycled through the sequences")
+    ap.add_argument("--recorded", nargs="*", default=["jog_circle", "crouches", "range_of_motion", "jumps"],
+                    help="activities written as example AMASS files (none: no recorded-motion capture)")
+    ap.add_argument("--recorded-seconds", type=float, default=4.0, help="each file (the sequence adds the preamble)")
+    ap.add_argument("--resolution", default="160x120", help="phone RGB WIDTHxHEIGHT")
+    ap.add_argument("--set-env", action="append", default=[], metavar="NAME=VALUE",
+                    help="environment of emdb-run's steps, e.g. EMDB_STAGE3_EPOCHS=10")
+    ap.add_argument("--work", type=Path, default=HERE / ".cache" / "human_ranges")
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "human_ranges.md")
+    args = ap.parse_args(argv)
+    width, height = (int(v) for v in args.resolution.split("x"))
+    env = dict(e.split("=", 1) for e in args.set_env)
+    small = dict(SMALL_CAPTURE, width=width, height=height)
+    # each seed turns the activities on by one subject's share, so the seeds give every activity to both genders
+    turn = args.sequences
+    captures = [(f"seed {s}", args.work / f"seed{s}",
+                 dict(subjects=2, sequences=args.sequences, studio_sequences=args.sequences, seconds=args.seconds,
+                      activities=tuple(np.roll(args.activities, -turn * i)), seed=s))
+                for i, s in enumerate(args.seeds)]
+    if args.recorded:
+        motions = recorded_capture(args.work, tuple(args.recorded), args.recorded_seconds, args.seeds[0])
+        captures.append(("recorded", args.work / "recorded", dict(motions=motions, studio_sequences=len(motions))))
+    rows, notes, start = [], [], time.time()
+    for name, work, kw in captures:
+        shutil.rmtree(work, ignore_errors=True)
+        sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", **small, **kw)
+        for step in simulate(sim):
+            print(f"{name}: simulated {step}", flush=True)
+        t0 = time.time()
+        code, log = emdb_run(sim, work, env)
+        notes.append(f"{name}: emdb-run exit {code} in {time.time() - t0:.0f} s")
+        print(notes[-1], flush=True)
+        rows += sequence_rows(sim, work, log, name)
+    header = ["capture", "sequence", "gender", "activity", "released", "stopped by", "truth beyond range [deg]",
+              *[f"{label} MPJPE-PA worst / mean [mm]" for _, label in FITS]]
+    released = sum(r[4] == "yes" for r in rows)
+    md = (f"### Human ranges through every level: {released} of {len(rows)} sequences released\n\n"
+          f"Phone {args.resolution}, {args.seconds:g} s procedural sequences, {args.recorded_seconds:g} s recorded "
+          f"ones; emdb-run's defaults{', with ' + ', '.join(args.set_env) if args.set_env else ''}. "
+          "MPJPE-PA per frame over the good frames against the simulator's ground truth.\n\n"
+          "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
+          + "".join("| " + " | ".join(r) + " |\n" for r in rows)
+          + "\n" + "; ".join(notes) + f". Wall time {time.time() - start:.0f} s.\n")
+    print(md)
+    atomic_write_bytes(args.out, md.encode())
+
+
+if __name__ == "__main__":
+    main()
