@@ -36,6 +36,7 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 import psutil
+from support.runs import EMDB_RUN, fresh_run_env
 
 from emdb_assets.jobs import LEVELS
 from emdb_core.atomic import atomic_write_bytes
@@ -156,14 +157,9 @@ class MemorySampler(threading.Thread):
 
 def run_plan(sim: SimConfig, work: Path, name: str, env: dict[str, str]) -> Measured:
     """``emdb-run`` on ``sim`` with a fresh instance and output root, then once more (up to date)."""
-    home, out = work / f"home_{name}", work / f"out_{name}"
-    for d in (home, out):
-        shutil.rmtree(d, ignore_errors=True)
-    home.mkdir(parents=True)
-    shutil.copy(REPO / "dagster_home" / "dagster.yaml", home)
-    full_env = {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
-                "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(work / "no_predictions"), **env}
-    command = [str(REPO / ".venv" / "bin" / "emdb-run")]
+    home = work / f"home_{name}"
+    full_env = fresh_run_env(sim, home, work / f"out_{name}", work / "no_predictions", env)
+    command = [EMDB_RUN]
     start = time.perf_counter()
     with open(work / f"{name}.log", "w") as log:
         proc = subprocess.Popen(command, cwd=REPO, env=full_env, stdout=log, stderr=subprocess.STDOUT)

@@ -25,6 +25,9 @@ SMOKE = {
     # its own capture through emdb-run: 2 s sequences, as short as the clap allows
     "dataset_scale.py": (["--calibration", "2,2.5", "--sequences", "2", "--scaled", "", "--resolution", "160x120",
                           "--set-env", "EMDB_STAGE3_EPOCHS=1", "--work", "{data}", "--out", "{out}"], None),
+    # one subject, one 2.5 s sequence through emdb-run, no recorded-motion capture
+    "human_ranges.py": (["--seeds", "0", "--subjects", "1", "--sequences", "1", "--seconds", "2.5", "--recorded",
+                         "--set-env", "EMDB_STAGE3_EPOCHS=1", "--work", "{data}", "--out", "{out}"], None),
     "overlay.py": (["--frames", "2", "--width", "240", "--height", "320", "--out", "{out}"], None),
     "stage3.py": (["--epochs", "1", "--profile-epochs", "1", "--threads", "1", "--data", "{data}", "--out", "{out}"],
                   "out_cpu_cpu"),

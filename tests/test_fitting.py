@@ -185,11 +185,19 @@ def test_stages_1_and_2_on_cuda_match_the_cpu(sim, fitted):
 
 
 def test_neighbour_restarts_bring_back_frames_left_in_a_wrong_basin(sim, fitted):
-    """Frames whose stage 1 fit is pushed into a wrong basin (a knee and an elbow folded backwards,
-    then fitted from there) are outliers of E_S1; the restarts from their neighbours find the right
-    basin again: E_S1 back to the neighbours' level, the joints back within the human ranges."""
-    from emdb_core.fitting.checks import joint_limit_excess_rad
-    from emdb_core.fitting.stage1 import Stage1Problem, _fit_batched, _objective, neighbour_restarts, suspicious_frames
+    """Frames whose stage 1 fit is stuck in a wrong basin (the left leg turned half a turn about the
+    thigh, then fitted from there: a saddle L-BFGS does not leave) are outliers of E_S1; restarts
+    from their neighbours find the right basin again (E_S1 and the joints back to the right fit's)
+    and leave the frames far from them alone."""
+    from scipy.spatial.transform import Rotation
+
+    from emdb_core.fitting.stage1 import (
+        Stage1Problem,
+        _fit_batched,
+        neighbour_restarts,
+        objective_per_frame,
+        suspicious_frames,
+    )
 
     out, _ = fitted
     art = out / "P0" / MOVING
@@ -199,18 +207,23 @@ def test_neighbour_restarts_bring_back_frames_left_in_a_wrong_basin(sim, fitted)
     cfg = Stage1Config(restart_sweeps=0)
     good = fit_stage1(sensors, inputs, cfg)
     x = np.concatenate([good.poses_root, good.poses_body, good.trans], axis=1)
-    f_good = _objective(sensors, inputs, cfg, x)
+    problem = Stage1Problem(sensors, inputs, cfg)
+    f_good = objective_per_frame(problem, x)
     bad = np.arange(10, 14)
-    folded = x[bad, 3:72].copy()
-    folded[:, 3 * 3] = -1.4  # left knee bent 80° backwards
-    folded[:, 3 * 18 + 1] = -1.2  # right elbow bent backwards
-    x[bad], _ = _fit_batched(Stage1Problem(sensors, inputs.take(bad), cfg), folded, cfg.fast_iterations)
-    f_bad = _objective(sensors, inputs, cfg, x)
-    assert set(bad) <= set(suspicious_frames(f_bad, 12)) and f_bad[bad].min() > 3 * f_good[bad].max()
-    assert joint_limit_excess_rad(x[bad, 3:72]).max() > 0.5
-    fixed, evaluations = neighbour_restarts(sensors, inputs, Stage1Config(restart_sweeps=10), x.copy())
-    f_fixed = _objective(sensors, inputs, cfg, fixed)
-    assert f_fixed[bad].max() < 1.2 * f_good[bad].max()
-    assert joint_limit_excess_rad(fixed[bad, 3:72]).max() == 0
-    assert np.array_equal(fixed[20:], x[20:])  # frames far from the outliers are not touched
+    turned = x[bad, 3:72].copy()
+    turned[:, :3] = (Rotation.from_rotvec(turned[:, :3]) * Rotation.from_rotvec([0.0, 0.999 * np.pi, 0.0])).as_rotvec()
+    stuck = x.copy()
+    stuck[bad], _ = _fit_batched(Stage1Problem(sensors, inputs.take(bad), cfg), turned, cfg.fast_iterations)
+    f_stuck = objective_per_frame(problem, stuck)
+    assert set(suspicious_frames(f_stuck, 12)) == set(bad) and f_stuck[bad].min() > 10 * f_good[bad].max()
+    fixed, evaluations = neighbour_restarts(Stage1Problem(sensors, inputs, Stage1Config(restart_sweeps=10)),
+                                            stuck.copy())
+    assert objective_per_frame(problem, fixed)[bad].max() < 1.2 * f_good[bad].max()
+
+    def joints(p: np.ndarray) -> np.ndarray:
+        return numpy_forward(sensors.model, p[:, :3], p[:, 3:72], p[:, 72:], inputs.betas)["joints"]
+
+    assert np.abs(joints(stuck[bad]) - joints(x[bad])).max() > 0.04  # the stuck leg is 4+ cm off
+    assert np.abs(joints(fixed[bad]) - joints(x[bad])).max() < 0.01
+    assert np.array_equal(fixed[np.r_[:8, 16:40]], stuck[np.r_[:8, 16:40]])  # only outliers and their neighbours
     assert 0 < evaluations < cfg.fast_iterations * 2 * len(bad)

@@ -45,10 +45,11 @@ TRIANGULATION_SIGMA_M = 0.006
 def scan_fit_bounds() -> tuple[float, float]:
     """The bounds [m] of a healthy registration's model-to-scan mean |distance| and keypoint RMS:
     the mean |d| of a normal surface error (σ from the error model above) plus 3.09 standard errors
-    of a mean over the body's independent patches (area / (π L²)), the 99.9th percentile; the
+    of a mean over the body's independent patches, the 99.9th percentile (a smooth field with
+    correlation length L has one independent value per 2πL², the integral of its covariance); the
     keypoints' systematic offset plus 3 σ of triangulation."""
     sigma = float(np.sqrt(SURFACE_RMS_M ** 2 + CLOTHING_SPREAD_M ** 2 / 3 + SCAN_NOISE_M ** 2))
-    patches = BODY_AREA_M2 / (np.pi * SURFACE_LENGTH_M ** 2)
+    patches = BODY_AREA_M2 / (2 * np.pi * SURFACE_LENGTH_M ** 2)
     mean_abs = sigma * np.sqrt(2 / np.pi)
     spread = sigma * np.sqrt(1 - 2 / np.pi) / np.sqrt(patches)
     return float(mean_abs + 3.09 * spread), KEYPOINT_OFFSET_M + 3 * TRIANGULATION_SIGMA_M

@@ -19,9 +19,10 @@ does, without its serial order.
 Fast motion (a jog's shank turns ~90° between two keyframes) and the paper recipe's T-pose start
 can leave a frame in a wrong basin (a limb folded the other way) while its neighbours are right.
 :func:`neighbour_restarts` (``restart_sweeps``; on by default in ``fast``, off in the paper recipe)
-starts each frame again from its neighbours' solutions and keeps whichever minimises E_S1 more, sweep
-after sweep over the frames next to those that improved, so a right solution spreads into a run of
-wrong ones. The objective decides, so a restart never makes a frame's E_S1 worse.
+starts each frame whose E_S1 is an outlier against the frames around it again from its neighbours'
+solutions and keeps a restart where E_S1 drops, sweep after sweep over the outliers next to the
+frames that changed, so a right solution spreads into a run of wrong ones. The objective decides,
+so a restart never makes a frame's E_S1 worse.
 
 On the CPU both modes evaluate E_S1 and its gradient with the compiled kernel of
 :mod:`sensor_energy` (``compiled``, default), and ``fast``'s batched L-BFGS then runs in float64
@@ -210,40 +211,42 @@ def suspicious_frames(f: np.ndarray, n_sensors: int) -> np.ndarray:
     return np.flatnonzero(f > ratio * median_filter(f, size=2 * RESTART_WINDOW + 1, mode="nearest"))
 
 
-def neighbour_restarts(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config, x: np.ndarray,
+def neighbour_restarts(problem: Stage1Problem, x: np.ndarray,
                        log: Callable[[str], None] = lambda _: None) -> tuple[np.ndarray, float]:
-    """Ω^S1 (T, 75) after restarting the :func:`suspicious_frames` from their neighbours' body poses
-    (``cfg.fast_iterations`` evaluations each), keeping a restart where it lowers E_S1 by more than
-    1 %; each later sweep (``cfg.sweeps`` at most) retries the suspicious neighbours of the frames
-    the last one changed. Returns the parameters and the evaluations per frame."""
+    """Ω^S1 (T, 75) of ``problem``'s frames after restarting the :func:`suspicious_frames` of x
+    (T, 75) from their neighbours' body poses (``fast_iterations`` evaluations each), keeping a
+    restart where it lowers E_S1 by more than 1 %; each later sweep (``sweeps`` at most) retries the
+    suspicious neighbours of the frames the last one changed. Returns the parameters and the
+    evaluations per frame."""
+    sensors, inputs, cfg = problem.sensors, problem.inputs, problem.cfg
     T = len(x)
-    f = _objective(sensors, inputs, cfg, x)
+    f = objective_per_frame(problem, x)
     n_sensors = int(inputs.valid.sum(1).max()) if T else 0
     todo, evaluations, fixed, sweeps = suspicious_frames(f, n_sensors), 0.0, set(), 0
     while len(todo) and sweeps < cfg.sweeps:
         sweeps += 1
+        sub = Stage1Problem(sensors, inputs.take(todo), cfg)
         best_x, best_f = x[todo].copy(), f[todo].copy()
-        sub = inputs.take(todo)
         for step in (-1, 1):
             src = np.clip(todo + step, 0, T - 1)
-            x_new, n = _fit_batched(Stage1Problem(sensors, sub, cfg), x[src, 3:72], cfg.fast_iterations)
-            f_new = _objective(sensors, sub, cfg, x_new)
+            x_new, n = _fit_batched(sub, x[src, 3:72], cfg.fast_iterations)
+            f_new = objective_per_frame(sub, x_new)
             better = (src != todo) & (f_new < best_f * 0.99)
             best_x[better], best_f[better] = x_new[better], f_new[better]
             evaluations += n * len(todo) / T
-        changed = todo[best_f < f[todo]]
-        x[changed], f[changed] = best_x[best_f < f[todo]], best_f[best_f < f[todo]]
+        improved = best_f < f[todo]
+        changed = todo[improved]
+        x[changed], f[changed] = best_x[improved], best_f[improved]
         fixed.update(changed.tolist())
         near = np.unique(np.clip(np.r_[changed - 1, changed + 1], 0, T - 1))
         todo = np.intersect1d(near, suspicious_frames(f, n_sensors))
-    still = suspicious_frames(f, n_sensors)
-    log(f"stage 1: neighbour restarts changed {len(fixed)} frames in {sweeps} sweeps; {len(still)} remain outliers")
+    log(f"stage 1: neighbour restarts changed {len(fixed)} frames in {sweeps} sweeps; "
+        f"{len(suspicious_frames(f, n_sensors))} remain outliers")
     return x, evaluations
 
 
-def _objective(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config, x: np.ndarray) -> np.ndarray:
-    """E_S1 per frame (T,) of parameters x (T, 75) as float64 numpy."""
-    problem = Stage1Problem(sensors, inputs, cfg)
+def objective_per_frame(problem: Stage1Problem, x: np.ndarray) -> np.ndarray:
+    """E_S1 per frame (T,) of ``problem`` at parameters x (T, 75), as float64 numpy."""
     with torch.no_grad():
         return as_numpy(problem.objective(problem.t(x)))
 
@@ -276,7 +279,7 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         x, n = _fit_batched(problem, body0, cfg.fast_iterations)
         evaluations = n + n_keys * len(keys) / T
     if cfg.sweeps:
-        x, n = neighbour_restarts(sensors, inputs, cfg, x, log)
+        x, n = neighbour_restarts(problem, x, log)
         evaluations += n
     with torch.no_grad():
         result = {k: v.double().cpu().numpy() for k, v in problem.energies(problem.t(x)).items()}
