@@ -35,8 +35,9 @@ from emdb_core.io.release_reader import load_sequence
 FINITE, JOINTS, DEPTH, STUDIO, SILHOUETTE = ("finite_and_bounded", "within_joint_limits", "near_depth_points",
                                              "studio_accuracy", "silhouette_not_worse")
 DESCRIPTIONS = {
-    FINITE: "parameters and energies finite, each frame's weighted energy and root step within the bench's bounds",
-    JOINTS: "at most 2 % of the frames with a knee or elbow beyond E_bp's box by more than 0.1 rad",
+    FINITE: "parameters and energies finite, each frame's weighted energy and root step within the 99.9th "
+            "percentile of their error model (docs/checks.md)",
+    JOINTS: "at most 2.3 % of the frames with a knee or elbow beyond its human range of motion by more than 17°",
     DEPTH: "on 95 % of the frames the person's depth points lie within 60 mm (median) of the body",
     STUDIO: "MPJPE-PA against the studio ground truth at most the paper's Table 1 figure (sequences with one)",
     SILHOUETTE: "stage 3's mean silhouette IoU with the person masks not below stage 2's (0.01 tolerance)",
@@ -116,10 +117,10 @@ def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
 
 
 def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> list[str]:
-    """Raise :class:`dagster.Failure` when the latest materialisation of any of ``fits`` for
-    sequence ``key`` failed a blocking check; else return the accepted failures ("asset:check").
-    Fits this instance has no record of (artefacts made by another instance) are not judged: their
-    checks ran there."""
+    """Raise :class:`dagster.Failure` when the latest materialisation of any of ``fits`` (assets
+    whose metadata carries :data:`FAILED_KEY`) for sequence ``key`` failed a blocking check; else
+    return the accepted failures ("asset:check"). Assets this instance has no record of (artefacts
+    made by another instance) are not judged: their checks ran there."""
     problems, accepted = [], []
     for name in fits:
         records = instance.fetch_materializations(

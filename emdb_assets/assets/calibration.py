@@ -18,6 +18,7 @@ from emdb_assets.assets.raw import (
 )
 from emdb_assets.automation import EAGER
 from emdb_assets.data_versions import input_aware_version
+from emdb_assets.fit_checks import check_outputs, failure_lines
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import markdown_table
 from emdb_assets.partitions import sequence_partitions
@@ -27,6 +28,7 @@ from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import SubjectShape, register_shape, scan_fit_check, triangulate_keypoints
 from emdb_core.calibration.skin_offsets import SkinOffsets
 from emdb_core.calibration.source_offsets import SourceOffsets
+from emdb_core.fitting.checks import Check
 from emdb_core.ingest import layout
 from emdb_core.ingest.layout import split_sequence_key
 from emdb_core.io.artefacts import arrays_digest, cached_arrays
@@ -102,22 +104,19 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
     key = cache_key("subject_shape", SHAPE_VERSION, raw, model.sha256)
     a, reused = cached_arrays(roots.outputs / subject / "cache" / "subject_shape.npz", key, compute)
     shape = SubjectShape.from_arrays(a)
-    ok, figures = scan_fit_check(shape)
-    accepted = not ok and roots.accepts(context.partition_key, "subject_shape", "fits_scan")
-    if not ok:
-        context.log.error(f"subject_shape {context.partition_key}: check fits_scan failed: {figures['reason']} (if "
-                          f"this is a false alarm: EMDB_ACCEPT_CHECKS={context.partition_key}:subject_shape:fits_scan)")
+    key = context.partition_key
+    checks = {"fits_scan": Check(*scan_fit_check(shape))}
+    results, failed = check_outputs("subject_shape", checks, lambda check: roots.accepts(key, "subject_shape", check))
+    for line in failure_lines("subject_shape", key, checks):
+        context.log.error(line)
     return dg.MaterializeResult(
         value=shape, data_version=input_aware_version(context, raw),
         metadata={"subject": subject, "reused": reused, "gender": gender,
                   "betas": markdown_table([f"b{i}" for i in range(10)], [list(shape.betas)]),
                   "keypoint_rms_mm": 1000 * shape.keypoint_rms_m, "scan_to_model_mm": 1000 * shape.scan_to_model_m,
-                  "model_to_scan_mm": 1000 * shape.model_to_scan_m, "keypoints_used": shape.keypoints_used},
-        check_results=[dg.AssetCheckResult(
-            check_name="fits_scan", passed=bool(ok), description=figures["reason"],
-            severity=dg.AssetCheckSeverity.WARN if accepted else dg.AssetCheckSeverity.ERROR,
-            metadata=figures | ({"accepted": "yes: a person accepted this failure (EMDB_ACCEPT_CHECKS)"}
-                                if accepted else {}))])
+                  "model_to_scan_mm": 1000 * shape.model_to_scan_m, "keypoints_used": shape.keypoints_used,
+                  **failed},
+        check_results=results)
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,

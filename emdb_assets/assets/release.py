@@ -101,7 +101,7 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
     split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it). Refused while a fit
     EMP is made from failed a blocking check (:func:`~emdb_assets.fit_checks.release_gate`)."""
     key = context.partition_key
-    accepted = release_gate(context.instance, key, RELEASE_CHAIN)
+    accepted = release_gate(context.instance, key, ["subject_shape", *RELEASE_CHAIN])
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
     seq = released_fit

@@ -58,7 +58,7 @@ def scan_fit_bounds() -> tuple[float, float]:
 def scan_fit_check(shape: SubjectShape) -> tuple[bool, dict[str, float | str]]:
     """Whether ``shape`` fits its scan within :func:`scan_fit_bounds`, and the figures (with the reason)."""
     surface, keypoints = scan_fit_bounds()
-    ok = shape.model_to_scan_m <= surface and shape.keypoint_rms_m <= keypoints
+    ok = bool(shape.model_to_scan_m <= surface and shape.keypoint_rms_m <= keypoints)
     return ok, {"model_to_scan_mm": 1000 * shape.model_to_scan_m, "model_to_scan_bound_mm": 1000 * surface,
                 "keypoint_rms_mm": 1000 * shape.keypoint_rms_m, "keypoint_rms_bound_mm": 1000 * keypoints,
                 "reason": f"the registered body lies {1000 * shape.model_to_scan_m:.1f} mm (mean) from the scan "
