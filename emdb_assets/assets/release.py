@@ -44,6 +44,9 @@ from emdb_core.sync.streams import SyncedStreams
 RELEASED_FIT = emp_fit.key.to_user_string()
 RELEASE_CHAIN = ["stage1_fit", "stage2_fit", stage3_fit.key.to_user_string(), RELEASED_FIT]  # the fits EMP is made from
 PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
+# kp2d is the reprojection of the released joints themselves, stored in float32: they may differ by
+# rounding, far below half a pixel, and by nothing else
+KP2D_MATCH_PX = 0.5
 
 
 class SplitsConfig(dg.Config):
@@ -199,8 +202,8 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                   **{f"{s}_frames": sum(r["n_frames"] for r in v) for s, v in splits.items()},
                   "index": markdown_table(list(index[0]) if index else [], [list(r.values()) for r in index]),
                   "body_model": body_model.version(), "path": dg.MetadataValue.path(str(roots.release))},
-        check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < 0.5,
-                                           metadata={"max_error_px": worst}),
+        check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < KP2D_MATCH_PX,
+                                           metadata={"max_error_px": worst, "bound_px": KP2D_MATCH_PX}),
                        dg.AssetCheckResult(check_name="public_tools_layout", passed=not problems,
                                            metadata={"problems": "\n".join(problems) or "none"})])
 
