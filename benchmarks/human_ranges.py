@@ -74,7 +74,11 @@ def sequence_rows(sim: SimConfig, work: Path, log: str, capture: str) -> list[li
             released = (work / "out" / "release" / subject.name / seq.name / f"{key}_data.pkl").is_file()
             stops = sorted({m.group(1) for m in re.finditer(rf"emdb-run: \S+ {key}: check (\S+ \S+) failed", log)})
             truth = read_emdb_pickle(sim.gt_out / subject.name / seq.name / f"{key}_data.pkl")
-            cells = [capture, key, subject.gender, seq.activity, "yes" if released else "no",
+            # emdb-run runs no later level after one with a failed run: a sequence that passed all
+            # its checks then waits for the release level
+            waiting = not released and not stops and (out / "emp_fit.npz").is_file()
+            cells = [capture, key, subject.gender, seq.activity,
+                     "yes" if released else "not run (another sequence stopped the level)" if waiting else "no",
                      "; ".join(stops) or "none", f"{np.degrees(excess_rad(truth['smpl']['poses_body']).max()):.1f}"]
             table, streams = out / "sequence_evaluation.parquet", out / "synced_streams.npz"
             results = from_table(pq.read_table(table)) if table.is_file() else {}
@@ -113,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--set-env", action="append", default=[], metavar="NAME=VALUE",
                     help="environment of emdb-run's steps, e.g. EMDB_STAGE3_EPOCHS=10")
     ap.add_argument("--work", type=Path, default=HERE / ".cache" / "human_ranges")
+    ap.add_argument("--reuse", action="store_true", help="keep the captures whose emdb-run finished in --work")
     ap.add_argument("--out", type=Path, default=HERE / "results" / "human_ranges.md")
     args = ap.parse_args(argv)
     width, height = (int(v) for v in args.resolution.split("x"))
@@ -129,13 +134,20 @@ def main(argv: list[str] | None = None) -> None:
         captures.append(("recorded", args.work / "recorded", dict(motions=motions, studio_sequences=len(motions))))
     rows, notes, start = [], [], time.time()
     for name, work, kw in captures:
-        shutil.rmtree(work, ignore_errors=True)
         sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", **small, **kw)
-        for step in simulate(sim):
-            print(f"{name}: simulated {step}", flush=True)
-        t0 = time.time()
-        code, log = emdb_run(sim, work, env)
-        notes.append(f"{name}: emdb-run exit {code} in {time.time() - t0:.0f} s")
+        done = work / "emdb-run.done"
+        if args.reuse and done.is_file():
+            code, seconds = done.read_text().split()
+            log = (work / "emdb-run.log").read_text()
+            notes.append(f"{name}: emdb-run exit {code} in {seconds} s (an earlier run, reused)")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+            for step in simulate(sim):
+                print(f"{name}: simulated {step}", flush=True)
+            t0 = time.time()
+            code, log = emdb_run(sim, work, env)
+            done.write_text(f"{code} {time.time() - t0:.0f}")
+            notes.append(f"{name}: emdb-run exit {code} in {time.time() - t0:.0f} s")
         print(notes[-1], flush=True)
         rows += sequence_rows(sim, work, log, name)
     header = ["capture", "sequence", "gender", "activity", "released", "stopped by", "truth beyond range [deg]",
