@@ -83,7 +83,6 @@ JOINT_RANGES: tuple[JointRange, ...] = (
     JointRange("left_elbow", _basis((0, -1, 0), (1, 0, 0)), **_ELBOW),
     JointRange("right_elbow", _basis((0, 1, 0), (-1, 0, 0)), **_ELBOW),
 )
-ANGLE_NAMES = ("flexion", "floating", "axial")
 
 
 def anatomical_angles(R: np.ndarray, axes: np.ndarray) -> np.ndarray:
