@@ -35,6 +35,7 @@ from emdb_core.fitting.error_model import (
     e_rec_bound,
     stage2_frame_bound,
     stage3_frame_bound,
+    tail_rad,
 )
 from emdb_core.fitting.stage1 import Stage1Config
 from emdb_core.fitting.stage2 import Stage2Config
@@ -43,7 +44,7 @@ from emdb_core.fitting.stage3.config import Stage3Config
 MAX_ROOT_STEP_M = 0.5
 MAX_DEPTH_DISTANCE_M = 0.06
 DEPTH_FRAME_SHARE = 0.95
-JOINT_LIMIT_TOLERANCE_RAD = float(np.radians(STAGE1_ANGLE_ERROR_DEG[0] + 2 * STAGE1_ANGLE_ERROR_DEG[1]))
+JOINT_LIMIT_TOLERANCE_RAD = tail_rad(STAGE1_ANGLE_ERROR_DEG)
 MAX_VIOLATION_SHARE = 0.023
 
 

@@ -40,7 +40,8 @@ MASK_LEAK_M = 1.0
 STAGE3_TRANS_M = 0.05  # stage 3 may move the root by about stage 2's root error (a few cm)
 
 
-def _tail_rad(error_deg: tuple[float, float]) -> float:
+def tail_rad(error_deg: tuple[float, float]) -> float:
+    """An angle error's tail [rad]: its mean + 2 SD, of (mean, SD) [deg]."""
     return float(np.radians(error_deg[0] + 2 * error_deg[1]))
 
 
@@ -58,7 +59,7 @@ def stage2_frame_bound(lambda_2d: float, gm_sigma: float, lambda_rec: float, lam
     """Stage 2's per-frame energy bound from its weights (see the module): E_2D's ceiling, E*_rec's
     bound, E_prior at stage 1's angle error tail on every body joint, E_pcl at the depth error model."""
     e_2d = lambda_2d * NUM_KEYPOINTS * gm_sigma ** 2
-    e_prior = lambda_prior * NUM_BODY_JOINTS * _tail_rad(STAGE1_ANGLE_ERROR_DEG) ** 2
+    e_prior = lambda_prior * NUM_BODY_JOINTS * tail_rad(STAGE1_ANGLE_ERROR_DEG) ** 2
     mean_sq = (1 - MASK_LEAK_SHARE) * (CLOTHING_MAX_M ** 2 + DEPTH_SIGMA_M ** 2) + MASK_LEAK_SHARE * MASK_LEAK_M ** 2
     return e_2d + lambda_rec * e_rec_bound(lambda_p, lambda_r) + e_prior + lambda_pcl * mean_sq
 
@@ -66,5 +67,5 @@ def stage2_frame_bound(lambda_2d: float, gm_sigma: float, lambda_rec: float, lam
 def stage3_frame_bound(lambda_reg: float, lambda_trans: float) -> float:
     """Stage 3's per-frame E_reg bound: the pose (root and body, 24 joints) moved by stage 2's angle
     error tail, the translation by :data:`STAGE3_TRANS_M`."""
-    pose = lambda_reg * (NUM_BODY_JOINTS + 1) * _tail_rad(STAGE2_ANGLE_ERROR_DEG) ** 2
+    pose = lambda_reg * (NUM_BODY_JOINTS + 1) * tail_rad(STAGE2_ANGLE_ERROR_DEG) ** 2
     return pose + lambda_trans * STAGE3_TRANS_M ** 2
