@@ -4,10 +4,11 @@ Simulates studio (MVS) sequences, one subject per ``--subjects`` with ``--sequen
 sequences each (the procedural studio activities; with ``--motion`` files or ``--recorded``
 activities, the project's own example files, one sequence per recorded motion), runs the pipeline's
 own assets in process (calibration, sync, stage 1, stage 2 and both ablations unless
-``--no-ablations``, smoothing, ``sequence_evaluation``, ``accuracy_report``) in ``--stage1-mode`` and
-``--stage2-mode`` (``paper`` or ``fast``), and prints Table 1's layout with the paper's figures
-beside the bench's (both jitter conventions, the 2D alignment and IoU), the ground truth's own
-jitter, the per-activity ground-truth jitter of every procedural activity, and the targets met.
+``--no-ablations``, smoothing, the refinement and EMP, ``sequence_evaluation``, ``accuracy_report``)
+in ``--stage1-mode`` and ``--stage2-mode`` (``paper`` or ``fast``), and prints Table 1's layout with
+the paper's figures beside the bench's (both jitter conventions, the root trajectory error, the 2D
+alignment and IoU), the ground truth's own jitter, the targets met, stage 2 smoothed ever harder
+beside EMP, and the per-activity ground-truth jitter of every procedural activity.
 The paper recipe of stage 2 costs about 3 s per frame and fit here, so its run is a short one
 (a few hundred frames, ``--no-ablations``). Writes ``benchmarks/results/bench_fidelity.md``.
 
@@ -19,6 +20,7 @@ The paper recipe of stage 2 costs about 3 s per frame and fit here, so its run i
 from __future__ import annotations
 
 import argparse
+import functools
 import shutil
 import time
 from pathlib import Path
@@ -29,7 +31,7 @@ from support.runs import recorded_capture
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
-from emdb_assets.assets.fitting.refinement import FIT_NAMES
+from emdb_assets.assets.fitting.refinement import FIT_NAMES, REFINEMENT_ASSETS
 from emdb_assets.assets.fitting.stages import FIT_ASSETS
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import FOLDER_KEY, artefact_path, pipeline_resources
@@ -37,9 +39,16 @@ from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.evaluation.against_reference import evaluate_fits
+from emdb_core.evaluation.image_alignment import image_evidence
 from emdb_core.evaluation.metrics import jitter
+from emdb_core.evaluation.protocols import pooled
 from emdb_core.evaluation.report import TABLE1_METRICS, TABLE1_PAPER, paper_table, table1_rows, with_ground_truth
 from emdb_core.evaluation.results_table import from_table
+from emdb_core.fitting.smoothing import smooth_fit
+from emdb_core.io.artefacts import read_arrays
+from emdb_core.io.release_reader import load_sequence
 from emdb_core.synthetic.motion import ACTIVITIES, ProceduralMotion
 from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.simulate import STUDIO_ACTIVITIES, SimConfig, simulate
@@ -88,11 +97,12 @@ def run(data: Path, args: argparse.Namespace, stopped: list[str]) -> dict[str, d
     _, sequences = register(instance, cfg.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(cfg.out), output_root=str(data / "out"),
                                                 ground_truth_root=str(cfg.gt_out)), BodyModelResource(torch_threads=2))
-    fits = [a for a in FIT_ASSETS if not (args.no_ablations and a.key.path[-1] in ABLATION_FITS)]
+    stages = [a for a in FIT_ASSETS if not (args.no_ablations and a.key.path[-1] in ABLATION_FITS)]
+    fits = [*stages, *REFINEMENT_ASSETS]
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *fits,
               sequence_evaluation, accuracy_report]
     modes = {a.key.path[-1]: args.stage1_mode if a is FIT_ASSETS[0] else args.stage2_mode
-             for a in fits if a.key.path[-1] != "stage2_smoothed"}
+             for a in stages if a.key.path[-1] != "stage2_smoothed"}
 
     def todo(chosen: list[dg.AssetsDefinition], key: str | None) -> list[dg.AssetsDefinition]:
         """``chosen``, less (with --reuse) those whose artefact is on disk already."""
@@ -140,6 +150,41 @@ def targets(ours: dict[str, dict[str, tuple[float, float]]]) -> list[tuple[str, 
     return rows
 
 
+SMOOTHING_WINDOWS = (7, 15, 31, 61)  # Savitzky-Golay windows [frames] of ever harder smoothing
+SMOOTHING_METRICS = [("jitter_no_trans", "jitter, no transl."), ("jitter_trans", "jitter, with transl."),
+                     ("mpjpe_pa_mm", "MPJPE-PA [mm]"), ("align_px", "2D align. [px]"), ("iou_pct", "IoU [%]")]
+
+
+def hard_smoothing(data: Path) -> str:
+    """Stage 2 smoothed ever harder (Savitzky-Golay, order 2, the windows of :data:`SMOOTHING_WINDOWS`)
+    beside EMP, pooled over the sequences that reached EMP: does smoothing alone reach EMP's jitter
+    without losing the body and the image (the paper's supplementary)?"""
+    pool: dict[str, dict[str, list]] = {}
+    model_for = functools.cache(BodyModel)
+    for truth in sorted((data / "ground_truth").glob("*/*/*_data.pkl")):
+        subject, seq = truth.parent.parent.name, truth.parent.name
+        folder = data / "out" / subject / seq
+        if not (folder / "emp_fit.npz").is_file():
+            continue
+        s2 = SmplSequence.from_arrays(read_arrays(folder / "stage2_fit.npz"))
+        fits = {"EMP": SmplSequence.from_arrays(read_arrays(folder / "emp_fit.npz")),
+                **{f"stage 2, window {w}": smooth_fit(s2, w) for w in SMOOTHING_WINDOWS if w <= s2.n_frames}}
+        ref = load_sequence(truth.parent)
+        image = image_evidence(data / "raw" / subject / seq, ref)
+        results = evaluate_fits(ref, fits, model_for, image.release.T_cam_world, image)
+        for name in fits:
+            for protocol in ("accuracy", "image"):
+                pool.setdefault(name, {}).setdefault(protocol, []).extend(results[protocol, name])
+    if not pool:
+        return ""
+    rows = {name: pooled(r["accuracy"]) | pooled(r["image"]) for name, r in pool.items()}
+    header = "| fit | " + " | ".join(label for _, label in SMOOTHING_METRICS) + " |"
+    return ("\n### Stage 2 smoothed harder, beside EMP (Savitzky-Golay, order 2; the same frames)\n\n" + header + "\n|"
+            + "---|" * (len(SMOOTHING_METRICS) + 1) + "\n"
+            + "".join(f"| {name} | " + " | ".join(f"{r[k][0]:.2f}" for k, _ in SMOOTHING_METRICS) + " |\n"
+                      for name, r in rows.items()))
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--subjects", type=int, default=2)
@@ -178,6 +223,7 @@ def main(argv: list[str] | None = None) -> None:
                      f"{args.stage1_mode}, stage 2 {args.stage2_mode}", TABLE1_METRICS, with_ground_truth(ours),
                      TABLE1_PAPER)
     md += "\n| target | met |\n|---|---|\n" + "".join(f"| {t} | {'yes' if ok else 'no'} |\n" for t, ok in targets(ours))
+    md += hard_smoothing(args.data)
     acts = activity_jitter(args.activity_seconds)
     md += (f"\n### Ground-truth jitter of the procedural activities [10 m/s³] ({args.activity_seconds:g} s each; "
            "everyday ≤ 5, impact ≤ 15)\n\n"

@@ -14,8 +14,8 @@ a cost per frame of the whole capture (dataset assets), with a fixed cost per ru
 cost (start, registration, observation, planning) on top. Each level's runs are scheduled on the
 plan's workers in its order, as ``emdb-run`` does. Fitted on the calibration run, the model predicts
 the scaled run, which is then measured (goal: within 15 %). Fitted on both, it extrapolates to EMDB
-as the supplementary's Tables 5 and 6 list it (81 sequences, 104,963 frames, 10 subjects; stage 3
-as its own line). Writes ``benchmarks/results/dataset_scale.md``.
+as the supplementary's Tables 5 and 6 list it (81 sequences, 104,963 frames, 10 subjects; stage 3,
+where it is the refinement, as its own line). Writes ``benchmarks/results/dataset_scale.md``.
 
     .venv/bin/python benchmarks/dataset_scale.py [--calibration 2,6,4,2,3,5] [--scaled 10,35,10,25]
         [--sequences 3 --scaled-sequences 2] [--resolution 320x240] [--work DIR] [--out FILE]
@@ -38,6 +38,7 @@ import numpy as np
 import psutil
 from support.runs import EMDB_RUN, fresh_run_env
 
+from emdb_assets.assets.release import REFINED_FIT
 from emdb_assets.jobs import LEVELS
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.ingest.layout import sequence_key
@@ -428,10 +429,11 @@ def report(model: Model, calibration: Measured, scaled: Measured | None, predict
         "",
         "| EMDB on this machine | hours |",
         "|---|---|",
-        f"| whole pipeline, stage 3 included | {total / 3600:.1f} |",
-        f"| whole pipeline without stage 3 (goal ≤ 8 h) | {without_stage3 / 3600:.1f} |",
-        f"| stage 3 alone (its own line) | {(total - without_stage3) / 3600:.1f} |",
+        f"| whole default chain, EMP made from {REFINED_FIT} (goal ≤ 8 h) | {total / 3600:.1f} |",
     ]
+    if any(a in model.level_of for a in STAGE3):
+        lines += [f"| without stage 3 | {without_stage3 / 3600:.1f} |",
+                  f"| stage 3 alone (its own line) | {(total - without_stage3) / 3600:.1f} |"]
     return "\n".join(lines) + "\n"
 
 

@@ -26,7 +26,7 @@ import torch
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
-from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.refinement import stage3_chain
 from emdb_assets.assets.fitting.stages import stage1_fit, stage2_fits, stage2_smoothed
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     upstream = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
                 stage2_smoothed]
-    assets = upstream + REFINEMENT_ASSETS + [sequence_evaluation]
+    chain = stage3_chain()
+    assets = upstream + chain + [sequence_evaluation]
     folder = out / "P0" / "00_arm_rotations"
     if not (out / "rig" / "em_source_offsets.npz").is_file():  # the upstream of stage 3, unless there already
         assert dg.materialize(assets, selection=upstream[:1], resources=resources, instance=instance).success
@@ -82,7 +83,7 @@ def main(argv: list[str] | None = None) -> None:
     if todo:
         assert dg.materialize(assets, selection=todo, partition_key=KEY, resources=resources, instance=instance).success
     start = time.perf_counter()
-    assert dg.materialize(assets, selection=REFINEMENT_ASSETS, partition_key=KEY, resources=resources,
+    assert dg.materialize(assets, selection=chain, partition_key=KEY, resources=resources,
                           instance=instance).success
     wall = time.perf_counter() - start
     assert dg.materialize(assets, selection=[sequence_evaluation], partition_key=KEY, resources=resources,

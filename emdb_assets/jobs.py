@@ -5,7 +5,7 @@ The levels, in the order the run plan takes them (each depends only on the level
 
 - ``rig``: the rig and the raw inventory (unpartitioned ``ingest`` and ``calibration``);
 - ``subjects``: per subject (the ``subject`` partitions);
-- ``sequences``: a sequence's chain, calibration to evaluation, stage 3 and EMP included (the
+- ``sequences``: a sequence's chain, calibration to evaluation, the refinement and EMP included (the
   ``sequence`` partitions outside the ``release`` group);
 - ``reports``: the dataset-level reports and the EMDB1/EMDB2 splits (the unpartitioned rest);
 - ``releases``: each sequence's release folder (the ``sequence`` partitions of ``release``);
@@ -64,7 +64,7 @@ LEVELS = (
            "Per subject: the phone-pose accuracy from the phone-with-tag recording."),
     _level("sequences", _sequence_assets - dg.AssetSelection.groups("release"), sequence_partitions,
            "A sequence's chain: shape, sensor offsets, sync, stages 1 and 2 (with the ablations on studio "
-           "sequences), smoothing, stage 3, EMP and the evaluation of every fit."),
+           "sequences), smoothing, the refinement (temporal or stage 3), EMP and the evaluation of every fit."),
     _level("reports", partitioned_by(None) - _rig - _dataset, None,
            "The accuracy report (Table 1) and the EMDB1/EMDB2 splits, from every sequence's evaluation."),
     _level("releases", _releases, sequence_partitions, "A sequence's folder of the release, from EMP's fit."),

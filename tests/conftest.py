@@ -1,5 +1,5 @@
 """Shared fixtures: one small simulated capture (paper noise) and its calibration, sync and fits,
-then stage 3, the evaluations and the release, each materialised once for the whole session."""
+then the refinement and EMP, the evaluations and the release, each materialised once for the whole session."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from emdb_assets.assets.release import dataset_statistics, emdb_release, emdb_sp
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 SMALL = dict(SMALL_CAPTURE, subjects=1, sequences=2, seconds=5.0)
@@ -97,13 +97,12 @@ SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  
 
 @pytest.fixture(scope="session")
 def pipeline(sim, fitted, tmp_path_factory):
-    """Stage 3 and EMP, per-sequence evaluation, splits and release, and the aggregates; (roots,
-    instance, events). Stage 3 runs 2 epochs here: these tests follow EMP's fit into the
-    evaluation and the release; what stage 3 achieves is test_stage3.py's."""
+    """The default refinement (the temporal one on the CPU) and EMP, per-sequence evaluation, splits
+    and release, and the aggregates; (roots, instance, events). Stage 3 is test_stage3.py's."""
     out, _ = fitted
     roots = CaptureRoots(raw_root=str(sim.out), output_root=str(out), ground_truth_root=str(sim.gt_out),
                          predictions_root=str(tmp_path_factory.mktemp("predictions")))
-    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2), Stage3Resource(epochs=2))
+    resources = pipeline_resources(roots, BodyModelResource(torch_threads=2))
     instance = dg.DagsterInstance.ephemeral()
     register(instance, sim.out)
     events = {}

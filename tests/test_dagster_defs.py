@@ -1,9 +1,13 @@
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import dagster as dg
 import pytest
 
+from emdb_assets.assets.fitting.refinement import chosen_refinement
 from emdb_assets.assets.ingest import demo_frame_preview, raw_capture_inventory
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.resources import CaptureRoots
@@ -43,6 +47,35 @@ def test_code_location_levels_versions_and_schedule():
     assert schedule.cron_schedule == "0 3 * * *" and schedule.default_status == dg.DefaultScheduleStatus.STOPPED
     with dg.build_schedule_context() as context:
         assert len(schedule.evaluate_tick(context).run_requests) == 1
+
+
+@pytest.mark.parametrize(("env", "chosen"), [({}, "temporal"), ({"EMDB_DEVICE": "cuda"}, "stage3"),
+                                             ({"EMDB_REFINEMENT": "stage3"}, "stage3"),
+                                             ({"EMDB_DEVICE": "cuda", "EMDB_REFINEMENT": "temporal"}, "temporal")])
+def test_the_refinement_follows_the_device_unless_set(env, chosen):
+    assert chosen_refinement(env) == chosen
+
+
+def test_an_unknown_refinement_is_refused_in_one_line():
+    with pytest.raises(ValueError, match=r"^EMDB_REFINEMENT='stage4': expected one of \['stage3', 'temporal'\]$"):
+        chosen_refinement({"EMDB_REFINEMENT": "stage4"})
+
+
+_WIRING = ("from emdb_assets.definitions import defs; import dagster as dg; g = defs.resolve_asset_graph(); "
+           "job = defs.get_repository_def().get_job('sequences').asset_layer.executable_asset_keys; "
+           "names = lambda keys: sorted({k.to_user_string() for k in keys} & {'emp_fit', 'temporal_fit', "
+           "'stage3_fit'}); print(names(g.get_all_asset_keys()), names(g.get(dg.AssetKey('emp_fit')).parent_keys), "
+           "names(job))")
+
+
+@pytest.mark.parametrize(("refinement", "refined"), [("temporal", "temporal_fit"), ("stage3", "stage3_fit")])
+def test_only_the_chosen_refinement_is_defined_and_emp_is_made_from_it(refinement, refined):
+    """The definitions read the choice when they load: the other refinement is not in them, EMP's
+    parent is the chosen one, and the sequence level runs it."""
+    env = {**os.environ, "EMDB_REFINEMENT": refinement}
+    out = subprocess.run([sys.executable, "-c", _WIRING], env=env, capture_output=True, text=True, check=True).stdout
+    last = sorted(["emp_fit", refined])
+    assert out.splitlines()[-1] == f"{last} ['{refined}'] {last}"
 
 
 def test_the_instance_queues_runs_one_at_a_time(tmp_path):

@@ -28,17 +28,16 @@ VENV = REPO / ".venv" / "bin"
 OBSERVATIONS = ("observe_sources", "observe_subject_sources")  # in the run's own process: hashing files
 KEY = "P0_00_arm_rotations"
 CHAIN = ["subject_shape", "skin_to_sensor_offsets", "synced_streams", "stage1_fit", "stage2_fit", "stage2_fit_no_rec",
-         "stage2_fit_no_prior", "stage2_smoothed", "stage3_fit", "emp_fit", "sequence_evaluation"]
+         "stage2_fit_no_prior", "stage2_smoothed", "temporal_fit", "emp_fit", "sequence_evaluation"]
 
 
 def cli_env(sim, out: Path, home: Path, instance_yaml: Path, **env: str) -> dict[str, str]:
-    """The environment of a command on the instance at ``home`` (created from ``instance_yaml``).
-    Stage 3 runs 2 epochs: what it achieves is test_stage3.py's."""
+    """The environment of a command on the instance at ``home`` (created from ``instance_yaml``)."""
     home.mkdir(parents=True, exist_ok=True)
     shutil.copy(instance_yaml, home / "dagster.yaml")
     return {**os.environ, "DAGSTER_HOME": str(home), "EMDB_RAW_ROOT": str(sim.out), "EMDB_OUTPUT_ROOT": str(out),
             "EMDB_GT_ROOT": str(sim.gt_out), "EMDB_PREDICTIONS_ROOT": str(out / "no_predictions"),
-            "EMDB_STAGE3_EPOCHS": "2", **env}
+            **env}
 
 
 def emdb_run(env: dict[str, str], *levels: str) -> str:

@@ -125,14 +125,14 @@ def test_release_loads_with_the_public_reader_logic(sim, pipeline):
 
 
 def test_release_says_what_made_each_sequence(pipeline):
-    """release.json: every sequence made from EMP's fit, with the stage 3 preset, the body model's
+    """release.json: every sequence made from EMP's fit, with its refinement, the body model's
     file and hash and the code version; nothing but sequence folders under P0/."""
     roots, _, _ = pipeline
     made = json.loads((roots.release / "release.json").read_text())["sequences"]
     model = BodyModel("male")
     assert [m["name"] for m in made] == KEYS
     for m in made:
-        assert (m["fit"], m["stage3_preset"]) == ("emp_fit", "cpu (epochs 2)")
+        assert (m["fit"], m["refinement"], m["stage3_preset"]) == ("emp_fit", "temporal_fit", "not used")
         assert m["body_model"] == {"source": "procedural", "gender": "male", "file": model.path.name,
                                    "sha256": file_sha256(model.path)}
         assert m["code_version"].startswith(emdb_core.__version__)

@@ -20,7 +20,7 @@ from dagster._utils.test.data_versions import get_stale_status_resolver
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting import stages
-from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS, temporal_fit
 from emdb_assets.assets.fitting.stages import FIT_ASSETS, stage2_fits, stage2_smoothed
 from emdb_assets.assets.raw import (
     body_model_files,
@@ -34,7 +34,7 @@ from emdb_assets.assets.sync import synced_streams
 from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
-from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import procedural_model_path
 from emdb_core.body.model_files import load_model_dict, write_model_pkl
 from emdb_core.body.sequence import SmplSequence
@@ -65,8 +65,7 @@ def lineage(tmp_path_factory):
     instance = dg.DagsterInstance.ephemeral()
     _, keys = register(instance, sim.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(root / "out"),
-                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2),
-                                   Stage3Resource(epochs=2))  # lineage, not stage 3's accuracy
+                                                ground_truth_root=str(sim.gt_out)), BodyModelResource(torch_threads=2))
     assets = [*SOURCES, em_source_offsets, *PER_SEQUENCE, accuracy_report]
     assert observe(SOURCES, instance=instance, resources=resources).success
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
@@ -151,7 +150,8 @@ def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_
     switched = {**resources, "body_model": BodyModelResource(smpl_dir=str(smpl), torch_threads=2)}
     assert observe(SOURCES, instance=instance, resources=switched).success
     waves, rerun = _rerun_until_fresh(instance, switched, assets, keys)
-    posing = [subject_shape, skin_to_sensor_offsets, stages.stage1_fit, *stage2_fits, sequence_evaluation]
+    refinement = [a for a in REFINEMENT_ASSETS if a is temporal_fit]  # poses the body, as stage 2 does
+    posing = [subject_shape, skin_to_sensor_offsets, stages.stage1_fit, *stage2_fits, *refinement, sequence_evaluation]
     assert waves[0] == {(_name(a), k) for a in posing for k in keys}  # what reads the body model itself
     assert rerun == ({(_name(a), k) for a in PER_SEQUENCE if a is not synced_streams for k in keys}
                      | {("accuracy_report", None)})  # and what follows them; not the sync, not the rig

@@ -12,7 +12,7 @@ from conftest import run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
-from emdb_assets.assets.fitting.refinement import REFINEMENT_ASSETS
+from emdb_assets.assets.fitting.refinement import stage3_chain
 from emdb_assets.assets.fitting.stages import stage1_fit, stage2_fits, stage2_smoothed
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
@@ -167,7 +167,7 @@ def refined(tmp_path_factory):
                                                 ground_truth_root=str(sim.gt_out)),
                                    BodyModelResource(torch_threads=2), Stage3Resource(preset="cpu", chunk_frames=36))
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, stage1_fit, stage2_fits[0],
-              stage2_smoothed, *REFINEMENT_ASSETS, sequence_evaluation]
+              stage2_smoothed, *stage3_chain(), sequence_evaluation]
     assert dg.materialize(assets, selection=[em_source_offsets], resources=resources, instance=instance).success
     result = dg.materialize(assets, selection=assets[1:], partition_key="P0_00_arm_rotations", resources=resources,
                             instance=instance)

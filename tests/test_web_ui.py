@@ -94,10 +94,10 @@ def test_asset_graph_shows_the_pipeline(webserver, page):
     page.goto(f"{webserver}/asset-groups")
     _shows(page, "Global asset lineage", *("raw", "ingest", "calibration", "sync", "fitting", "evaluation", "release"))
     page.goto(f"{webserver}/locations/emdb_pipeline/asset-groups/fitting")  # the group and its upstream nodes
-    _shows(page, "stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "stage3_fit", "emp_fit",
+    _shows(page, "stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "temporal_fit", "emp_fit",
            "synced_streams", "subject_shape", "skin_to_sensor_offsets")
     page.goto(f"{webserver}/assets/emp_fit?view=lineage")  # one asset's neighbours across groups
-    _shows(page, "emp_fit", "stage3_fit", "sequence_evaluation", "emdb1_split", "emdb2_split", "release_sequence")
+    _shows(page, "emp_fit", "temporal_fit", "sequence_evaluation", "emdb1_split", "emdb2_split", "release_sequence")
 
 
 def test_asset_page_shows_materialisation_metadata(webserver, page):

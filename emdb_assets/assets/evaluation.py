@@ -64,7 +64,7 @@ def summary_rows(results: Results, methods: list[str]) -> list[list]:
 
 @dg.asset(
     group_name="evaluation",
-    code_version="5",
+    code_version="6",
     partitions_def=sequence_partitions,
     deps=[raw_ground_truth, body_model_files, *EVALUATED_FITS],
     automation_condition=EAGER,

@@ -13,7 +13,7 @@ import dagster as dg
 import numpy as np
 import pyarrow as pa
 
-from emdb_assets.assets.fitting.refinement import PRESET_KEY, emp_fit, stage3_fit
+from emdb_assets.assets.fitting.refinement import PRESET_KEY, REFINEMENT, REFINEMENT_ASSETS, emp_fit
 from emdb_assets.assets.raw import body_model_files
 from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import FOLDER_KEY
@@ -42,7 +42,8 @@ from emdb_core.render.plots import histogram_png
 from emdb_core.sync.streams import SyncedStreams
 
 RELEASED_FIT = emp_fit.key.to_user_string()
-RELEASE_CHAIN = ["stage1_fit", "stage2_fit", stage3_fit.key.to_user_string(), RELEASED_FIT]  # the fits EMP is made from
+REFINED_FIT = REFINEMENT_ASSETS[0].key.to_user_string()  # what EMP smooths: temporal_fit or stage3_fit
+RELEASE_CHAIN = ["stage1_fit", "stage2_fit", REFINED_FIT, RELEASED_FIT]  # the fits EMP is made from
 PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
 # kp2d is the reprojection of the released joints themselves, stored in float32: they may differ by
 # rounding, far below half a pixel, and by nothing else
@@ -122,10 +123,11 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
 
     folder = export_sequence(roots.release, subject, sequence, record, r3d, model, progress)
     mid = record["n_frames"] // 2
-    stage3 = context.instance.fetch_materializations(
-        dg.AssetRecordsFilter(asset_key=stage3_fit.key, asset_partitions=[key]), limit=1).records
-    preset = stage3[0].asset_materialization.metadata.get(PRESET_KEY) if stage3 else None
-    provenance = {"name": key, "fit": RELEASED_FIT, "stage3_preset": preset.value if preset else "unknown",
+    refined = context.instance.fetch_materializations(
+        dg.AssetRecordsFilter(asset_key=dg.AssetKey(REFINED_FIT), asset_partitions=[key]), limit=1).records
+    preset = refined[0].asset_materialization.metadata.get(PRESET_KEY) if refined else None
+    provenance = {"name": key, "fit": RELEASED_FIT, "refinement": REFINED_FIT,
+                  "stage3_preset": preset.value if preset else "not used" if REFINEMENT != "stage3" else "unknown",
                   "body_model": model.identity(), "code_version": code_version(),
                   "accepted_checks": accepted or "none"}
     return dg.MaterializeResult(metadata={

@@ -1,6 +1,6 @@
 """The evaluation protocols of ``docs/metrics.md`` on posed sequences, and the pooling into mean ± std.
 
-- :func:`accuracy_metrics` (paper Table 1): MPJPE-PA, MPJAE-PA, jitter; frame-invariant, so
+- :func:`accuracy_metrics` (paper Table 1): MPJPE-PA, MPJAE-PA, jitter, root trajectory error; frame-invariant, so
   prediction and truth may live in different world frames (jitter in the prediction's world frame).
 - :func:`camera_relative_metrics` (paper Table 3, EMDB1): both sides in camera coordinates.
 - :func:`global_metrics` (EMDB2): both sides in their world frames; every metric aligns them.
@@ -42,10 +42,13 @@ def jitters(pred: Posed, gt: Posed, fps: float = 30.0) -> dict[str, float]:
 
 
 def accuracy_metrics(name: str, pred: Posed, gt: Posed, fps: float = 30.0) -> SequenceMetrics:
-    """Paper Table 1 metrics of one sequence (frames already restricted to the good ones)."""
+    """Paper Table 1 metrics of one sequence (frames already restricted to the good ones), and the
+    root trajectory error after one rigid alignment of the whole trajectory (the paper's 5.1 cm of
+    EMP against the studio, section "Global Trajectory Accuracy")."""
     return SequenceMetrics(name, {
         "mpjpe_pa_mm": M.mpjpe_pa_mm(pred.joints, gt.joints),
         "mpjae_pa_deg": M.mpjae_pa_deg(pred.rot_global, gt.rot_global, pred.joints, gt.joints),
+        "root_error_mm": 1000 * G.root_trajectory_error_m(pred.joints[:, 0], gt.joints[:, 0]),
     }, jitters(pred, gt, fps))
 
 

@@ -16,7 +16,8 @@ GROUND_TRUTH = "ground_truth"  # the row of the truth's own jitters
 LABELS = {"stage1_fit": "Stage 1", "stage2_fit_no_rec": "Stage 2 (no E*_rec)",
           "stage2_fit_no_prior": "Stage 2 (no E_prior)", "stage2_fit": "Stage 2",
           "stage2_smoothed": "Stage 2, smoothed (no paper row)", "stage3_fit": "Stage 3 (after E_S3)",
-          "emp_fit": "Stage 3 (EMP)", GROUND_TRUTH: "ground truth (the motion itself)"}
+          "temporal_fit": "Stage 2, refined over time (no paper row)", "emp_fit": "EMP (released)",
+          GROUND_TRUTH: "ground truth (the motion itself)"}
 
 # Both jitter conventions (docs/metrics.md): the paper's figures are in the one without the
 # translation (the EMDB evaluation engine's), so they stand beside that column only.
@@ -25,16 +26,18 @@ JITTER_METRICS = [("jitter_no_trans", "Jitter, no transl. [10 m/s³]"),
 # How a world fit lines up with the image through the release's camera (image_alignment.py); the
 # paper has no figures for these
 IMAGE_METRICS = [("align_px", "2D align. [px]"), ("align_px_p95", "2D align. p95 [px]"), ("iou_pct", "IoU [%]")]
+# The root trajectory after one rigid alignment; the paper gives it for EMP only (5.1 ± 3.2 cm)
+ROOT_METRIC = ("root_error_mm", "Root traj. [mm]")
 TABLE1_METRICS = [("mpjpe_pa_mm", "MPJPE-PA [mm]"), ("mpjae_pa_deg", "MPJAE-PA [deg]"), *JITTER_METRICS,
-                  *IMAGE_METRICS]
+                  ROOT_METRIC, *IMAGE_METRICS]
 _NO_IMAGE = (None,) * len(IMAGE_METRICS)
 TABLE1_PAPER = {
-    "stage1_fit": ((26.0, 8.6), (10.9, 3.1), (6.0, 2.9), None, *_NO_IMAGE),
-    "stage2_fit_no_rec": ((31.6, 14.1), (12.7, 4.5), (26.8, 3.7), None, *_NO_IMAGE),
-    "stage2_fit_no_prior": ((35.4, 14.2), (11.6, 3.9), (23.0, 3.3), None, *_NO_IMAGE),
-    "stage2_fit": ((23.7, 7.5), (10.5, 3.0), (21.7, 3.7), None, *_NO_IMAGE),
-    "stage3_fit": ((23.5, 7.6), (10.6, 3.1), (12.7, 2.5), None, *_NO_IMAGE),
-    "emp_fit": ((23.4, 7.5), (10.6, 3.1), (3.5, 1.0), None, *_NO_IMAGE),
+    "stage1_fit": ((26.0, 8.6), (10.9, 3.1), (6.0, 2.9), None, None, *_NO_IMAGE),
+    "stage2_fit_no_rec": ((31.6, 14.1), (12.7, 4.5), (26.8, 3.7), None, None, *_NO_IMAGE),
+    "stage2_fit_no_prior": ((35.4, 14.2), (11.6, 3.9), (23.0, 3.3), None, None, *_NO_IMAGE),
+    "stage2_fit": ((23.7, 7.5), (10.5, 3.0), (21.7, 3.7), None, None, *_NO_IMAGE),
+    "stage3_fit": ((23.5, 7.6), (10.6, 3.1), (12.7, 2.5), None, None, *_NO_IMAGE),
+    "emp_fit": ((23.4, 7.5), (10.6, 3.1), (3.5, 1.0), None, (51.0, 32.0), *_NO_IMAGE),
 }
 
 TABLE3_METRICS = [("mpjpe_mm", "MPJPE [mm]"), ("mpjpe_pa_mm", "MPJPE-PA [mm]"), ("mve_mm", "MVE [mm]"),

@@ -1,13 +1,33 @@
-"""Stage 3 assets per sequence: ``stage3_fit`` (E_S3, a graph of one step per chunk: the plan, the
-chunk fits side by side, the merge, with the silhouette IoU of stage 2 and stage 3) and ``emp_fit``
-(stage 3 after the light Savitzky-Golay smoothing: EMP, the released fit). Both follow their
-inputs like the other fits; the stage 3 preset follows the device (``Stage3Resource``).
-:data:`EVALUATED_FITS` lists every fit, in the order of the paper's Table 1."""
+"""What stands between stage 2 and the release, per sequence, and EMP itself.
+
+- ``stage3_fit``: the paper's stage 3 (E_S3), a graph of one step per chunk: the plan, the chunk
+  fits side by side, the merge, with the silhouette IoU of stage 2 and stage 3; its preset follows
+  the device (``Stage3Resource``);
+- ``temporal_fit``: stage 2 refined over time, each frame weighed by its E_S2 curvature, the
+  motion by its jerk (:mod:`emdb_core.fitting.temporal`), a few seconds per hundred frames on the CPU;
+- ``emp_fit``: the chosen refinement after the light Savitzky-Golay smoothing: EMP, the released fit.
+
+:data:`REFINEMENT` chooses which of the two EMP is made from and which the sequence level
+materialises (``EMDB_REFINEMENT``: ``temporal`` or ``stage3``; unset: ``stage3`` where
+``EMDB_DEVICE`` is a GPU, else ``temporal``, because stage 3's CPU preset raises the jitter it should
+lower, ``docs/refinement.md``). :data:`EVALUATED_FITS` lists every fit, in the order of Table 1.
+"""
+
+import os
+from collections.abc import Mapping
 
 import dagster as dg
 import numpy as np
 
-from emdb_assets.assets.fitting.stages import FIT_ASSETS, fit_pictures, smoothed_fit
+from emdb_assets.assets.fitting.stages import (
+    FIT_ASSETS,
+    FitConfig,
+    checked_fit,
+    fit_metadata,
+    fit_pictures,
+    smoothed_fit,
+)
+from emdb_assets.assets.raw import body_model_files
 from emdb_assets.automation import EAGER
 from emdb_assets.fit_checks import (
     SILHOUETTE,
@@ -22,10 +42,18 @@ from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.body.sequence import SmplSequence
+from emdb_core.calibration.shape import SubjectShape
+from emdb_core.calibration.skin_offsets import SkinOffsets
+from emdb_core.fitting.inputs import sequence_inputs
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.fitting.stage3.optimise import TERMS, ChunkResult, fit_chunk
+from emdb_core.fitting.temporal import refine_in_time
 from emdb_core.io.images import encode_image
 from emdb_core.render.plots import line_plot_png
+from emdb_core.sensors.body_sensors import BodySensors
+from emdb_core.sync.streams import SyncedStreams
+
+REFINEMENTS = {"temporal": "temporal_fit", "stage3": "stage3_fit"}  # EMDB_REFINEMENT -> the asset EMP smooths
 
 IOU_KINDS = ("iou_stage2", "iou_mesh", "iou_render")
 PRESET_KEY = "preset"  # stage3_fit's metadata entry naming the preset that made it
@@ -111,14 +139,58 @@ def stage3_fit(stage2_fit):
     return {"result": merged.result, **{name: getattr(merged, name) for name in CHECK_OUTS}}
 
 
-@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
-          check_specs=fit_check_specs("emp_fit", world=True))  # 2: the fit carries its gender
-def emp_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
-            stage3_fit: SmplSequence):
-    """The final EMP fit: stage 3 after the light Savitzky-Golay smoothing (window 7, order 2)."""
-    return smoothed_fit(context, roots, body_model, stage3_fit)
+@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[body_model_files],
+          automation_condition=EAGER, check_specs=fit_check_specs("temporal_fit", world=True))
+def temporal_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
+                 body_model: BodyModelResource, stage1_fit: SmplSequence, stage2_fit: SmplSequence,
+                 synced_streams: SyncedStreams, subject_shape: SubjectShape, skin_to_sensor_offsets: SkinOffsets):
+    """Ω^T: stage 2 refined over time, world frame: each frame keeps what its own E_S2 curvature
+    holds, a minimum-jerk prior on the joints and landmarks settles the rest (the prior's weight
+    from the error model, :mod:`emdb_core.fitting.temporal`)."""
+    raw = sequence_paths(roots, context.partition_key)["raw"]
+    inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, config.max_points)
+    model = body_model.load(inputs.gender)
+    fit = refine_in_time(BodySensors(model), inputs, stage1_fit, stage2_fit, log=context.log.info)
+    moved = np.linalg.norm(fit.trans - stage2_fit.trans, axis=1)
+    return checked_fit(context, roots, fit, "stage2", model, {
+        **fit_metadata(fit, "temporal refinement"), "max_translation_change_mm": 1000 * float(moved.max())},
+        (inputs.points_world, inputs.n_points))
 
 
-REFINEMENT_ASSETS = [stage3_fit, emp_fit]
-EVALUATED_FITS = [*FIT_ASSETS, *REFINEMENT_ASSETS]
-FIT_NAMES = [a.key.to_user_string() for a in EVALUATED_FITS]
+def chosen_refinement(environ: Mapping[str, str] = os.environ) -> str:
+    """The refinement EMP is made from, by ``EMDB_REFINEMENT`` and ``EMDB_DEVICE`` (see the module)."""
+    gpu = environ.get("EMDB_DEVICE", "cpu").startswith("cuda")
+    chosen = environ.get("EMDB_REFINEMENT") or ("stage3" if gpu else "temporal")
+    if chosen not in REFINEMENTS:
+        raise ValueError(f"EMDB_REFINEMENT={chosen!r}: expected one of {sorted(REFINEMENTS)}")
+    return chosen
+
+
+def emp_asset(refinement: str) -> dg.AssetsDefinition:
+    """``emp_fit`` made from the ``refinement`` of :data:`REFINEMENTS`."""
+    source = REFINEMENTS[refinement]
+
+    @dg.asset(name="emp_fit", group_name="fitting", code_version=f"3-{refinement}", partitions_def=sequence_partitions,
+              automation_condition=EAGER, check_specs=fit_check_specs("emp_fit", world=True),
+              ins={"refined": dg.AssetIn(source)},
+              description=f"The final EMP fit: {source} after the light Savitzky-Golay smoothing (window 7, order 2).")
+    def _emp(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+             refined: SmplSequence):
+        return smoothed_fit(context, roots, body_model, refined)
+
+    return _emp
+
+
+REFINEMENT = chosen_refinement()
+emp_fit = emp_asset(REFINEMENT)
+REFINEMENT_ASSETS = [temporal_fit if REFINEMENT == "temporal" else stage3_fit, emp_fit]  # in the definitions
+EVALUATED_FITS = [*FIT_ASSETS, *REFINEMENT_ASSETS]  # the evaluation's lineage
+# every fit a sequence may have, in Table 1's order: the refinement not chosen may have been made by
+# hand (stage3_chain) or before a switch, and is evaluated where it exists
+FIT_NAMES = [*(a.key.to_user_string() for a in FIT_ASSETS), NAME, temporal_fit.key.to_user_string(), "emp_fit"]
+
+
+def stage3_chain() -> list[dg.AssetsDefinition]:
+    """Stage 3 and EMP made from it, the paper's chain, whichever :data:`REFINEMENT` is (for
+    whoever runs it outside the definitions: the stage 3 benchmark and tests)."""
+    return [stage3_fit, emp_fit if REFINEMENT == "stage3" else emp_asset("stage3")]

@@ -40,7 +40,7 @@ class FitConfig(dg.Config):
     ablations_outside_studio: bool = False
 
 
-def _fit_metadata(fit: SmplSequence, title: str) -> dict:
+def fit_metadata(fit: SmplSequence, title: str) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms (fits with energies)."""
     rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
     frames = np.arange(fit.n_frames)
@@ -112,7 +112,7 @@ def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: Capt
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
     model = body_model.load(inputs.gender)
     fit = fit_stage1(BodySensors(model), inputs, Stage1Config(mode=config.mode), context.log.info)
-    return checked_fit(context, roots, fit, "stage1", model, {**_fit_metadata(fit, "stage 1"), "mode": config.mode})
+    return checked_fit(context, roots, fit, "stage1", model, {**fit_metadata(fit, "stage 1"), "mode": config.mode})
 
 
 def stage2_asset(variant: str) -> dg.AssetsDefinition:
@@ -144,7 +144,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
         model = body_model.load(inputs.gender)
         fit = fit_stage2(BodySensors(model), inputs, stage1_fit, cfg, context.log.info)
         context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
-        return checked_fit(context, roots, fit, "stage2", model, {**_fit_metadata(fit, name), "mode": config.mode},
+        return checked_fit(context, roots, fit, "stage2", model, {**fit_metadata(fit, name), "mode": config.mode},
                            (inputs.points_world, inputs.n_points))
 
     return _stage2
