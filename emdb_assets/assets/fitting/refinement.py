@@ -4,7 +4,7 @@
   fits side by side, the merge, with the silhouette IoU of stage 2 and stage 3; its preset follows
   the device (``Stage3Resource``);
 - ``temporal_fit``: stage 2 refined over time, each frame weighed by its E_S2 curvature, the
-  motion by its jerk (:mod:`emdb_core.fitting.temporal`), a few seconds per hundred frames on the CPU;
+  motion by its jerk (:mod:`emdb_core.fitting.temporal`), about 0.08 s per frame on the CPU;
 - ``emp_fit``: the chosen refinement after the light Savitzky-Golay smoothing: EMP, the released fit.
 
 :data:`REFINEMENT` chooses which of the two EMP is made from and which the sequence level
