@@ -27,6 +27,7 @@ from pathlib import Path
 
 import dagster as dg
 import numpy as np
+from support.results import write_results
 from support.runs import recorded_capture
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
@@ -37,7 +38,6 @@ from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import FOLDER_KEY, artefact_path, pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.against_reference import evaluate_fits
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
     md += "".join(f"\n- stopped: {line}" for line in stopped) + ("\n" if stopped else "")
     md += f"\nOverrides: {overrides}. Wall time {time.time() - t0:.0f} s on this machine.\n"
     print(md)
-    atomic_write_bytes(args.out, (md).encode())
+    write_results(args.out, md)
 
 
 if __name__ == "__main__":

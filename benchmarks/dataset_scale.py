@@ -36,11 +36,11 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 import psutil
+from support.results import write_results
 from support.runs import EMDB_RUN, fresh_run_env
 
 from emdb_assets.assets.release import REFINED_FIT
 from emdb_assets.jobs import LEVELS
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.ingest.layout import sequence_key
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
@@ -473,7 +473,7 @@ def main(argv: list[str] | None = None) -> None:
     model = Model.fit([calibration, *([scaled] if scaled else [])], a.parallel)
     table = report(model, calibration, scaled, predicted, a.parallel, a)
     print(table)
-    atomic_write_bytes(a.out, table.encode())
+    write_results(a.out, table)
 
 
 if __name__ == "__main__":

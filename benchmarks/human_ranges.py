@@ -5,13 +5,16 @@ population's spread) whose sequences cycle through the fast activities (a jog, j
 stairs, lunges, the range-of-motion routine with the elbows at 145° and the forearms turned 80°),
 and one capture made from example recorded-motion files in the AMASS layout
 (:func:`~emdb_core.synthetic.recorded_motion.write_example_amass`, both genders). Each capture goes
-through ``emdb-run`` (every level, its defaults: stage 1 and 2 ``fast``, stage 3's ``cpu`` preset
-unless ``--set-env`` says otherwise) on a fresh instance. Prints one row per sequence: whether it
-reached the release, the blocking checks that stopped it (from ``emdb-run``'s own lines), the
-ground truth's worst excess over the joint ranges, and from ``sequence_evaluation`` the MPJPE-PA of
-stage 1, stage 2 and EMP: the per-frame worst, the worst on frames where every sensor was received
-(a lost packet leaves a limb unobserved, which no start can mend), and the mean. Writes
-``benchmarks/results/human_ranges.md``.
+through ``emdb-run`` (every level, its defaults: stage 1 and 2 ``fast``, the refinement that
+``EMDB_REFINEMENT`` picks by default, unless ``--set-env`` says otherwise) on a fresh instance.
+Prints one row per sequence: whether it reached the release, the blocking checks that stopped it
+(from ``emdb-run``'s own lines), the ground truth's worst excess over the joint ranges, and from
+``sequence_evaluation`` the MPJPE-PA of stage 1, stage 2 and EMP: the per-frame worst, the worst
+on frames where every sensor was received (a lost packet leaves a limb unobserved, which no start
+can mend), and the mean. A second table
+puts stage 1 in both modes side by side on every sequence: ``fast`` as ``emdb-run`` fitted it and
+``paper`` fitted from the same inputs, with the worst frame's E_S1 against its bound and the worst
+MPJPE-PA. Writes ``benchmarks/results/human_ranges.md``.
 
     .venv/bin/python benchmarks/human_ranges.py [--seeds 0 1] [--seconds 7] [--activities ...]
         [--recorded-seconds 4] [--set-env NAME=VALUE ...] [--work DIR] [--out FILE]
@@ -20,24 +23,28 @@ stage 1, stage 2 and EMP: the per-frame worst, the worst on frames where every s
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import re
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
+from support.results import write_results
 from support.runs import EMDB_RUN, REPO, fresh_run_env, recorded_capture
 
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.joint_ranges import excess_rad
+from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.results_table import from_table
+from emdb_core.fitting.checks import frame_energy_bound
+from emdb_core.fitting.inputs import load_sequence_inputs
+from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.io.artefacts import read_arrays
 from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 HERE = REPO / "benchmarks"
@@ -84,12 +91,34 @@ def sequence_rows(sim: SimConfig, work: Path, log: str, capture: str) -> list[li
     return rows
 
 
-def stamp() -> str:
-    """The results file's first line: the commit, date, machine and the command that made it."""
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
-    command = " ".join(["benchmarks/human_ranges.py", *sys.argv[1:]])
-    return (f"Measured at commit {commit.strip() or 'unknown'} on {time.strftime('%Y-%m-%d')}, "
-            f"{platform.machine()} with {os.cpu_count()} CPUs, by `.venv/bin/python {command}`.\n\n")
+def stage1_rows(sim: SimConfig, work: Path, capture: str) -> list[list[str]]:
+    """Stage 1 in both modes on every calibrated sequence of ``sim``: ``fast`` as ``emdb-run``
+    fitted it, ``paper`` fitted here from the same inputs. Per mode the worst frame's E_S1 against
+    its bound and the frames over it, and the worst MPJPE-PA on the frames where every sensor was
+    received (all frames, against the ground truth)."""
+    bound = frame_energy_bound("stage1")
+    rows = []
+    for subject in sim.plan():
+        sensors = BodySensors(BodyModel(subject.gender))
+        for seq in subject.sequences:
+            key, out = f"{subject.name}_{seq.name}", work / "out" / subject.name / seq.name
+            if not (out / "stage1_fit.npz").is_file():
+                continue
+            inputs = load_sequence_inputs(sim.out / subject.name / seq.name, out / "synced_streams.npz",
+                                          out / "subject_shape.npz", out / "skin_to_sensor_offsets.npz")
+            truth = read_emdb_pickle(sim.gt_out / subject.name / seq.name / f"{key}_data.pkl")["smpl"]
+            true_joints = numpy_forward(sensors.model, truth["poses_root"], truth["poses_body"], truth["trans"],
+                                        truth["betas"])["joints"]
+            complete = inputs.valid.all(axis=1)
+            fits = {"fast": SmplSequence.from_arrays(read_arrays(out / "stage1_fit.npz")),
+                    "paper": fit_stage1(sensors, inputs, Stage1Config(mode="paper"))}
+            for mode, fit in fits.items():
+                per_frame = sum(fit.energies.values())
+                joints = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)["joints"]
+                err = M.mpjpe_pa_mm(joints, true_joints)
+                rows.append([capture, key, seq.activity, mode, f"{per_frame.max():.3f} / {bound:.3f}",
+                             str(int((per_frame > bound).sum())), f"{err[complete].max():.1f}", f"{err.max():.1f}"])
+    return rows
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -121,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.recorded:
         motions = recorded_capture(args.work, tuple(args.recorded), args.recorded_seconds, args.seeds[0])
         captures.append(("recorded", args.work / "recorded", dict(motions=motions, studio_sequences=len(motions))))
-    rows, notes, start = [], [], time.time()
+    rows, s1_rows, notes, start = [], [], [], time.time()
     for name, work, kw in captures:
         sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", **small, **kw)
         done = work / "emdb-run.done"
@@ -139,18 +168,26 @@ def main(argv: list[str] | None = None) -> None:
             notes.append(f"{name}: emdb-run exit {code} in {time.time() - t0:.0f} s")
         print(notes[-1], flush=True)
         rows += sequence_rows(sim, work, log, name)
+        s1_rows += stage1_rows(sim, work, name)
     header = ["capture", "sequence", "gender", "activity", "released", "stopped by", "truth beyond range [deg]",
               *[f"{label} MPJPE-PA worst / worst with all sensors / mean [mm]" for _, label in FITS]]
     released = sum(r[4] == "yes" for r in rows)
-    md = (stamp() + f"### Human ranges through every level: {released} of {len(rows)} sequences released\n\n"
+    md = (f"### Human ranges through every level: {released} of {len(rows)} sequences released\n\n"
           f"Phone {args.resolution}, {args.seconds:g} s procedural sequences, {args.recorded_seconds:g} s recorded "
           f"ones; emdb-run's defaults{', with ' + ', '.join(args.set_env) if args.set_env else ''}. "
           "MPJPE-PA per frame over the good frames against the simulator's ground truth.\n\n"
           "| " + " | ".join(header) + " |\n|" + "---|" * len(header) + "\n"
           + "".join("| " + " | ".join(r) + " |\n" for r in rows)
-          + "\n" + "; ".join(notes) + f". Wall time {time.time() - start:.0f} s.\n")
+          + "\n" + "; ".join(notes) + f". Wall time {time.time() - start:.0f} s.\n\n"
+          "### Stage 1 in both modes: the worst frame\n\n"
+          "`fast` as emdb-run fitted it, `paper` fitted from the same calibrated inputs. E_S1 per frame against "
+          "the bound of `finite_and_bounded` (E_rec of 12 sensors at the 99.9th percentile); MPJPE-PA over all "
+          "frames against the ground truth.\n\n"
+          "| capture | sequence | activity | mode | worst E_S1 / bound | frames over the bound | "
+          "worst MPJPE-PA, every sensor received [mm] | worst MPJPE-PA [mm] |\n"
+          + "|---" * 8 + "|\n" + "".join("| " + " | ".join(r) + " |\n" for r in s1_rows))
     print(md)
-    atomic_write_bytes(args.out, md.encode())
+    write_results(args.out, md)
 
 
 if __name__ == "__main__":

@@ -21,8 +21,8 @@ import numpy as np
 import smplx
 import torch
 from scipy.spatial.transform import Rotation
+from support.results import write_results
 
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import SMPL_DIR_ENV, find_smpl_file, procedural_model_path
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.predictions import load_method
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     md = "\n".join(["### Stored EMDB1/EMDB2 figures against an independent smplx recomputation", "",
                     f"Outputs: `{a.outputs}`; differences in the metric's unit (mm, deg, %, 10 m/s³).", "",
                     *lines]) + "\n"
-    atomic_write_bytes(a.out, (md).encode())
+    write_results(a.out, md)
     print(md)
 
 

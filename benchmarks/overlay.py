@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from support.results import write_results
 
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.render.overlay import RASTER_PX, overlay_body, write_side_by_side_video
 
@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> None:
                        "| step | s/frame | ratio |", "|---|---|---|"]
                       + [f"| {name} | {sec:.4f} | {full / sec:.1f}× |" for name, sec in rows])
     print(table)
-    atomic_write_bytes(a.out, (table + "\n").encode())
+    write_results(a.out, table)
 
 
 if __name__ == "__main__":

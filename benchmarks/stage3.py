@@ -23,6 +23,7 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 import torch
+from support.results import write_results
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
@@ -32,7 +33,6 @@ from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.results_table import from_table
 from emdb_core.fitting.stage3.chunks import chunk_ranges
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     ]
     table = "\n".join(lines)
     print(table)
-    atomic_write_bytes(a.out or HERE / "results" / f"stage3_{a.preset}_{a.device}.md", (table + "\n").encode())
+    write_results(a.out or HERE / "results" / f"stage3_{a.preset}_{a.device}.md", table)
 
 
 def profile_table(model, stage2: SmplSequence, seq_dir: Path, start: int, stop: int, cfg: Stage3Config) -> list[str]:

@@ -28,13 +28,13 @@ from pathlib import Path
 
 import dagster as dg
 import torch
+from support.results import write_results
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import CaptureRoots
-from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation import metrics as M
@@ -156,7 +156,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"stage {stage} {mode} ({evaluator}): {rows[-1]['s_per_frame']:.4f} s/frame", flush=True)
     text = table(rows, device)
     print(text)
-    atomic_write_bytes(args.out, (text + "\n").encode())
+    write_results(args.out, text)
 
 
 if __name__ == "__main__":

@@ -13,11 +13,11 @@ import dagster as dg
 from threadpoolctl import threadpool_limits
 
 from emdb_assets.assets import ASSETS
+from emdb_assets.dagster_sensors import raw_data_sensor, run_plan_sensor
 from emdb_assets.executors import pipeline_executor
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.jobs import JOBS
 from emdb_assets.schedules import nightly_reevaluation
-from emdb_assets.sensors import raw_data_sensor, run_plan_sensor
 
 threadpool_limits(int(os.environ.get("EMDB_BLAS_THREADS", "1")))
 

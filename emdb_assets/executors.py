@@ -6,7 +6,7 @@
   ``EMDB_MAX_CONCURRENT`` at a time (default: the number of CPUs); or, with the run config
   :data:`IN_PROCESS` (``execution: config: in_process: true``), every step in the run's own
   process, which ``emdb-run`` chooses for every run but a lone partition's
-  (:func:`emdb_assets.run_plan.steps_in_process`): a step process costs seconds of start, imports
+  (:func:`emdb_assets.planning.steps_in_process`): a step process costs seconds of start, imports
   and resources before its first line of work.
 - ``in_process``: every step in the run's own process (debugging).
 - ``dask``: each step is a process on a Dask worker (:mod:`emdb_assets.dask_steps`): the

@@ -15,6 +15,7 @@ from pathlib import Path
 import dagster as dg
 
 from emdb_core.atomic import atomic_write_bytes
+from emdb_core.help_text import plain
 
 # (file name, asset, metadata entry) of the gallery
 PICTURES = [("clap_alignment.png", "synced_streams", "clap_alignment"),
@@ -55,10 +56,11 @@ def write_gallery(instance: dg.DagsterInstance, partition: str, out: Path) -> li
 
 def main(argv: list[str] | None = None) -> None:
     """Write the gallery of one sequence's pictures from the Dagster instance at ``DAGSTER_HOME``."""
-    ap = argparse.ArgumentParser(description=main.__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(description=plain(main.__doc__),
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--partition", default="P0_00_arm_rotations", help="sequence key (a studio sequence: it has "
                                                                           "ground truth)")
-    ap.add_argument("--out", type=Path, default=Path("docs/gallery"), help="output folder")
+    ap.add_argument("--out", type=Path, default=Path("data/pictures"), help="output folder")
     a = ap.parse_args(argv)
     if not os.environ.get("DAGSTER_HOME"):
         ap.exit(2, "emdb-gallery: DAGSTER_HOME is not set; point it at the instance that materialised the pipeline\n")

@@ -12,7 +12,7 @@ The levels, in the order the run plan takes them (each depends only on the level
 - ``dataset``: the release and what evaluates it (everything downstream of the release folders).
 
 Each is a Dagster job: the UI launches it for one partition or backfills it over many, a schedule
-or sensor requests it, and ``emdb-run`` (:mod:`emdb_assets.run_plan`) runs them in order.
+or sensor requests it, and ``emdb-run`` (:mod:`emdb_assets.emdb_run`) runs them in order.
 """
 
 from __future__ import annotations

@@ -36,6 +36,7 @@ import dagster as dg
 
 from emdb_assets.setup_check import setup_problem
 from emdb_core.body.model import SMPL_DIR_ENV
+from emdb_core.help_text import plain
 from emdb_core.ingest.inventory import discover_sequences
 from emdb_core.ingest.layout import NamingError, sequence_key
 
@@ -77,7 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     """``emdb-register-partitions``: check the set-up (``DAGSTER_HOME``, the raw root, the body
     model), register the raw root's subjects and sequences and print them. A bad set-up is one
     line on stderr and exit code 2, before anything runs."""
-    ap = argparse.ArgumentParser(description=main.__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(description=plain(main.__doc__),
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--raw-root", type=Path, default=Path(os.environ.get("EMDB_RAW_ROOT", "data/raw")),
                     help="raw capture root (env EMDB_RAW_ROOT)")
     ap.add_argument("--smpl-dir", default=os.environ.get(SMPL_DIR_ENV, ""),

@@ -12,8 +12,10 @@ if [ ! -f data/raw/.complete ]; then
 fi
 .venv/bin/emdb-run  # the run plan: every level's job, for what Dagster says is missing or stale
 .venv/bin/emdb-render-frame data/raw/P0/01_jog_circle \
-  --gt data/ground_truth/P0/01_jog_circle/P0_01_jog_circle_data.pkl --frame 180 --out docs/demo_frame.png
-.venv/bin/emdb-gallery --partition P0_00_arm_rotations --out docs/gallery  # the README's pictures
+  --gt data/ground_truth/P0/01_jog_circle/P0_01_jog_circle_data.pkl --frame 180 --out data/pictures/demo_frame.png
+# the pictures of the README's gallery, from this run (the README shows copies kept in docs/gallery)
+.venv/bin/emdb-gallery --partition P0_00_arm_rotations --out data/pictures
 cat data/outputs/reports/accuracy_report.md
 echo "demo done: artefacts under data/outputs (release in data/outputs/release, reports in data/outputs/reports),"
+echo "pictures in data/pictures,"
 echo "Dagster instance under dagster_home"

@@ -106,9 +106,10 @@ def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
 
 
 def test_the_run_plan_sensor_observes_then_requests_the_first_level_with_work(sim):
+    from emdb_assets.dagster_sensors import run_plan_sensor
     from emdb_assets.definitions import defs
+    from emdb_assets.executors import IN_PROCESS
     from emdb_assets.partitions import register
-    from emdb_assets.sensors import run_plan_sensor
 
     with dg.DagsterInstance.ephemeral() as instance:
         register(instance, sim.out)
@@ -124,15 +125,16 @@ def test_the_run_plan_sensor_observes_then_requests_the_first_level_with_work(si
                 for r in plan.run_requests] == [("rig", None, ["demo_frame_preview", "em_source_offsets",
                                                                 "raw_capture_inventory"])]
         assert plan.cursor == "planned" and plan.run_requests[0].tags["emdb/run_plan"] == "run_plan_sensor"
+        assert plan.run_requests[0].run_config == IN_PROCESS  # as emdb-run runs an unpartitioned level
 
 
 def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys):
-    from emdb_assets import run_plan
+    from emdb_assets import emdb_run
 
     def refusal(raw: Path, out: Path, *argv: str) -> str:
-        monkeypatch.setattr(run_plan, "CaptureRoots", lambda: CaptureRoots(raw_root=str(raw), output_root=str(out)))
+        monkeypatch.setattr(emdb_run, "CaptureRoots", lambda: CaptureRoots(raw_root=str(raw), output_root=str(out)))
         with pytest.raises(SystemExit) as exit_:
-            run_plan.main(list(argv))
+            emdb_run.main(list(argv))
         assert exit_.value.code == 2
         lines = capsys.readouterr().err.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("emdb-run: ")

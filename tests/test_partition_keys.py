@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from emdb_assets.dagster_sensors import raw_data_sensor
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.partitions import discovered, register
 from emdb_assets.resources import CaptureRoots
-from emdb_assets.sensors import raw_data_sensor
 from emdb_core.ingest.layout import SEQUENCE_PATTERN, SUBJECT_PATTERN, NamingError, check_subject, split_sequence_key
 
 HOSTILE = ["../P0", "P0/../../etc", "..", ".", "", "P0\x00", "/etc", "P0 ", "P0\n", "ü", "P0/seq", "~root", "P0\\..",

@@ -1,5 +1,5 @@
-"""The release and the evaluation as the public EMDB tools see them (``formats.md``, "How the public
-tools read a release"), written from their documented behaviour: folder names parsed as EMDB's
+"""The release and the evaluation as the public EMDB tools see them (``docs/formats.md``, "What the public
+tools assume"), written from their documented behaviour: folder names parsed as EMDB's
 ``visualize.py``, WHAM, GVHMR and TRAM parse them; float32 arrays against float32 predictions;
 male/female-only SMPL folders; and the EMDB1/EMDB2 figures against an independent per-frame
 computation with smplx's own joints (``benchmarks/independent_evaluation.py``)."""

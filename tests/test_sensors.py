@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from emdb_core.body.model import BodyModel
@@ -48,3 +49,33 @@ def test_twelve_sensors_on_the_right_body_parts():
     v[:, 2] = 0.02
     ps, _ = bs.sensors(np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), None, v, torch.eye(3).repeat(13, 1, 1))
     assert torch.allclose((ps - p).norm(dim=-1), torch.full((1, 13), 0.02), atol=1e-6)
+
+
+@pytest.mark.parametrize("gender", ["female", "male", "neutral"])
+def test_each_sensor_turns_with_its_own_segment(gender):
+    """A strapped sensor's skin patch lies on its segment: every anchor's one-ring is skinned mostly to
+    the rule's parts, and turning the head (neck 29°, head 38°) or swinging both arms 75° forward
+    turns no trunk sensor's frame by more than 5° (beside a seam of the skinning, a shoulder frame
+    whose helper moved with the head turned by 37–102°)."""
+    from scipy.spatial.transform import Rotation
+
+    from emdb_core.body.skeleton import JOINT
+    from emdb_core.sensors.placement import SENSOR_RULES, SOURCE_RULE
+
+    model = BodyModel(gender)
+    bs = BodySensors(model)
+    dominant = model.smpl.lbs_weights.numpy().argmax(axis=1)
+    for rule, anchor in zip(SENSOR_RULES + (SOURCE_RULE,), bs.anchors, strict=True):
+        assert set(dominant[np.r_[anchor.faces.ravel(), anchor.helper]]) <= {JOINT[p] for p in rule.parts}, rule.name
+    poses = np.zeros((2, 69))
+    poses[0, 3 * JOINT["neck"] - 3:3 * JOINT["neck"]] = [0.0, 0.5, 0.0]
+    poses[0, 3 * JOINT["head"] - 3:3 * JOINT["head"]] = [0.3, 0.6, 0.0]
+    for side in ("left", "right"):
+        poses[1, 3 * JOINT[f"{side}_shoulder"] - 3:3 * JOINT[f"{side}_shoulder"]] = [1.3, 0.0, 0.0]
+    _, R_rest = bs.anchor_frames(np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), None)
+    _, R_posed = bs.anchor_frames(np.zeros((2, 3)), poses, np.zeros((2, 3)), None)
+    turned = Rotation.from_matrix((R_rest.transpose(-1, -2) @ R_posed).reshape(-1, 3, 3).double().numpy())
+    turned_deg = dict(zip(bs.names + ["source"], np.degrees(turned.magnitude()).reshape(2, -1).T, strict=True))
+    for name in ("back", "left_shoulder", "right_shoulder", "source"):
+        assert turned_deg[name].max() < 5.0, (name, turned_deg[name])
+    assert turned_deg["head"][0] > 40 and turned_deg["left_upper_arm"][1] > 60  # the moved segments did turn

@@ -201,7 +201,7 @@ def test_stage3_explains_the_silhouette_without_losing_accuracy(refined):
     like every fit: stage 3's rendered human explains the person mask better than stage 2's mesh
     and its own mesh does too, and MPJPE-PA and MPJAE-PA are no worse than stage 2's. Its jitter is
     printed, not asserted: on the bench whose phone errs slowly, the `cpu` preset raises the jitter
-    before smoothing instead of lowering it (README, stage 3)."""
+    before smoothing instead of lowering it (docs/experiments.md, stage 3)."""
     folder, events, _, _ = refined
     s3 = np.load(folder / "stage3_fit.npz")
     iou2, iou3, iou_r = s3["iou_stage2"].mean(), s3["iou_mesh"].mean(), s3["iou_render"].mean()

@@ -170,7 +170,7 @@ def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> li
 def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
                  body_model: BodyModelResource) -> dg.MaterializeResult:
     """The whole release read back as the public EMDB evaluation code reads it (``*/*/*_data.pkl``,
-    split flags from the pickles), checked against ``formats.md`` and against what the public
+    split flags from the pickles), checked against ``docs/formats.md`` and against what the public
     tools assume (:func:`emdb_core.release.compatibility.layout_problems`); ``release/index.json`` lists it
     and ``release/release.json`` says what made each sequence (:func:`release_provenance`)."""
     model_for = body_model.loader()

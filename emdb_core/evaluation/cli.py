@@ -19,6 +19,7 @@ from emdb_core.body.model import SMPL_DIR_ENV, BodyModel
 from emdb_core.body.model_files import ModelFileError
 from emdb_core.evaluation.results_table import to_table
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
+from emdb_core.help_text import plain
 from emdb_core.io.artefacts import write_table
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.release_reader import SPLITS, sequence_roots
@@ -30,7 +31,7 @@ EXAMPLE = """example:
 
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="emdb-evaluate", formatter_class=argparse.RawDescriptionHelpFormatter,
-                                 description=__doc__.replace("``", ""), epilog=EXAMPLE)
+                                 description=plain(__doc__), epilog=EXAMPLE)
     ap.add_argument("--release", type=Path, required=True,
                     help="release root holding P*/{NN}_{name}/P*_{NN}_{name}_data.pkl (EMDB or ours)")
     ap.add_argument("--predictions", type=Path, required=True, help="predictions folder")

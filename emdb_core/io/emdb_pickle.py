@@ -1,7 +1,7 @@
 """The EMDB release pickle (``P{k}_{seq}_data.pkl``): writer and a restricted reader.
 
 The reader only admits builtins and numpy array reconstruction, so a malicious pickle cannot run
-code. Keys, dtypes and shapes follow ``formats.md``.
+code. Keys, dtypes and shapes follow ``docs/formats.md``.
 """
 
 from __future__ import annotations

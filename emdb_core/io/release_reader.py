@@ -1,7 +1,7 @@
 """Reading an EMDB release the way the public EMDB evaluation code does: find ``*/*/*_data.pkl``
 under the root, keep a split by the pickle's own flag, and load ``{subject}_{sequence}_data.pkl``
 from each sequence folder. Pickles load restricted to numpy/builtin types, and every record is
-checked against ``formats.md`` (the real EMDB release or ours)."""
+checked against ``docs/formats.md`` (the real EMDB release or ours)."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ SPLITS = ("emdb1", "emdb2")
 
 
 def check_record(path: Path, d: dict[str, Any]) -> None:
-    """Raise :class:`InputFileError` unless ``d`` has the keys, types and shapes of ``formats.md``."""
+    """Raise :class:`InputFileError` unless ``d`` has the keys, types and shapes of ``docs/formats.md``."""
     def need(ok: bool, what: str) -> None:
         if not ok:
             raise InputFileError(path, what)

@@ -1,4 +1,4 @@
-"""What the public EMDB tools assume of a release (``formats.md``), checked on a release root.
+"""What the public EMDB tools assume of a release (``docs/formats.md``), checked on a release root.
 
 - Under each subject folder ``P{k}/`` only sequence folders ``{NN}_{name}`` (TRAM reads every
   entry as one; EMDB's ``visualize.py`` takes ``int()`` of the part before the first ``_``; WHAM

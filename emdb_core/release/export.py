@@ -1,4 +1,4 @@
-"""Export of one sequence in the EMDB release format (``formats.md``):
+"""Export of one sequence in the EMDB release format (``docs/formats.md``):
 ``ROOT/{subject}/{sequence}/`` with ``images/%05d.jpg`` (the phone's JPEG frames, unchanged),
 ``{subject}_{sequence}_data.pkl`` and ``{subject}_{sequence}_video.mp4`` (RGB beside the
 reference body drawn over it). The folder is published atomically, staged in ``ROOT/.staging``

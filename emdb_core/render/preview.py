@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from emdb_core.help_text import plain
 from emdb_core.ingest import layout
 from emdb_core.io.emdb_pickle import read_emdb_pickle
 from emdb_core.io.images import read_mask, write_image
@@ -37,7 +38,7 @@ def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(description=plain(__doc__), formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("sequence", type=Path, help="raw sequence folder (holds phone.r3d)")
     ap.add_argument("--gt", type=Path, default=None, help="ground-truth EMDB pickle for the kp2d overlay")
     ap.add_argument("--frame", type=int, default=60, help="frame index")

@@ -1,9 +1,16 @@
 """Where the 12 EM sensors and the EM source sit on the body (EM-POSE's placement).
 
 An anchor is chosen geometrically on the shaped rest mesh, so the same rules work for real SMPL and
-the procedural model: the surface vertex, among those skinned mostly to the named body part,
-closest to a point ``reach`` metres from a reference point on the skeleton in a given direction.
-The helper vertex is the anchor's mesh neighbour best aligned with the tangent direction.
+the procedural model: the surface vertex, among those whose whole one-ring (the vertices of the
+faces around it) is skinned mostly to the named body parts, closest to a point ``reach`` metres
+from a reference point on the skeleton in a given direction. The helper vertex is the anchor's mesh
+neighbour best aligned with the tangent direction.
+
+The one-ring rule is physical: a sensor is a rigid box of about 3 cm strapped on one segment, so the
+skin patch that sets its orientation (the anchor's faces and the helper) lies on that segment. An
+anchor beside a seam of the skinning, say a shoulder anchor whose neighbour moves with the head,
+gives a frame that turns with the other bone: in a jog, the head's motion turned such a "shoulder"
+frame by 120° while the collar turned 5°, which no strapped sensor does.
 Directions are in SMPL's rest frame (y up, facing +z, body's left = +x).
 """
 
@@ -76,7 +83,10 @@ def place_anchors(rest_vertices: np.ndarray, faces: np.ndarray, weights: np.ndar
     out = []
     for rule in rules:
         part_ids = [JOINT[p] for p in rule.parts]
-        cand = np.nonzero(np.isin(dominant, part_ids))[0]
+        on_parts = np.isin(dominant, part_ids)
+        off_ring = np.zeros(len(rest_vertices), bool)
+        off_ring[faces[~on_parts[faces].all(axis=1)].ravel()] = True
+        cand = np.nonzero(on_parts & ~off_ring)[0]
         ref = sum(w * joints[JOINT[j]] for j, w in rule.ref)
         d = np.asarray(rule.direction, float)
         target = ref + reach * d / np.linalg.norm(d)

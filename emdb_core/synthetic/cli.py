@@ -7,6 +7,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from emdb_core.help_text import plain
 from emdb_core.io.errors import InputFileError
 from emdb_core.synthetic.motion import ACTIVITIES
 from emdb_core.synthetic.profiles import PROFILES
@@ -29,7 +30,7 @@ def _override(text: str) -> tuple[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap = argparse.ArgumentParser(description=plain(__doc__), formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--out", type=Path, required=True, help="raw capture root to write")
     ap.add_argument("--gt-out", type=Path, default=None, help="ground-truth root (default: OUT/../ground_truth)")
     ap.add_argument("--subjects", type=int, default=2, help="subjects to simulate")

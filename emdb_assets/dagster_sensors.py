@@ -1,11 +1,12 @@
-"""Sensors: register the subjects and sequences that appear under the raw root; run the run plan."""
+"""Dagster sensors (not the EM sensors of :mod:`emdb_core.sensors`): register the subjects and sequences
+that appear under the raw root; run the run plan in the daemon."""
 
 import dagster as dg
 
 from emdb_assets.jobs import LEVELS, OBSERVATIONS
 from emdb_assets.partitions import discovered, register
+from emdb_assets.planning import PLAN_TAG, PlannedRun, level_runs, partition_tags, run_config, run_tags
 from emdb_assets.resources import CaptureRoots
-from emdb_assets.run_plan import PLAN_TAG, PlannedRun, level_runs, partition_tags, run_tags
 
 SENSOR = "run_plan_sensor"
 
@@ -38,8 +39,9 @@ def _failed_last_time(instance: dg.DagsterInstance, run: PlannedRun) -> bool:
 def run_plan_sensor(context: dg.SensorEvaluationContext) -> dg.SensorResult | dg.SkipReason:
     """``emdb-run`` in the daemon: once the runs it requested have finished, it requests the
     observation of the sources, and on its next tick the runs of the first level that has work
-    left (:mod:`emdb_assets.run_plan`). A partition whose latest run of the level failed is not
-    retried: the level waits for a person to look (rerun it from the UI). Stopped by default."""
+    left (:mod:`emdb_assets.planning`), with the run config ``emdb-run`` gives them. A partition whose
+    latest run of the level failed is not retried: the level waits for a person to look (rerun it
+    from the UI). Stopped by default."""
     in_flight = context.instance.get_runs_count(dg.RunsFilter(tags={PLAN_TAG: SENSOR}, statuses=IN_FLIGHT))
     if in_flight:
         return dg.SkipReason(f"{in_flight} planned run(s) in flight")
@@ -54,7 +56,8 @@ def run_plan_sensor(context: dg.SensorEvaluationContext) -> dg.SensorResult | dg
         if failed:
             return dg.SensorResult(skip_reason=f"{', '.join(failed)} failed last time; rerun from the UI",
                                    cursor="planned")
+        config = run_config(runs)
         return dg.SensorResult(cursor="planned", run_requests=[
-            dg.RunRequest(job_name=level.name, partition_key=r.partition, tags=run_tags(r, SENSOR),
+            dg.RunRequest(job_name=level.name, partition_key=r.partition, tags=run_tags(r, SENSOR), run_config=config,
                           asset_selection=[dg.AssetKey.from_user_string(a) for a in r.assets]) for r in runs])
     return dg.SensorResult(skip_reason="every level is up to date", cursor="planned")

@@ -1,0 +1,102 @@
+"""The run plan: what each level's job (:mod:`emdb_assets.jobs`) still has to do, by Dagster's own
+state, and the run config its runs get. ``emdb-run`` (:mod:`emdb_assets.emdb_run`) and
+``run_plan_sensor`` (:mod:`emdb_assets.dagster_sensors`) both plan with it, so both launch the same
+runs with the same run config.
+
+For every partition of a level, the plan selects the job's assets that have no materialisation (a
+crash, a kill, a full disk), those Dagster calls stale (changed code, raw files or body model, as
+the latest observation of the sources shows) and everything of the job downstream of either. What
+was materialised is kept: its artefacts are whole (written atomically, validated on read) and its
+materialisation is recorded only after the write. So a second ``emdb-run`` after a kill does only
+the rest, and after switching ``EMDB_SMPL_DIR`` exactly what poses a body.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import dagster as dg
+from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView
+from dagster._core.definitions.assets.graph.asset_graph import AssetGraph
+from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
+from dagster._core.definitions.temporal_context import TemporalContext
+from dagster._time import get_current_datetime
+
+from emdb_assets.executors import in_process_config
+from emdb_assets.jobs import Level
+
+PLAN_TAG = "emdb/run_plan"  # tags the runs the plan launched, with who launched them
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of a job (a level's, or an observation): its partition (``None`` when
+    unpartitioned) and assets (none: all of the job's)."""
+
+    job: str
+    partition: str | None
+    assets: tuple[str, ...]
+
+    def __str__(self) -> str:
+        return f"{self.job}{' ' + self.partition if self.partition else ''}"
+
+
+def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: Sequence[dg.AssetKey],
+                    partition: str | None) -> list[dg.AssetKey]:
+    """The keys of ``assets`` missing or stale for ``partition``, with every key of ``assets``
+    downstream of one of them (in the order of ``assets``)."""
+    view = AssetGraphView(temporal_context=TemporalContext(effective_dt=get_current_datetime(), last_event_id=None),
+                          instance=instance, asset_graph=graph)
+    resolver = CachingStaleStatusResolver(instance=instance, asset_graph=graph, loading_context=view)
+    keys = set(assets)
+    todo = {k for k in keys if resolver.get_status(k, partition) in (StaleStatus.MISSING, StaleStatus.STALE)}
+    frontier = list(todo)
+    while frontier:
+        for child in graph.get(frontier.pop()).child_keys:
+            if child in keys and child not in todo:
+                todo.add(child)
+                frontier.append(child)
+    return [k for k in assets if k in todo]
+
+
+def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, level: Level, force: bool = False
+               ) -> list[PlannedRun]:
+    """The runs ``level`` still needs, one per partition with something to do (every partition
+    with all of the job's assets when ``force``)."""
+    graph = repo.asset_graph
+    order = {k: i for i, k in enumerate(graph.toposorted_asset_keys)}
+    keys = sorted(repo.get_job(level.name).asset_layer.executable_asset_keys, key=order.__getitem__)
+    partitions = [None] if level.partitions is None else instance.get_dynamic_partitions(level.partitions.name)
+    runs = []
+    for partition in partitions:
+        todo = keys if force else outdated_assets(instance, graph, keys, partition)
+        if todo:
+            runs.append(PlannedRun(level.name, partition, tuple(k.to_user_string() for k in todo)))
+    return runs
+
+
+def partition_tags(run: PlannedRun) -> dict[str, str]:
+    """Dagster's partition tag of ``run`` (none when unpartitioned)."""
+    return {"dagster/partition": run.partition} if run.partition else {}
+
+
+def run_tags(run: PlannedRun, launched_by: str) -> dict[str, str]:
+    """The tags of a planned run: its partition and who planned it."""
+    return {PLAN_TAG: launched_by, **partition_tags(run)}
+
+
+def steps_in_process(runs: list[PlannedRun]) -> bool:
+    """Whether a level's ``runs`` each run their steps in their own process: yes, unless the level
+    is one sequence's or subject's run alone. Partitions side by side fill the cores and no step
+    pays a process start (seconds of imports and resources each); an unpartitioned level is a short
+    chain. A lone partition spreads its steps over the executor's processes: stage 2 beside its
+    ablations, stage 3's chunks side by side."""
+    return len(runs) > 1 or runs[0].partition is None
+
+
+def run_config(runs: list[PlannedRun], env: Mapping[str, str] = os.environ) -> dict:
+    """The run config of a level's ``runs``: the executor's in-process mode
+    (:func:`emdb_assets.executors.in_process_config`) where :func:`steps_in_process`, else none."""
+    return in_process_config(env) if runs and steps_in_process(runs) else {}

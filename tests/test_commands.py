@@ -1,0 +1,37 @@
+"""Every command the project installs answers ``--help`` with plain text: exit 0, its name in the
+usage line, no reStructuredText markup from the docstrings it is built from."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from emdb_core.help_text import plain
+
+REPO = Path(__file__).resolve().parents[1]
+COMMANDS = sorted(tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"])
+MARKUP = re.compile(r"``|:[a-z]+:`")
+
+
+def test_plain_drops_the_markup():
+    assert plain("``emdb-run`` runs :func:`~emdb_assets.planning.level_runs` and :mod:`emdb_core.fitting`") == \
+        "emdb-run runs level_runs and emdb_core.fitting"
+    assert plain(None) == ""
+
+
+def test_every_command_answers_help_in_plain_text():
+    bin_dir = Path(sys.executable).parent
+
+    def help_of(name: str) -> subprocess.CompletedProcess:
+        return subprocess.run([bin_dir / name, "--help"], capture_output=True, text=True, timeout=300)
+
+    assert {"emdb-run", "emdb-simulate", "emdb-evaluate"} <= set(COMMANDS)
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        for name, done in zip(COMMANDS, pool.map(help_of, COMMANDS), strict=True):
+            assert done.returncode == 0, (name, done.stderr[-2000:])
+            assert done.stdout.startswith("usage: ") and name in done.stdout.splitlines()[0], name
+            assert not MARKUP.search(done.stdout), (name, MARKUP.search(done.stdout).group())
