@@ -3,6 +3,7 @@ then the refinement and EMP, the evaluations and the release, each materialised 
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import dagster as dg
@@ -26,6 +27,8 @@ from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 SMALL = dict(SMALL_CAPTURE, subjects=1, sequences=2, seconds=5.0)
+# a benchmark script imports its helpers as ``support``, from its own folder (on the path when it runs)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
 
 STUDIO, MOVING = "00_arm_rotations", "01_jog_circle"
