@@ -8,7 +8,8 @@ and one capture made from example recorded-motion files in the AMASS layout
 through ``emdb-run`` (every level, its defaults: stage 1 and 2 ``fast``, the refinement that
 ``EMDB_REFINEMENT`` picks by default, unless ``--set-env`` says otherwise) on a fresh instance.
 Prints one row per sequence: whether it reached the release, the blocking checks that stopped it
-(from ``emdb-run``'s own lines), the ground truth's worst excess over the joint ranges, and from
+(from ``emdb-run``'s own lines), the ground truth's worst excess over the joint ranges, the
+registered shape's own error (its T-pose joints against the true shape's), and from
 ``sequence_evaluation`` the MPJPE-PA of stage 1, stage 2 and EMP: the per-frame worst, the worst
 on frames where every sensor was received (a lost packet leaves a limb unobserved, which no start
 can mend), and the mean. A second table
@@ -60,10 +61,21 @@ def emdb_run(sim: SimConfig, work: Path, env: dict[str, str]) -> tuple[int, str]
     return done.returncode, done.stdout + done.stderr
 
 
+def shape_error_mm(model: BodyModel, betas: np.ndarray, true_betas: np.ndarray) -> float:
+    """Mean distance [mm] of the 24 joints of ``betas`` from those of ``true_betas``, both in the
+    T-pose with the pelvis at the origin: what the registered shape alone moves the skeleton."""
+    def joints(b: np.ndarray) -> np.ndarray:
+        j = numpy_forward(model, np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), b)["joints"][0]
+        return j - j[0]
+
+    return float(1000 * np.linalg.norm(joints(betas) - joints(true_betas), axis=1).mean())
+
+
 def sequence_rows(sim: SimConfig, work: Path, log: str, capture: str) -> list[list[str]]:
     """One row per sequence of ``sim`` (see the module)."""
     rows = []
     for subject in sim.plan():
+        model = BodyModel(subject.gender)
         for seq in subject.sequences:
             key = f"{subject.name}_{seq.name}"
             out = work / "out" / subject.name / seq.name
@@ -75,7 +87,9 @@ def sequence_rows(sim: SimConfig, work: Path, log: str, capture: str) -> list[li
             waiting = not released and not stops and (out / "emp_fit.npz").is_file()
             cells = [capture, key, subject.gender, seq.activity,
                      "yes" if released else "not run (another sequence stopped the level)" if waiting else "no",
-                     "; ".join(stops) or "none", f"{np.degrees(excess_rad(truth['smpl']['poses_body']).max()):.1f}"]
+                     "; ".join(stops) or "none", f"{np.degrees(excess_rad(truth['smpl']['poses_body']).max()):.1f}",
+                     f"{shape_error_mm(model, read_arrays(shape)['betas'], truth['smpl']['betas']):.1f}"
+                     if (shape := out / "subject_shape.npz").is_file() else "–"]
             table, streams = out / "sequence_evaluation.parquet", out / "synced_streams.npz"
             results = from_table(pq.read_table(table)) if table.is_file() else {}
             # the evaluated (good) frames on which every sensor was received
@@ -170,6 +184,7 @@ def main(argv: list[str] | None = None) -> None:
         rows += sequence_rows(sim, work, log, name)
         s1_rows += stage1_rows(sim, work, name)
     header = ["capture", "sequence", "gender", "activity", "released", "stopped by", "truth beyond range [deg]",
+              "registered shape's joint error [mm]",
               *[f"{label} MPJPE-PA worst / worst with all sensors / mean [mm]" for _, label in FITS]]
     released = sum(r[4] == "yes" for r in rows)
     md = (f"### Human ranges through every level: {released} of {len(rows)} sequences released\n\n"

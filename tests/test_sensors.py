@@ -54,9 +54,11 @@ def test_twelve_sensors_on_the_right_body_parts():
 @pytest.mark.parametrize("gender", ["female", "male", "neutral"])
 def test_each_sensor_turns_with_its_own_segment(gender):
     """A strapped sensor's skin patch lies on its segment: every anchor's one-ring is skinned mostly to
-    the rule's parts, and turning the head (neck 29°, head 38°) or swinging both arms 75° forward
-    turns no trunk sensor's frame by more than 5° (beside a seam of the skinning, a shoulder frame
-    whose helper moved with the head turned by 37–102°)."""
+    the rule's parts. Turning the head (neck 29°, head 38°) turns no trunk or shoulder sensor by more
+    than 5° (beside a seam of the skinning, a shoulder frame whose helper moved with the head turned
+    by 37–102°). Swinging both arms 75° forward leaves the back and the source still and turns a
+    shoulder sensor, on the collar's skin over the scapula, by less than half the arm's angle: the
+    scapula follows about a third of the arm's elevation (the scapulohumeral rhythm, 2:1)."""
     from scipy.spatial.transform import Rotation
 
     from emdb_core.body.skeleton import JOINT
@@ -77,5 +79,9 @@ def test_each_sensor_turns_with_its_own_segment(gender):
     turned = Rotation.from_matrix((R_rest.transpose(-1, -2) @ R_posed).reshape(-1, 3, 3).double().numpy())
     turned_deg = dict(zip(bs.names + ["source"], np.degrees(turned.magnitude()).reshape(2, -1).T, strict=True))
     for name in ("back", "left_shoulder", "right_shoulder", "source"):
-        assert turned_deg[name].max() < 5.0, (name, turned_deg[name])
+        assert turned_deg[name][0] < 5.0, (name, turned_deg[name])
+    for name in ("back", "source"):
+        assert turned_deg[name][1] < 5.0, (name, turned_deg[name])
+    for side in ("left", "right"):
+        assert 0 < turned_deg[f"{side}_shoulder"][1] < 0.5 * turned_deg[f"{side}_upper_arm"][1]
     assert turned_deg["head"][0] > 40 and turned_deg["left_upper_arm"][1] > 60  # the moved segments did turn

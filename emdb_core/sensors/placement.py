@@ -47,7 +47,7 @@ def _rules() -> list[SensorRule]:
                        (0, 1, 0), (sx, 0, 0)),
             SensorRule(f"{side}_upper_arm", (_lr(side, "shoulder"),),
                        ((_lr(side, "shoulder"), 0.5), (_lr(side, "elbow"), 0.5)), (0, 1, -0.2), (sx, 0, 0)),
-            SensorRule(f"{side}_shoulder", (_lr(side, "collar"), "spine3"),
+            SensorRule(f"{side}_shoulder", (_lr(side, "collar"),),
                        ((_lr(side, "collar"), 0.6), (_lr(side, "shoulder"), 0.4)), (0, 0.6, -1), (sx, 0, 0)),
             SensorRule(f"{side}_upper_leg", (_lr(side, "hip"),), ((_lr(side, "hip"), 0.5), (_lr(side, "knee"), 0.5)),
                        (sx, 0, 0.8), (0, -1, 0)),
