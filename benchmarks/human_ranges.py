@@ -40,7 +40,7 @@ from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.results_table import from_table
-from emdb_core.fitting.checks import frame_energy_bound
+from emdb_core.fitting.checks import finite_and_bounded
 from emdb_core.fitting.inputs import load_sequence_inputs
 from emdb_core.fitting.stage1 import Stage1Config, fit_stage1
 from emdb_core.io.artefacts import read_arrays
@@ -110,7 +110,6 @@ def stage1_rows(sim: SimConfig, work: Path, capture: str) -> list[list[str]]:
     fitted it, ``paper`` fitted here from the same inputs. Per mode the worst frame's E_S1 against
     its bound and the frames over it, and the worst MPJPE-PA on the frames where every sensor was
     received (all frames, against the ground truth)."""
-    bound = frame_energy_bound("stage1")
     rows = []
     for subject in sim.plan():
         sensors = BodySensors(BodyModel(subject.gender))
@@ -127,11 +126,12 @@ def stage1_rows(sim: SimConfig, work: Path, capture: str) -> list[list[str]]:
             fits = {"fast": SmplSequence.from_arrays(read_arrays(out / "stage1_fit.npz")),
                     "paper": fit_stage1(sensors, inputs, Stage1Config(mode="paper"))}
             for mode, fit in fits.items():
-                per_frame = sum(fit.energies.values())
+                energy = finite_and_bounded(fit, "stage1").figures
                 joints = numpy_forward(sensors.model, fit.poses_root, fit.poses_body, fit.trans, fit.betas)["joints"]
                 err = M.mpjpe_pa_mm(joints, true_joints)
-                rows.append([capture, key, seq.activity, mode, f"{per_frame.max():.3f} / {bound:.3f}",
-                             str(int((per_frame > bound).sum())), f"{err[complete].max():.1f}", f"{err.max():.1f}"])
+                rows.append([capture, key, seq.activity, mode,
+                             f"{energy['max_frame_energy']:.3f} / {energy['frame_energy_bound']:.3f}",
+                             str(energy["frames_over_bound"]), f"{err[complete].max():.1f}", f"{err.max():.1f}"])
     return rows
 
 

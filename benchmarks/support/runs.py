@@ -11,8 +11,8 @@ import numpy as np
 
 from emdb_core.synthetic.recorded_motion import write_example_amass
 from emdb_core.synthetic.simulate import SimConfig
+from support.results import REPO
 
-REPO = Path(__file__).resolve().parents[2]
 EMDB_RUN = str(REPO / ".venv" / "bin" / "emdb-run")
 
 
