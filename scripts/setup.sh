@@ -15,6 +15,6 @@ fi
 # this project's machines, every process (each Dagster step is one) would otherwise compile it again on
 # import, about 3 s of each step's start.
 .venv/bin/python -m compileall -q -j 0 emdb_core emdb_assets > /dev/null
-# Compile the stage 1 and stage 2 kernels into numba's cache next to their modules: about a minute
+# Compile the stage 1 and stage 2 kernels into numba's cache (keyed by their sources): about a minute
 # once, then about 1 s to load in each process that fits.
-.venv/bin/python -c "import emdb_core.fitting.world_energy"
+.venv/bin/python -c "import emdb_core.fitting.compiled"

@@ -154,15 +154,20 @@ def test_fast_mode_matches_the_paper_recipe(sim, fitted):
         for m, f in s2.items()
     }
     assert err["fast"] <= err["paper"] + 0.5
-    assert s2["paper"].stats["evaluations"] == 100 and s2["fast"].stats["evaluations"] == 40  # speed: benchmarks/
+    # frame by frame too: each mode minimises each frame's own E_S2, so a frame in another basin (or
+    # a fast solve stopped early) shows here even where the sums agree; the same minimum agrees to
+    # within convergence (measured: 0.07 % at most)
+    per_frame = {m: sum(f.energies.values()) for m, f in s2.items()}
+    assert (per_frame["fast"] <= per_frame["paper"] * 1.005).all(), per_frame["fast"] / per_frame["paper"]
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="the CUDA path needs a GPU (run on the device machine)")
-def test_stages_1_and_2_on_cuda_match_the_cpu(sim, fitted):
-    """Stages 1 and 2 (``fast``) on CUDA, where torch autograd evaluates the energies, against the
-    CPU's compiled kernels on a clip: objectives within 5 % (float32 against float64 L-BFGS) and MPJPE-PA
-    within 1 mm."""
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="the CUDA path needs a GPU (run on the device machine)"))])
+def test_autograd_fits_match_the_compiled_kernels(sim, fitted, device):
+    """Stages 1 and 2 (``fast``) with torch autograd evaluating the energies (``compiled=False`` on
+    the CPU, and on CUDA, where the kernels do not run) against the CPU's compiled kernels on a
+    clip: objectives within 5 % (float32 autograd against float64 kernels) and MPJPE-PA within
+    1 mm of each other and of the ground truth's accuracy bound."""
     out, _ = fitted
     n, art = 40, out / "P0" / STUDIO
     inputs = load_sequence_inputs(sim.out / "P0" / STUDIO, art / "synced_streams.npz", art / "subject_shape.npz",
@@ -172,16 +177,17 @@ def test_stages_1_and_2_on_cuda_match_the_cpu(sim, fitted):
     g = numpy_forward(cpu_model, *(gt["smpl"][k][:n] for k in ("poses_root", "poses_body", "trans")),
                       gt["smpl"]["betas"])
     fits = {}
-    for device in ("cpu", "cuda"):
-        sensors = BodySensors(BodyModel("male", device=device))
-        s1 = fit_stage1(sensors, inputs)
-        fits[device] = (s1, fit_stage2(sensors, inputs, s1))
+    for compiled in (True, False):
+        sensors = BodySensors(BodyModel("male", device="cpu" if compiled else device))
+        s1 = fit_stage1(sensors, inputs, Stage1Config(compiled=compiled))
+        fits[compiled] = (s1, fit_stage2(sensors, inputs, s1, Stage2Config(compiled=compiled)))
     for stage in (0, 1):
-        cpu, cuda = fits["cpu"][stage], fits["cuda"][stage]
-        assert np.isfinite(cuda.poses_body).all() and abs(cuda.objective - cpu.objective) <= 0.05 * cpu.objective
+        kernel, autograd = fits[True][stage], fits[False][stage]
+        assert np.isfinite(autograd.poses_body).all()
+        assert abs(autograd.objective - kernel.objective) <= 0.05 * kernel.objective
         err = [M.mpjpe_pa_mm(_joints(cpu_model, SmplSequence.arrays(f))["joints"], g["joints"]).mean()
-               for f in (cpu, cuda)]
-        assert abs(err[1] - err[0]) < 1.0, err
+               for f in (kernel, autograd)]
+        assert abs(err[1] - err[0]) < 1.0 and max(err) < 26.0, err  # 26 mm: the paper's stage 1 (Table 1)
 
 
 def test_neighbour_restarts_bring_back_frames_left_in_a_wrong_basin(sim, fitted):

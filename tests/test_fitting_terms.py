@@ -274,7 +274,7 @@ def test_compiled_e_s1_equals_torch_in_value_and_gradient(model):
     x_t = torch.tensor(x, requires_grad=True)
     terms = reference.energies(x_t)
     (g_ref,) = torch.autograd.grad(sum(terms.values()).sum(), x_t)
-    rec, bp, grad = Stage1Problem(sensors, inputs, cfg).compiled(x)
+    rec, bp, grad = Stage1Problem(sensors, inputs, cfg).energy.terms(x)
     assert bp[1] > 0.1 and bp[2] > 0.05 and bp[0] == 0.0
     # smplx's Rodrigues takes the angle as |v + 1e-8|: relative differences of about 1e-9
     np.testing.assert_allclose(rec, terms["rec"].detach().numpy(), rtol=1e-7)
@@ -287,8 +287,10 @@ def test_compiled_e_s2_equals_torch_in_value_and_gradient():
     points off the triangles' planes and beyond their edges, frames without points, keypoints below
     the confidence threshold, keypoint outliers (Geman-McClure's flat part), missing sensors and
     each ablation (E*_rec or E_prior off)."""
+    from emdb_core.body.openpose import BODY25_VERTEX_IDS
     from emdb_core.fitting.inputs import SequenceInputs
-    from emdb_core.fitting.stage2 import FastLayout, Stage2Config, Stage2Problem, ablation
+    from emdb_core.fitting.point_mesh import sparse_layout
+    from emdb_core.fitting.stage2 import SparseBody, Stage2Config, Stage2Problem, ablation
     from emdb_core.sensors.body_sensors import BodySensors
 
     rng = np.random.default_rng(5)
@@ -328,10 +330,12 @@ def test_compiled_e_s2_equals_torch_in_value_and_gradient():
         compiled = Stage2Problem(sensors, inputs, s1, cfg)
         faces = reference.select_faces(slice(0, B), verts)
         x_t = torch.tensor(x, requires_grad=True)
-        terms = reference.energies(slice(0, B), x_t[:, :3], x_t[:, 3:72], x_t[:, 72:], FastLayout(reference, faces))
+        ids, tri = sparse_layout(model64.faces, faces, np.concatenate([BODY25_VERTEX_IDS, sensors.set.vertex_ids]))
+        body = SparseBody(model64.posed_subset(betas, ids), torch.as_tensor(tri))
+        terms = reference.energies(slice(0, B), x_t[:, :3], x_t[:, 3:72], x_t[:, 72:], body)
         (g_ref,) = torch.autograd.grad(sum(terms.values()).sum(), x_t)
-        layout = FastLayout(compiled, faces)
-        values, grad = compiled.compiled(np.arange(B), x, layout.ids, layout.tri)
+        ids, tri = sparse_layout(model64.faces, faces, BODY25_VERTEX_IDS)
+        values, grad = compiled.energy.terms(np.arange(B), x, ids, tri)
         for k in ("2d", "pcl", "rec_star", "prior"):
             np.testing.assert_allclose(values[k], terms[k].detach().numpy(), rtol=1e-7, atol=1e-12, err_msg=k)
         assert values["pcl"][3] == 0.0 and (values["rec_star"] > 0).all() == (name != "no_rec")

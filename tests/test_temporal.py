@@ -14,10 +14,11 @@ from emdb_core.evaluation import metrics as M
 from emdb_core.evaluation.against_reference import evaluate_fits
 from emdb_core.evaluation.image_alignment import image_evidence
 from emdb_core.evaluation.protocols import pooled
+from emdb_core.fitting.evaluator import N_PARAMS
 from emdb_core.fitting.inputs import load_sequence_inputs
 from emdb_core.fitting.smoothing import smooth_fit
-from emdb_core.fitting.stage2 import FastLayout, Stage2Config, Stage2Problem
-from emdb_core.fitting.temporal import N_PARAMS, TemporalConfig, frame_hessians, jerk_weight, solve_window
+from emdb_core.fitting.stage2 import Stage2Config, Stage2Problem
+from emdb_core.fitting.temporal import TemporalConfig, frame_hessians, jerk_weight, solve_window
 from emdb_core.io.artefacts import read_arrays
 from emdb_core.io.release_reader import load_sequence
 from emdb_core.sensors.body_sensors import BodySensors
@@ -76,12 +77,12 @@ def test_hessians_are_the_energys_curvature(sim, fitted):
     assert np.linalg.eigvalsh(H_all).min() > -1e-9 * np.abs(H_all).max()
     frames = slice(40, 48)
     H = H_all[frames]
-    layout = FastLayout(problem, problem.select_faces(frames, problem.dense_vertices(x[frames])))
-    energy = problem.fast_objective(frames, layout)
+    energy = problem.energy.on_layout(frames, problem.select_faces(frames, problem.dense_vertices(x[frames])))
     w, V = np.linalg.eigh(H)
     h = 1e-3
     v = V[:, :, -1]
-    second = (energy(x[frames] + h * v)[0] + energy(x[frames] - h * v)[0] - 2 * energy(x[frames])[0]) / h ** 2
+    second = (energy.value_and_grad(x[frames] + h * v)[0] + energy.value_and_grad(x[frames] - h * v)[0]
+              - 2 * energy.value_and_grad(x[frames])[0]) / h ** 2
     np.testing.assert_allclose(second, w[:, -1], rtol=0.1)
 
 

@@ -1,24 +1,23 @@
 """L-BFGS over a batch of independent problems at once (one per frame).
 
 ``fun(x)`` maps parameters (B, n) to per-problem objectives (B,) and their gradients (B, n);
-problem b's value may depend on ``x[b]`` only. Torch objectives get both from one backward pass
-of the sum (:func:`with_autograd`); the compiled stage 1 kernel returns them as float64 numpy
-arrays, and the solver then runs in numpy, whose operations cost far less overhead at these
-sizes. Each problem keeps its own curvature history, scaling and step length (backtracking
-Armijo line search), so easy frames do not wait for hard ones and one step size is never shared
-across frames.
+problem b's value may depend on ``x[b]`` only (a :class:`~emdb_core.fitting.evaluator.FrameEnergy`'s
+``value_and_grad``). Torch objectives get both from one backward pass of the sum
+(:func:`with_autograd`); the compiled kernels return them as float64 numpy arrays, and the solver
+then runs in numpy, whose operations cost far less overhead at these sizes. Each problem keeps
+its own curvature history, scaling and step length (backtracking Armijo line search), so easy
+frames do not wait for hard ones and one step size is never shared across frames.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 import torch
 
-Array = Any  # a numpy array or a torch tensor; one run of the solver keeps to one of them
+from emdb_core.fitting.evaluator import Array
 
 
 def as_numpy(x: Array) -> np.ndarray:

@@ -73,3 +73,15 @@ class ClosestFaces:
         p = torch.as_tensor(points, dtype=torch.float32)[:, :, None]
         d = point_triangle_sq(p, tri[..., 0, :], tri[..., 1, :], tri[..., 2, :])
         return np.take_along_axis(cand, d.argmin(dim=2).numpy()[..., None], axis=2)[..., 0]
+
+
+def sparse_layout(faces: np.ndarray, face_ids: np.ndarray, fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's vertex subset for the triangles ``face_ids`` (B, N) of a mesh ``faces``
+    (F, 3): the vertex ids (B, K), the ``fixed`` ids (L,) first and then the triangles' vertices
+    (padded with a repeat), and the triangles' corners (B, N, 3) as positions in that subset."""
+    corners = faces[face_ids]  # (B, N, 3)
+    per_frame = [np.unique(c) for c in corners]
+    width = max(len(u) for u in per_frame)
+    ids = np.stack([np.concatenate([fixed, u, np.full(width - len(u), u[0])]) for u in per_frame])
+    tri = np.stack([len(fixed) + np.searchsorted(u, c) for u, c in zip(per_frame, corners)])
+    return ids, tri

@@ -25,8 +25,10 @@ frames that changed, so a right solution spreads into a run of wrong ones. The o
 so a restart never makes a frame's E_S1 worse.
 
 On the CPU both modes evaluate E_S1 and its gradient with the compiled kernel of
-:mod:`sensor_energy` (``compiled``, default), and ``fast``'s batched L-BFGS then runs in float64
-numpy; ``compiled=False`` (and any other device) uses torch autograd, the reference.
+:mod:`emdb_core.fitting.compiled.sensor` (``compiled``, default), and ``fast``'s batched L-BFGS then
+runs in float64 numpy; ``compiled=False`` (and any other device) uses torch autograd
+(:class:`TorchSensorEnergy`), the reference. Both implement one interface
+(:mod:`emdb_core.fitting.evaluator`), chosen once in :class:`Stage1Problem`.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from scipy.stats import chi2
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.batched_lbfgs import as_numpy, batched_lbfgs, with_autograd
 from emdb_core.fitting.error_model import QUANTILE
+from emdb_core.fitting.evaluator import BODY, N_PARAMS, ROOT, TRANS, DifferentiableEnergy, use_compiled
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.terms import e_bp, e_rec
 from emdb_core.geometry.alignment import umeyama
@@ -92,7 +95,8 @@ class Stage1Config:
 
 
 class Stage1Problem:
-    """E_S1 of the frames of ``inputs``; parameters x (B, 75) = [root (3) | body (69) | trans (3)]."""
+    """E_S1 of the frames of ``inputs``; parameters x (B, 75) = [root (3) | body (69) | trans (3)].
+    ``energy`` evaluates it, with the compiled kernel or torch as the configuration chose."""
 
     def __init__(self, sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config) -> None:
         self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
@@ -101,43 +105,29 @@ class Stage1Problem:
         self.valid = torch.as_tensor(inputs.valid, device=sensors.model.device)
         self.v_offset, self.Q_offset = self.t(inputs.v_offset), self.t(inputs.Q_offset)
         self.anchors = sensors.model.posed_subset(inputs.betas, sensors.set.vertex_ids)
-        self.compiled = None
-        if cfg.compiled and self.p_em.device.type == "cpu":
-            from emdb_core.fitting.sensor_energy import SensorEnergy  # numba takes 0.6 s to import: only here
+        self.energy: DifferentiableEnergy = TorchSensorEnergy(self)
+        if use_compiled(cfg.compiled, sensors.model.device):
+            from emdb_core.fitting.compiled.sensor import CompiledSensorEnergy  # numba: imported only here
 
-            self.compiled = SensorEnergy(self.anchors, sensors.set, inputs, cfg.lambda_p, cfg.lambda_r,
-                                         cfg.lambda_rec, cfg.lambda_bp)
+            self.energy = CompiledSensorEnergy(self.anchors, sensors.set, inputs, cfg.lambda_p, cfg.lambda_r,
+                                               cfg.lambda_rec, cfg.lambda_bp)
 
     def virtual_sensors(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Virtual sensor poses (B, S, 3)/(B, S, 3, 3) of the bodies ``x`` with the calibrated offsets."""
-        p_a, R_a = self.sensors.set.frames(self.anchors(x[:, :3], x[:, 3:72], x[:, 72:])[0])
+        p_a, R_a = self.sensors.set.frames(self.anchors(x[:, ROOT], x[:, BODY], x[:, TRANS])[0])
         return apply_offsets(p_a[:, :-1], R_a[:, :-1], self.v_offset, self.Q_offset)
 
     def energies(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Weighted per-frame terms {"rec", "bp"} (B,) of all frames."""
+        """Weighted per-frame terms {"rec", "bp"} (B,) of all frames, from torch operations."""
         cfg = self.cfg
         p_v, R_v = self.virtual_sensors(x)
         rec = e_rec(p_v, R_v, self.p_em, self.R_em, self.valid, cfg.lambda_p, cfg.lambda_r)
-        return {"rec": cfg.lambda_rec * rec, "bp": cfg.lambda_bp * e_bp(x[:, 3:72])}
+        return {"rec": cfg.lambda_rec * rec, "bp": cfg.lambda_bp * e_bp(x[:, BODY])}
 
-    def objective(self, x: torch.Tensor) -> torch.Tensor:
-        """E_S1 per frame (B,): the compiled kernel's where there is one, else torch's."""
-        if self.compiled is not None:
-            return self.compiled.objective(x)
-        return sum(self.energies(x).values())
-
-    def value_and_grad(self, x: np.ndarray | torch.Tensor) -> tuple[np.ndarray, np.ndarray] | tuple[torch.Tensor, ...]:
-        """E_S1 per frame (B,) and its gradient (B, 75) at x (B, 75): float64 numpy arrays from the
-        compiled kernel where there is one, else the model's tensors through autograd."""
-        if self.compiled is not None:
-            rec, bp, grad = self.compiled(x)
-            return rec + bp, grad
-        return with_autograd(self.objective)(x)
-
-    def aligned(self, poses_body: np.ndarray) -> np.ndarray | torch.Tensor:
-        """Parameters (B, 75), in the type :meth:`value_and_grad` takes: each frame's body pose
-        (B, 69) with the root orientation and translation that best match its virtual sensors to
-        the measured positions (Umeyama, no scale, the root turning about the pelvis)."""
+    def aligned(self, poses_body: np.ndarray) -> np.ndarray:
+        """Parameters (B, 75): each frame's body pose (B, 69) with the root orientation and
+        translation that best match its virtual sensors to the measured positions (Umeyama, no
+        scale, the root turning about the pelvis)."""
         B = len(poses_body)
         with torch.no_grad():
             x = self.t(np.concatenate([np.zeros((B, 3)), poses_body, np.zeros((B, 3))], axis=1))
@@ -145,8 +135,24 @@ class Stage1Problem:
         _, R, t = umeyama(p_body, self.inputs.p_em, self.inputs.valid.astype(float), scale=False)
         J0 = self.anchors.J_rest[0].double().cpu().numpy()
         trans = t + np.einsum("tij,j->ti", R, J0) - J0
-        x = np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1)
-        return x if self.compiled is not None else self.t(x)
+        return np.concatenate([matrix_to_aa(R), poses_body, trans], axis=1)
+
+
+class TorchSensorEnergy:
+    """E_S1 of a :class:`Stage1Problem` from its torch operations (the reference): the
+    :class:`~emdb_core.fitting.evaluator.DifferentiableEnergy` interface on the model's tensors."""
+
+    def __init__(self, problem: Stage1Problem) -> None:
+        self.problem = problem
+
+    def start(self, x: np.ndarray) -> torch.Tensor:
+        return self.problem.t(x)
+
+    def objective(self, x: torch.Tensor) -> torch.Tensor:
+        return sum(self.problem.energies(x).values())
+
+    def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return with_autograd(self.objective)(x)
 
 
 def lbfgs(params: list[torch.Tensor], loss_fn, lr: float, max_iter: int, steps: int) -> int:
@@ -171,18 +177,19 @@ def _fit_batched(problem: Stage1Problem, poses_body: np.ndarray, iterations: int
                  root_iterations: int = 0) -> tuple[np.ndarray, int]:
     """Batched L-BFGS from ``poses_body`` (B, 69) with aligned roots; with ``root_iterations``, a
     root-only pass first. Returns the parameters (B, 75) and the evaluations."""
-    x = problem.aligned(poses_body)
+    energy = problem.energy
+    x = energy.start(problem.aligned(poses_body))
     calls = 0
     if root_iterations:
-        root = [0, 1, 2, 72, 73, 74]
+        root = [*range(N_PARAMS)[ROOT], *range(N_PARAMS)[TRANS]]
 
         def root_only(r):
             x[:, root] = r
-            f, g = problem.value_and_grad(x)
+            f, g = energy.value_and_grad(x)
             return f, g[:, root]
 
         x[:, root], calls, _ = batched_lbfgs(root_only, x[:, root], root_iterations)
-    x, n, _ = batched_lbfgs(problem.value_and_grad, x, iterations)
+    x, n, _ = batched_lbfgs(energy.value_and_grad, x, iterations)
     return as_numpy(x), calls + n
 
 
@@ -248,7 +255,7 @@ def neighbour_restarts(problem: Stage1Problem, x: np.ndarray,
 def objective_per_frame(problem: Stage1Problem, x: np.ndarray) -> np.ndarray:
     """E_S1 per frame (T,) of ``problem`` at parameters x (T, 75), as float64 numpy."""
     with torch.no_grad():
-        return as_numpy(problem.objective(problem.t(x)))
+        return as_numpy(problem.energy.objective(problem.t(x)))
 
 
 def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config = Stage1Config(),
@@ -264,7 +271,7 @@ def fit_stage1(sensors: BodySensors, inputs: SequenceInputs, cfg: Stage1Config =
         body = x[:, 3:72].clone().requires_grad_(True)
 
         def total() -> torch.Tensor:
-            return problem.objective(torch.cat([root, body, trans], 1)).sum()
+            return problem.energy.objective(torch.cat([root, body, trans], 1)).sum()
 
         evaluations = lbfgs([root, trans], total, cfg.lr, cfg.max_iter, cfg.steps)
         log(f"stage 1: root phase done in {time.perf_counter() - start:.0f} s ({evaluations} evaluations)")

@@ -23,13 +23,15 @@ Modes:
   from stage 1.
 * ``fast`` (default) — the same objective, every frame its own problem, solved ``batch`` frames at
   a time by :func:`batched_lbfgs` (per-frame curvature history and step length); a sparse body
-  forward (:class:`FastLayout`: keypoint landmarks, sensor anchors and the triangles each frame's
-  depth points touch, joints regressed exactly), closest triangles re-selected ``refreshes``
-  times. The warm start is replaced by a per-frame initialisation from the data
-  (:func:`lifted_initialisation`), so no frame waits for another. On the CPU, E_S2 and its
-  gradient on the sparse layout come from the compiled kernel of :mod:`world_energy`
-  (``compiled``, default) and the batched L-BFGS runs in float64 numpy; ``compiled=False`` (and
-  any other device) uses torch autograd, the reference.
+  forward (keypoint landmarks, sensor anchors and the triangles each frame's depth points touch,
+  :func:`~emdb_core.fitting.point_mesh.sparse_layout`; joints regressed exactly), closest
+  triangles re-selected ``refreshes`` times. The warm start is replaced by a per-frame
+  initialisation from the data (:func:`lifted_initialisation`), so no frame waits for another.
+  On the CPU, E_S2 and its gradient on the sparse layout come from the compiled kernel of
+  :mod:`emdb_core.fitting.compiled.world` (``compiled``, default) and the batched L-BFGS runs in
+  float64 numpy; ``compiled=False`` (and any other device) uses torch autograd
+  (:class:`TorchWorldEnergy`), the reference. Both implement one interface
+  (:mod:`emdb_core.fitting.evaluator`), chosen once in :attr:`Stage2Problem.energy`.
 """
 
 from __future__ import annotations
@@ -37,26 +39,26 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from smplx.lbs import batch_rodrigues
 
 from emdb_core.body.openpose import BODY25_VERTEX_IDS, body25_from_landmarks
+from emdb_core.body.posed_subset import PosedSubset
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.fitting.batched_lbfgs import CurvatureHistory, as_numpy, batched_lbfgs, with_autograd
+from emdb_core.fitting.evaluator import BODY, ROOT, TRANS, BoundEnergy, FrameEnergy, LayoutEnergy, use_compiled
 from emdb_core.fitting.inputs import SequenceInputs
-from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq
+from emdb_core.fitting.point_mesh import ClosestFaces, point_triangle_sq, sparse_layout
 from emdb_core.fitting.terms import e_2d, e_pcl, e_prior, e_rec, project_points
 from emdb_core.geometry.alignment import umeyama
 from emdb_core.geometry.camera import invert_rigid, project, reroot, transform, unproject
 from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sensors.virtual import apply_offsets
-
-if TYPE_CHECKING:
-    from emdb_core.fitting.world_energy import WorldEnergy
 
 MODES = ("fast", "paper")
 
@@ -99,31 +101,22 @@ def ablation(cfg: Stage2Config, name: str) -> Stage2Config:
     return replace(cfg, **ABLATIONS[name])
 
 
-class FastLayout:
-    """The per-frame vertex subset of a fast-mode batch: keypoint landmarks, sensor anchors (for the
-    torch objective only), then the vertices of each frame's selected triangles (padded); ``ids``
-    (B, K) the model's vertex ids and ``tri`` (B, N, 3) the triangles' corners in that subset, as
-    numpy arrays; ``subset`` and ``tri_local`` pose them in torch."""
+class SparseBody(NamedTuple):
+    """One fast-mode batch's bodies for the torch energy: ``subset`` poses, per frame, the BODY_25
+    landmark vertices, the sensor anchors and then the vertices of the frame's selected triangles,
+    whose corners in that subset are ``tri`` (B, N, 3)."""
 
-    def __init__(self, problem: Stage2Problem, face_ids: np.ndarray) -> None:
-        faces = problem.model.faces[face_ids]  # (B, N, 3)
-        per_frame = [np.unique(f) for f in faces]
-        width = max(len(u) for u in per_frame)
-        fixed = BODY25_VERTEX_IDS
-        if problem.compiled is None:
-            fixed = np.concatenate([fixed, problem.sensors.set.vertex_ids])
-        self.ids = np.stack([np.concatenate([fixed, u, np.full(width - len(u), u[0])]) for u in per_frame])
-        self.tri = np.stack([len(fixed) + np.searchsorted(u, f) for u, f in zip(per_frame, faces)])
-        if problem.compiled is None:
-            self.subset = problem.model.posed_subset(problem.inputs.betas, self.ids)
-            self.tri_local = torch.as_tensor(self.tri, device=problem.model.device)
+    subset: PosedSubset
+    tri: torch.Tensor
 
 
 class Stage2Problem:
-    """E_S2 of one sequence given its inputs and stage 1's fit."""
+    """E_S2 of one sequence given its inputs and stage 1's fit. ``energy`` evaluates it on
+    fast-mode layouts, with the compiled kernel or torch as the configuration chose; the paper
+    recipe and the reported terms use :meth:`energies` on the dense mesh."""
 
     def __init__(self, sensors: BodySensors, inputs: SequenceInputs, s1: SmplSequence, cfg: Stage2Config) -> None:
-        self.sensors, self.inputs, self.cfg = sensors, inputs, cfg
+        self.sensors, self.inputs, self.s1, self.cfg = sensors, inputs, s1, cfg
         self.model = sensors.model
         dev = self.model.device
         self.t = self.model.tensor
@@ -139,37 +132,25 @@ class Stage2Problem:
         self.anchor_ids = torch.as_tensor(sensors.set.vertex_ids, device=dev)
         self.J0 = self.model.posed_subset(inputs.betas, [0]).J_rest[0]  # rest pelvis, the root's pivot
         self.pixel_scale = (cfg.keypoint_unit_px or 100.0) / i.image_size[0]
-        self.compiled = None
-        if cfg.compiled and cfg.mode == "fast" and dev.type == "cpu":
-            self.compiled = self._world_energy(s1)
 
-    def _world_energy(self, s1: SmplSequence) -> WorldEnergy:
-        """The compiled E_S2 (:class:`~emdb_core.fitting.world_energy.WorldEnergy`) of this problem."""
-        from emdb_core.fitting.sensor_energy import SensorEnergy
-        from emdb_core.fitting.world_energy import WorldEnergy  # numba: imported only where it is used
+    @cached_property
+    def energy(self) -> LayoutEnergy:
+        """E_S2 on fast-mode layouts: :class:`TorchWorldEnergy`, or the compiled kernel
+        (:class:`~emdb_core.fitting.compiled.world.CompiledWorldEnergy`) where it runs."""
+        if not use_compiled(self.cfg.compiled, self.model.device):
+            return TorchWorldEnergy(self)
+        from emdb_core.fitting.compiled.sensor import CompiledSensorEnergy  # numba: imported only here
+        from emdb_core.fitting.compiled.world import CompiledWorldEnergy
 
-        cfg, i = self.cfg, self.inputs
+        cfg, i, s1 = self.cfg, self.inputs, self.s1
         w_rec = cfg.lambda_rec if cfg.use_rec else 0.0
         anchors = self.model.posed_subset(i.betas, self.sensors.set.vertex_ids)
-        rec = SensorEnergy(anchors, self.sensors.set, i, cfg.lambda_p, cfg.lambda_r, w_rec, 0.0)
+        rec = CompiledSensorEnergy(anchors, self.sensors.set, i, cfg.lambda_p, cfg.lambda_r, w_rec, 0.0)
         body = self.model.posed_subset(i.betas, np.arange(self.model.num_vertices))
         x_s1 = np.concatenate([s1.poses_root, s1.poses_body, s1.trans], axis=1)
-        return WorldEnergy(rec, body, i, x_s1, cfg.lambda_2d, cfg.tau, cfg.gm_sigma, self.pixel_scale,
-                           cfg.lambda_pcl, cfg.lambda_prior if cfg.use_prior else 0.0, w_rec * cfg.lambda_p,
-                           w_rec * cfg.lambda_r)
-
-    def fast_objective(self, sl: slice, layout: FastLayout) -> Callable:
-        """``fun(x) -> (E_S2 (B,), gradient (B, 75))`` of frames ``sl`` on ``layout`` for
-        :func:`batched_lbfgs`: numpy from the compiled kernel where there is one, else torch."""
-        if self.compiled is not None:
-            frames = np.arange(sl.start, sl.stop)
-
-            def value_and_grad(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                terms, grad = self.compiled(frames, x, layout.ids, layout.tri)
-                return sum(terms.values()), grad
-
-            return value_and_grad
-        return with_autograd(lambda x: sum(self.energies(sl, x[:, :3], x[:, 3:72], x[:, 72:], layout).values()))
+        return CompiledWorldEnergy(rec, body, self.model.faces, i, x_s1, cfg.lambda_2d, cfg.tau, cfg.gm_sigma,
+                                   self.pixel_scale, cfg.lambda_pcl, cfg.lambda_prior if cfg.use_prior else 0.0,
+                                   w_rec * cfg.lambda_p, w_rec * cfg.lambda_r)
 
     def dense_vertices(self, x: np.ndarray | torch.Tensor) -> np.ndarray:
         """All vertices (B, V, 3) of the bodies x (B, 75)."""
@@ -182,9 +163,9 @@ class Stage2Problem:
         return self.closest.select(self.inputs.points_world[sl], self.inputs.n_points[sl], vertices)
 
     def energies(self, sl: slice, root: torch.Tensor, body: torch.Tensor, trans: torch.Tensor,
-                 layout: FastLayout | None) -> dict[str, torch.Tensor]:
+                 layout: SparseBody | None) -> dict[str, torch.Tensor]:
         """Weighted per-frame terms {"2d", "pcl", "rec_star", "prior"} for frames ``sl``: on the sparse
-        ``layout`` or, without one, on the dense mesh with its closest triangles selected now."""
+        bodies ``layout`` or, without them, on the dense mesh with its closest triangles selected now."""
         cfg = self.cfg
         if layout is None:
             out = self.model(root, body, trans, self.inputs.betas)
@@ -194,7 +175,7 @@ class Stage2Problem:
         else:
             verts, joints, _ = layout.subset(root, body, trans)
             n_lm, n_a = len(self.landmarks), len(self.anchor_ids)
-            landmarks, anchors, tri = verts[:, :n_lm], verts[:, n_lm:n_lm + n_a], layout.tri_local
+            landmarks, anchors, tri = verts[:, :n_lm], verts[:, n_lm:n_lm + n_a], layout.tri
         def corner(k):
             return torch.gather(verts, 1, tri[..., k, None].expand(-1, -1, 3))
 
@@ -231,6 +212,28 @@ class Stage2Problem:
         cam = invert_rigid(self.inputs.T_cam_world[0])[:3, 3]
         d = cam - trans
         return np.array([0.0, np.arctan2(d[0], d[2]), 0.0]), trans
+
+
+class TorchWorldEnergy:
+    """E_S2 of a :class:`Stage2Problem` on fast-mode layouts from its torch operations (the
+    reference): the :class:`~emdb_core.fitting.evaluator.LayoutEnergy` interface on the model's tensors."""
+
+    def __init__(self, problem: Stage2Problem) -> None:
+        self.problem = problem
+
+    def start(self, x: np.ndarray) -> torch.Tensor:
+        return self.problem.t(x)
+
+    def on_layout(self, frames: slice, face_ids: np.ndarray) -> FrameEnergy:
+        p = self.problem
+        fixed = np.concatenate([BODY25_VERTEX_IDS, p.sensors.set.vertex_ids])
+        ids, tri = sparse_layout(p.model.faces, face_ids, fixed)
+        body = SparseBody(p.model.posed_subset(p.inputs.betas, ids), torch.as_tensor(tri, device=p.model.device))
+
+        def objective(x: torch.Tensor) -> torch.Tensor:
+            return sum(p.energies(frames, x[:, ROOT], x[:, BODY], x[:, TRANS], body).values())
+
+        return BoundEnergy(self.start, with_autograd(objective))
 
 
 def lifted_initialisation(problem: Stage2Problem, min_keypoints: int = 5) -> tuple[np.ndarray, np.ndarray]:
@@ -287,13 +290,14 @@ def _fit_fast(problem: Stage2Problem, log: Callable[[str], None]) -> tuple[np.nd
     root0, trans0 = lifted_initialisation(problem)
     x_all = np.concatenate([root0, problem.s1_body.double().cpu().numpy(), trans0], axis=1)
     evaluations = 0
+    energy = problem.energy
     for s in range(0, T, cfg.batch):
         sl = slice(s, min(T, s + cfg.batch))
-        x = x_all[sl].copy() if problem.compiled is not None else problem.t(x_all[sl])
+        x = energy.start(x_all[sl])
         history = CurvatureHistory()
         for _ in range(cfg.refreshes):
-            layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x)))
-            x, n, history = batched_lbfgs(problem.fast_objective(sl, layout), x, cfg.max_iter, state=history)
+            on_layout = energy.on_layout(sl, problem.select_faces(sl, problem.dense_vertices(x)))
+            x, n, history = batched_lbfgs(on_layout.value_and_grad, x, cfg.max_iter, state=history)
             evaluations += n * (sl.stop - sl.start)
         x_all[sl] = as_numpy(x)
         _progress(log, sl.stop, T, start)

@@ -38,13 +38,14 @@ from scipy.sparse.linalg import spsolve
 
 from emdb_core.body.openpose import BODY25_VERTEX_IDS
 from emdb_core.body.sequence import SmplSequence
+from emdb_core.fitting.batched_lbfgs import as_numpy
 from emdb_core.fitting.error_model import EM_POSITION_RMS_M, SKIN_POSITION_RMS_M
+from emdb_core.fitting.evaluator import N_PARAMS, FrameEnergy
 from emdb_core.fitting.inputs import SequenceInputs
-from emdb_core.fitting.stage2 import FastLayout, Stage2Config, Stage2Problem, evaluate_stage2
+from emdb_core.fitting.stage2 import Stage2Config, Stage2Problem, evaluate_stage2
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
 from emdb_core.sensors.body_sensors import BodySensors
 
-N_PARAMS = 75  # root (3), body pose (69) [rad], translation (3) [m]
 EMP_JITTER = (3.5, 1.0)  # the paper's Table 1, EMP's jitter [10 m/s³], mean and SD
 JITTER_JOINTS, JITTER_COUNTED = 24, 15  # the jitter's mean runs over 24 joints, 9 of them zeroed (docs/metrics.md)
 
@@ -81,25 +82,27 @@ def jerk_weight(cfg: TemporalConfig, s2: Stage2Config) -> float:
 def frame_hessians(problem: Stage2Problem, x: np.ndarray, step: float, batch: int,
                    log: Callable[[str], None] = lambda _: None) -> np.ndarray:
     """E_S2's Hessians (T, 75, 75) at the parameters ``x`` (T, 75), positive semi-definite: central
-    differences of the compiled gradient on each frame's layout (closest triangles selected at
-    ``x``), symmetrised, negative eigenvalues set to zero."""
-    if problem.compiled is None:
-        raise ValueError("the temporal refinement needs stage 2's compiled CPU energy (fast mode, CPU)")
+    differences of the gradient of ``problem.energy`` (the compiled kernel on the CPU) on each
+    frame's layout (closest triangles selected at ``x``), symmetrised, negative eigenvalues set to
+    zero."""
     T, start = len(x), time.perf_counter()
     H = np.empty((T, N_PARAMS, N_PARAMS))
     for s in range(0, T, batch):
         sl = slice(s, min(T, s + batch))
-        layout = FastLayout(problem, problem.select_faces(sl, problem.dense_vertices(x[sl])))
-        fun = problem.fast_objective(sl, layout)
+        energy = problem.energy.on_layout(sl, problem.select_faces(sl, problem.dense_vertices(x[sl])))
         for k in range(N_PARAMS):
             up, down = x[sl].copy(), x[sl].copy()
             up[:, k] += step
             down[:, k] -= step
-            H[sl, :, k] = (fun(up)[1] - fun(down)[1]) / (2 * step)
+            H[sl, :, k] = (_gradient(energy, up) - _gradient(energy, down)) / (2 * step)
         log(f"temporal refinement: Hessians of {sl.stop}/{T} frames in {time.perf_counter() - start:.0f} s")
     H = 0.5 * (H + H.transpose(0, 2, 1))
     w, V = np.linalg.eigh(H)
     return np.einsum("tij,tj,tkj->tik", V, np.clip(w, 0.0, None), V)
+
+
+def _gradient(energy: FrameEnergy, x: np.ndarray) -> np.ndarray:
+    return as_numpy(energy.value_and_grad(energy.start(x))[1])
 
 
 def point_jacobians(problem: Stage2Problem, x: np.ndarray, batch: int = 256) -> tuple[np.ndarray, np.ndarray]:

@@ -1,14 +1,13 @@
 """The SMPL chain and its reverse pass for one frame, as compiled (numba) building blocks of the
-CPU energy kernels (:mod:`sensor_energy` for E_S1, :mod:`world_energy` for E_S2).
+CPU energy kernels (:mod:`.sensor` for E_S1, :mod:`.world` for E_S2).
 
-Forward: axis-angle (3J,) [rad] -> Rodrigues -> kinematic chain (global rotations and posed
-joints, without the translation) -> the LBS transform of each joint -> per vertex, its blended
-transform applied to the pose-blended rest vertex. The reverse functions take gradients with
-respect to those quantities and add the gradient with respect to the axis-angles; every array is
-float64 and every function works on one frame, so kernels run frames in parallel.
-
-numba caches each function on its own: a kernel that calls these is not recompiled when only this
-file changes. Delete ``emdb_core/fitting/__pycache__/*.nb*`` after editing it.
+Forward (:func:`pose_vertices`): axis-angle (3J,) [rad] -> Rodrigues -> kinematic chain (global
+rotations and posed joints, without the translation) -> the LBS transform of each joint -> per
+vertex, its pose-blended rest vertex and blended transform. The reverse (:func:`unpose_vertices`)
+takes the gradients with respect to the posed vertices and joints and adds the gradient with
+respect to the axis-angles and the translation. Every array is float64 and every function works on
+one frame, so kernels run frames in parallel. :func:`blend_record` prepares a body's
+:class:`~.records.Blend` once, for both kernels.
 """
 
 from __future__ import annotations
@@ -17,6 +16,9 @@ import numba
 import numpy as np
 import torch
 from numba import njit
+
+from emdb_core.body.posed_subset import PosedSubset
+from emdb_core.fitting.compiled.records import Blend, Chain, build
 
 
 @njit(cache=True, inline="always")
@@ -188,11 +190,78 @@ def chain_backward(pose, parents, J_rest, Rl, Rg, gRg, gAt, gJp, gRl, out) -> No
         rodrigues_grad(pose[3 * j:3 * j + 3], Rl[j], gRl[j], out[3 * j:3 * j + 3])
 
 
-def as_array(a, dtype=np.float64) -> np.ndarray:
-    """``a`` (a tensor or array-like) as a contiguous numpy array of ``dtype``, as the kernels take it."""
-    return np.ascontiguousarray(a.detach().cpu().numpy() if torch.is_tensor(a) else a, dtype=dtype)
-
-
 def use_torch_threads() -> None:
     """Run the kernels' parallel loops on as many threads as torch is given."""
     numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+
+
+@njit(cache=True)
+def pose_vertices(pose, trans, chain, blend, ids):
+    """Pose the vertices ``ids`` (K,) of ``blend`` at the axis-angles ``pose`` (3J,) [rad] and
+    translation ``trans`` (3,) [m]. Returns the posed vertices v (K, 3) and what the reverse pass
+    needs: local and global rotations Rl, Rg (J, 3, 3), posed joints Jp (J, 3) (without
+    ``trans``), pose-blended rest vertices vp (K, 3) and blended rotations M (K, 3, 3)."""
+    J, K, F = chain.J_rest.shape[0], ids.shape[0], blend.feat.shape[0]
+    Rl, Rg = np.empty((J, 3, 3)), np.empty((J, 3, 3))
+    Jp, At = np.empty((J, 3)), np.empty((J, 3))
+    chain_forward(pose, chain.parents, chain.J_rest, Rl, Rg, Jp, At)
+    pf = np.empty(F)
+    pose_features(Rl, blend.feat, pf)
+    vp, M, v = np.empty((K, 3)), np.empty((K, 3, 3)), np.empty((K, 3))
+    for k in range(K):
+        vid = ids[k]
+        for c in range(3):
+            acc = blend.v_shaped[vid, c]
+            pd = blend.posedirs[vid, c]
+            for i in range(F):
+                acc += pf[i] * pd[i]
+            vp[k, c] = acc
+        skin(vp[k], blend.w_joint[vid], blend.w_val[vid], Rg, At, trans, M[k], v[k])
+    return v, Rl, Rg, Jp, vp, M
+
+
+@njit(cache=True)
+def unpose_vertices(pose, chain, blend, ids, Rl, Rg, vp, M, gv, gJp, grad) -> None:
+    """Reverse of :func:`pose_vertices`: from the gradients with respect to the posed vertices gv
+    (K, 3) and the posed joints gJp (J, 3) (used up as scratch), adds the gradient with respect to
+    [pose | trans] to grad (3J + 3,)."""
+    J, F = chain.J_rest.shape[0], blend.feat.shape[0]
+    gRg, gRl = np.zeros((J, 3, 3)), np.zeros((J, 3, 3))
+    gAt, gvp, gpf = np.zeros((J, 3)), np.empty(3), np.zeros(F)
+    for k in range(ids.shape[0]):
+        vid = ids[k]
+        skin_backward(gv[k], vp[k], M[k], blend.w_joint[vid], blend.w_val[vid], gRg, gAt, gvp)
+        pd = blend.posedirs[vid]
+        for i in range(F):  # the pose features' gradient, one contiguous pass per vertex
+            gpf[i] += pd[0, i] * gvp[0] + pd[1, i] * gvp[1] + pd[2, i] * gvp[2]
+        for c in range(3):
+            grad[3 * J + c] += gv[k, c]
+    for i in range(F):
+        f = blend.feat[i]
+        gRl[1 + f // 9, (f % 9) // 3, f % 3] += gpf[i]
+    for j in range(J):  # the joints move with the translation as the vertices do
+        for c in range(3):
+            grad[3 * J + c] += gJp[j, c]
+    chain_backward(pose, chain.parents, chain.J_rest, Rl, Rg, gRg, gAt, gJp, gRl, grad)
+
+
+def chain_record(subset: PosedSubset) -> Chain:
+    """The kinematic tree of ``subset`` as the kernels take it."""
+    parents = subset.parents.detach().cpu().numpy().astype(np.int64)
+    if np.any(parents[1:] >= np.arange(1, len(parents))):
+        raise ValueError("the kinematic tree must list every joint after its parent")
+    return build(Chain, parents=parents, J_rest=subset.J_rest)
+
+
+def blend_record(subset: PosedSubset) -> Blend:
+    """The blend data of ``subset``'s vertices (one subset for all frames), vertex-major, with
+    only the pose features that move one of them and each vertex's nonzero weights."""
+    if subset.ids.dim() != 1:
+        raise ValueError("the compiled kernels need one vertex subset for all frames")
+    K = subset.ids.shape[0]
+    posedirs = subset.posedirs.detach().cpu().numpy().reshape(-1, K, 3)  # (207, K, 3)
+    feat = np.flatnonzero(np.abs(posedirs).max(axis=(1, 2)) > 0)  # features that move a vertex
+    weights = subset.weights.detach().cpu().numpy()
+    w_joint = np.argsort(-weights, axis=1, kind="stable")[:, :max(int((weights > 0).sum(1).max()), 1)]
+    return build(Blend, v_shaped=subset.v_shaped, feat=feat, posedirs=posedirs[feat].transpose(1, 2, 0),
+                 w_joint=w_joint, w_val=np.take_along_axis(weights, w_joint, 1))
