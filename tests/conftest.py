@@ -1,5 +1,6 @@
-"""Shared fixtures: one small simulated capture (paper noise) and its calibration, sync and fits,
-then the refinement and EMP, the evaluations and the release, each materialised once for the whole session."""
+"""Shared fixtures (the helpers the modules share are in ``helpers.py``): one small simulated
+capture (paper noise) and its calibration, sync and fits, then the refinement and EMP, the
+evaluations and the release, each materialised once for the whole session."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from pathlib import Path
 
 import dagster as dg
 import pytest
+from helpers import KEYS, MOVING, STUDIO, run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import (
@@ -24,41 +26,10 @@ from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.partitions import register
 from emdb_assets.resources import BodyModelResource, CaptureRoots
-from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
+from emdb_core.synthetic.simulate import SimConfig
 
-SMALL = dict(SMALL_CAPTURE, subjects=1, sequences=2, seconds=5.0)
 # a benchmark script imports its helpers as ``support``, from its own folder (on the path when it runs)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-
-STUDIO, MOVING = "00_arm_rotations", "01_jog_circle"
-
-
-def run_sim(root: Path, **kw) -> SimConfig:
-    cfg = SimConfig(out=root / "raw", gt_out=root / "ground_truth", **{**SMALL, **kw})
-    for _ in simulate(cfg):
-        pass
-    return cfg
-
-
-def missing_assets(instance: dg.DagsterInstance, assets: list[str], partition: str) -> list[str]:
-    """The names in ``assets`` without a materialisation of ``partition``."""
-    return [name for name in assets if not instance.fetch_materializations(
-        dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[partition]), limit=1).records]
-
-
-def table_rows(path: Path) -> list[str]:
-    """The rows of the Markdown tables in ``path``, each table's header and separator left out."""
-    lines = path.read_text().splitlines() + [""]
-    rows, header = [], True
-    for line in lines:
-        if not line.startswith("|"):
-            header = True
-        elif header or set(line) <= set("|-: "):
-            header = not set(line) <= set("|-: ")
-        else:
-            rows.append(line)
-    return rows
 
 
 @pytest.fixture(scope="session")
@@ -94,7 +65,6 @@ def fitted(sim, tmp_path_factory):
 ASSETS = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *FIT_ASSETS,  # fitted upstream
           *REFINEMENT_ASSETS, sequence_evaluation, accuracy_report, baseline_evaluation, global_evaluation,
           phone_pose_accuracy, emdb_splits, release_sequence, emdb_release, dataset_statistics]
-KEYS = [f"P0_{STUDIO}", f"P0_{MOVING}"]
 SPLITS_CONFIG = {"ops": {"emdb_splits": {"config": {"min_root_path_m": 2.0}}}}  # 5 s clips travel less than 5 m
 
 

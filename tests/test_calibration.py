@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import run_sim
+from helpers import run_sim
 
 from emdb_core.body.model import BodyModel
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets

@@ -18,7 +18,7 @@ import av
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import missing_assets, run_sim
+from helpers import missing_assets, run_sim
 from postgres_server import postgres_server
 
 from emdb_core.io.artefacts import read_arrays

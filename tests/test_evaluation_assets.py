@@ -11,7 +11,7 @@ import pickle
 import cv2
 import numpy as np
 import pytest
-from conftest import KEYS, MOVING, STUDIO
+from helpers import KEYS, MOVING, STUDIO
 
 import emdb_core
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation, phone_pose_accuracy

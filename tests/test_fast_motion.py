@@ -6,7 +6,7 @@ from __future__ import annotations
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import run_sim
+from helpers import run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.sync import synced_streams

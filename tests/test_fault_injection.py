@@ -14,7 +14,7 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import missing_assets
+from helpers import missing_assets
 
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import pipeline_resources

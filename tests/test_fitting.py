@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import MOVING, STUDIO
+from helpers import MOVING, STUDIO
 
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence

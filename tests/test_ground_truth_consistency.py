@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import run_sim
+from helpers import run_sim
 
 from emdb_core.body.model import BodyModel
 from emdb_core.geometry.camera import gl_to_cv_pose, invert_rigid

@@ -12,10 +12,10 @@ import warnings
 import dagster as dg
 import numpy as np
 import pytest
-from conftest import run_sim
 from dagster._core.definitions.data_version import StaleStatus
 from dagster._core.definitions.observe import observe
 from dagster._utils.test.data_versions import get_stale_status_resolver
+from helpers import run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation

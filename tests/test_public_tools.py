@@ -13,7 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import KEYS, MOVING, table_rows
+from helpers import KEYS, MOVING, table_rows
 from scipy.spatial.transform import Rotation
 
 from benchmarks.independent_evaluation import CAMERA, GLOBAL, Recompute, compare

@@ -11,7 +11,7 @@ import socket
 
 import dagster as dg
 import pytest
-from conftest import STUDIO
+from helpers import STUDIO
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation

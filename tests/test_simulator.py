@@ -5,7 +5,7 @@ import zipfile
 import lzfse
 import numpy as np
 import pytest
-from conftest import run_sim
+from helpers import run_sim
 
 from emdb_core.calibration.apriltag_detection import TagDetector
 from emdb_core.geometry.rotations import geodesic_deg

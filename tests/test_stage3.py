@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from conftest import run_sim
+from helpers import run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation

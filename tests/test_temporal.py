@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import KEYS, MOVING, STUDIO
+from helpers import KEYS, MOVING, STUDIO
 
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence

@@ -22,7 +22,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from emdb_core.body.model import BodyModel
-from emdb_core.body.openpose import body25_from_body
+from emdb_core.body.openpose import BODY25_NAMES, body25_from_body
+from emdb_core.body.skeleton import JOINT
 from emdb_core.geometry.robust import geman_mcclure
 from emdb_core.geometry.triangulation import projection_matrix, triangulate
 from emdb_core.io.artefacts import require
@@ -140,114 +141,152 @@ def _signed_plane_distance(points: np.ndarray, surface: np.ndarray, normals: np.
     return idx, np.einsum("ij,ij->i", points - surface[idx], normals[idx])
 
 
-def register_shape(
-    model: BodyModel,
-    scan_vertices: np.ndarray,
-    scan_normals: np.ndarray,
-    kp3d: np.ndarray,
-    clothing_m: float = 0.004,
-    inside_weight: float = 5.0,
-    iters: tuple[int, int] = (150, 400),
-    keypoint_weights: tuple[float, float] = (100.0, 10.0),
-    learning_rates: tuple[float, float] = (0.02, 0.01),
-    n_scan_points: int = 20000,
-    seed: int = 0,
-    log: Callable[[str], None] = lambda _: None,
-) -> SubjectShape:
-    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3):
-    Adam, ``iters`` steps of the keypoint phase and of the surface phase, E_J weighted by
-    ``keypoint_weights`` and ``learning_rates`` in each. The surface phase's 400 steps at 0.01 bring
-    a subject 1-2 SD from the mean shape to within the scan-fit bound, where 250 at 0.005 left
-    14.5 mm; ``log`` gets a line after the keypoint phase and every 50 steps of the surface phase."""
-    dt = torch.float32
-    rng = np.random.default_rng(seed)
-    pick = rng.choice(len(scan_vertices), min(n_scan_points, len(scan_vertices)), replace=False)
-    scan_p = scan_vertices[pick]
-    scan_tree = cKDTree(scan_vertices)
-    kp_ok = np.isfinite(kp3d[:, 0])
-    kp_t = torch.as_tensor(np.nan_to_num(kp3d), dtype=dt)
-    kp_w = torch.as_tensor(kp_ok, dtype=dt)
-    # initial guess: the A-pose, facing the direction given by the hips, pelvis at the mid-hip
-    left, right = kp3d[12], kp3d[9]
-    side = left - right
-    yaw = float(np.arctan2(-side[2], side[0]))
-    body0 = np.zeros(69)
-    body0[3 * 15 + 2], body0[3 * 16 + 2] = -A_POSE_SHOULDER_RAD, A_POSE_SHOULDER_RAD
-    mid_hip = kp3d[8] if kp_ok[8] else np.nanmean(scan_vertices, axis=0)
-    params = {
-        "betas": torch.zeros(10, dtype=dt, requires_grad=True),
-        "root": torch.tensor([0.0, yaw, 0.0], dtype=dt, requires_grad=True),
-        "body": torch.as_tensor(body0, dtype=dt).clone().requires_grad_(True),
-        "trans": torch.as_tensor(mid_hip, dtype=dt).clone().requires_grad_(True),
-    }
-    body_init = params["body"].detach().clone()
-    faces = model.faces_t
-    losses: list[float] = []
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """The registration's optimisation (Adam in both phases). ``iters``, ``keypoint_weights`` and
+    ``learning_rates`` are per phase (keypoints, then surface).
 
-    def posed():
-        out = model(params["root"][None], params["body"][None], params["trans"][None], params["betas"])
+    - E_J [m²] weighs 100 in the keypoint phase, so a 5 cm keypoint error (0.25) outweighs the
+      priors; 10 in the surface phase, where E_S (a mean ρ/σ² in [0, 1)) decides and the keypoints,
+      which carry the detector's 3-5 cm systematic offsets (:data:`KEYPOINT_OFFSET_M`), only keep
+      the limbs from sliding along the surface.
+    - The surface phase's 400 steps at 0.01 bring a subject 1-2 SD from the mean shape within the
+      scan-fit bound, where 250 at 0.005 left 14.5 mm; the keypoint phase takes larger steps (0.02)
+      from the mean shape.
+    - The priors are weak on purpose: ``beta_prior`` per SD² of β (1 SD costs what a 3 mm keypoint
+      error does in the keypoint phase) and ``pose_prior`` per rad² from the A-pose, so only what the
+      data does not see (β's smallest directions, a bone's twist) stays at its start.
+    - ``refresh`` steps between nearest-vertex correspondence updates (two k-d tree queries).
+    - The scan is the body plus ``clothing_m`` of tight clothing; model vertices outside the scan and
+      scan points inside the model weigh ``inside_weight`` times more; ``n_scan_points`` of the
+      scan's vertices are matched."""
+
+    iters: tuple[int, int] = (150, 400)
+    keypoint_weights: tuple[float, float] = (100.0, 10.0)
+    learning_rates: tuple[float, float] = (0.02, 0.01)
+    beta_prior: float = 1e-3
+    pose_prior: float = 1e-2
+    refresh: int = 10
+    clothing_m: float = 0.004
+    inside_weight: float = 5.0
+    n_scan_points: int = 20000
+
+
+def initial_a_pose(kp3d: np.ndarray, scan_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The registration's start: root (3,) upright, facing where the hips of the triangulated
+    BODY_25 ``kp3d`` (25, 3) say, body pose (69,) the A-pose (arms :data:`A_POSE_SHOULDER_RAD`
+    down), translation (3,) [m] at the mid-hip (the scan's centroid where it was not triangulated)."""
+    side = kp3d[BODY25_NAMES.index("LHip")] - kp3d[BODY25_NAMES.index("RHip")]
+    root = np.array([0.0, float(np.arctan2(-side[2], side[0])), 0.0])
+    body = np.zeros(69)
+    for joint, sign in (("left_shoulder", -1.0), ("right_shoulder", 1.0)):  # about the z axis, the arms down
+        body[3 * (JOINT[joint] - 1) + 2] = sign * A_POSE_SHOULDER_RAD
+    mid_hip = kp3d[BODY25_NAMES.index("MidHip")]
+    return root, body, mid_hip if np.isfinite(mid_hip).all() else np.nanmean(scan_vertices, axis=0)
+
+
+def vertex_normals(v: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unit area-weighted vertex normals (V, 3) of the mesh ``v`` (V, 3), ``faces`` (F, 3)."""
+    fn = torch.linalg.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]], dim=1)
+    n = torch.zeros_like(v).index_add_(0, faces[:, 0], fn).index_add_(0, faces[:, 1], fn).index_add_(0, faces[:, 2], fn)
+    return torch.nn.functional.normalize(n, dim=1)
+
+
+class _Registration:
+    """The parameters being fitted (β, root, body pose, translation; float32) and their terms."""
+
+    def __init__(self, model: BodyModel, kp3d: np.ndarray, scan_vertices: np.ndarray, cfg: RegistrationConfig) -> None:
+        dt = torch.float32
+        root, body, trans = initial_a_pose(kp3d, scan_vertices)
+        self.model, self.cfg = model, cfg
+        self.params = {
+            "betas": torch.zeros(10, dtype=dt, requires_grad=True),
+            "root": torch.as_tensor(root, dtype=dt).clone().requires_grad_(True),
+            "body": torch.as_tensor(body, dtype=dt).clone().requires_grad_(True),
+            "trans": torch.as_tensor(trans, dtype=dt).clone().requires_grad_(True),
+        }
+        self.body_init = self.params["body"].detach().clone()
+        self.kp_ok = np.isfinite(kp3d[:, 0])
+        self.kp_t = torch.as_tensor(np.nan_to_num(kp3d), dtype=dt)
+        self.kp_w = torch.as_tensor(self.kp_ok, dtype=dt)
+        self.losses: list[float] = []
+
+    def posed(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The model's vertices (V, 3) and BODY_25 keypoints (25, 3) [m]."""
+        p = self.params
+        out = self.model(p["root"][None], p["body"][None], p["trans"][None], p["betas"])
         return out.vertices[0], body25_from_body(out.joints, out.vertices)[0]
 
-    def vertex_normals(v: torch.Tensor) -> torch.Tensor:
-        fn = torch.linalg.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]], dim=1)
-        n = (
-            torch.zeros_like(v)
-            .index_add_(0, faces[:, 0], fn)
-            .index_add_(0, faces[:, 1], fn)
-            .index_add_(0, faces[:, 2], fn)
-        )
-        return torch.nn.functional.normalize(n, dim=1)
+    def priors(self) -> torch.Tensor:
+        p, cfg = self.params, self.cfg
+        return cfg.beta_prior * (p["betas"] ** 2).sum() + cfg.pose_prior * ((p["body"] - self.body_init) ** 2).sum()
 
-    def priors() -> torch.Tensor:
-        return 1e-3 * (params["betas"] ** 2).sum() + 1e-2 * ((params["body"] - body_init) ** 2).sum()
+    def e_j(self, kp: torch.Tensor) -> torch.Tensor:
+        return e_j(kp, self.kp_t, self.kp_w)
 
-    opt = torch.optim.Adam(params.values(), lr=learning_rates[0])
-    for _ in range(iters[0]):
-        opt.zero_grad()
-        _, kp = posed()
-        loss = e_j(kp, kp_t, kp_w) * keypoint_weights[0] + priors()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-    log(f"shape registration: keypoint phase done ({iters[0]} steps, loss {losses[-1]:.4g})")
-    opt = torch.optim.Adam(params.values(), lr=learning_rates[1])
-    sp = torch.as_tensor(scan_p, dtype=dt)
-    scan_v_t = torch.tensor(scan_vertices, dtype=dt)
-    scan_n_t = torch.tensor(scan_normals, dtype=dt)
-    for it in range(iters[1]):
-        if it % 10 == 0:  # correspondences: nearest vertices, refreshed every 10 steps
+    def adam(self, phase: int, loss: Callable[[int], torch.Tensor],
+             after: Callable[[int], None] = lambda _: None) -> None:
+        """Phase ``phase``'s Adam steps on ``loss(step)``; ``after(steps done)`` follows each step."""
+        opt = torch.optim.Adam(self.params.values(), lr=self.cfg.learning_rates[phase])
+        for step in range(self.cfg.iters[phase]):
+            opt.zero_grad()
+            value = loss(step)
+            value.backward()
+            opt.step()
+            self.losses.append(float(value.detach()))
+            after(step + 1)
+
+
+def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np.ndarray, kp3d: np.ndarray,
+                   cfg: RegistrationConfig = RegistrationConfig(), seed: int = 0,
+                   log: Callable[[str], None] = lambda _: None) -> SubjectShape:
+    """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3)
+    [m], studio frame: the keypoint phase (E_J and the priors), then the surface phase (E_S, E_J and
+    the priors), as ``cfg`` sets them; ``log`` gets a line after the keypoint phase and every 50
+    steps of the surface phase."""
+    fit = _Registration(model, kp3d, scan_vertices, cfg)
+    rng = np.random.default_rng(seed)
+    scan_p = scan_vertices[rng.choice(len(scan_vertices), min(cfg.n_scan_points, len(scan_vertices)), replace=False)]
+    scan_tree = cKDTree(scan_vertices)
+    faces = model.faces_t
+    fit.adam(0, lambda _: fit.e_j(fit.posed()[1]) * cfg.keypoint_weights[0] + fit.priors())
+    log(f"shape registration: keypoint phase done ({cfg.iters[0]} steps, loss {fit.losses[-1]:.4g})")
+    sp, scan_v_t, scan_n_t = (torch.tensor(a, dtype=torch.float32) for a in (scan_p, scan_vertices, scan_normals))
+    match: dict[str, torch.Tensor] = {}
+
+    def surface_loss(step: int) -> torch.Tensor:
+        if step % cfg.refresh == 0:  # correspondences: the nearest vertices either way
             with torch.no_grad():
-                v_np = posed()[0].double().numpy()
-            s2m_idx = torch.as_tensor(cKDTree(v_np).query(scan_p)[1])
-            m2s_idx = torch.as_tensor(scan_tree.query(v_np)[1])
-        opt.zero_grad()
-        v, kp = posed()
-        n = vertex_normals(v)
-        d_s2m = ((sp - v[s2m_idx]) * n[s2m_idx]).sum(-1) - clothing_m  # > 0: scan point outside model
-        d_m2s = ((v - scan_v_t[m2s_idx]) * scan_n_t[m2s_idx]).sum(-1) + clothing_m  # > 0: model vertex outside scan
-        loss = e_s(d_s2m, d_m2s, inside_weight) + e_j(kp, kp_t, kp_w) * keypoint_weights[1] + priors()
-        loss.backward()
-        opt.step()
-        losses.append(float(loss.detach()))
-        if (it + 1) % 50 == 0 or it + 1 == iters[1]:
-            log(f"shape registration: surface step {it + 1}/{iters[1]}, loss {losses[-1]:.4g}")
+                v_np = fit.posed()[0].double().numpy()
+            match["s2m"] = torch.as_tensor(cKDTree(v_np).query(scan_p)[1])
+            match["m2s"] = torch.as_tensor(scan_tree.query(v_np)[1])
+        v, kp = fit.posed()
+        n = vertex_normals(v, faces)
+        s2m, m2s = match["s2m"], match["m2s"]
+        d_s2m = ((sp - v[s2m]) * n[s2m]).sum(-1) - cfg.clothing_m  # > 0: scan point outside the model
+        d_m2s = ((v - scan_v_t[m2s]) * scan_n_t[m2s]).sum(-1) + cfg.clothing_m  # > 0: model vertex outside the scan
+        return e_s(d_s2m, d_m2s, cfg.inside_weight) + fit.e_j(kp) * cfg.keypoint_weights[1] + fit.priors()
+
+    def progress(done: int) -> None:
+        if done % 50 == 0 or done == cfg.iters[1]:
+            log(f"shape registration: surface step {done}/{cfg.iters[1]}, loss {fit.losses[-1]:.4g}")
+
+    fit.adam(1, surface_loss, progress)
+    return _registered(fit, scan_p, scan_vertices, scan_normals, scan_tree, kp3d)
+
+
+def _registered(fit: _Registration, scan_p: np.ndarray, scan_vertices: np.ndarray, scan_normals: np.ndarray,
+                scan_tree: cKDTree, kp3d: np.ndarray) -> SubjectShape:
+    """The fitted shape with its residuals: keypoint RMS, and both sides' mean |plane distance|."""
     with torch.no_grad():
-        v, kp = posed()
+        v, kp = fit.posed()
         v_np = v.double().numpy()
-        kp_err = np.linalg.norm(kp.double().numpy()[kp_ok] - kp3d[kp_ok], axis=1)
-        _, d1 = _signed_plane_distance(scan_p, v_np, vertex_normals(v).double().numpy(), cKDTree(v_np))
+        ok = fit.kp_ok
+        kp_err = np.linalg.norm(kp.double().numpy()[ok] - kp3d[ok], axis=1)
+        _, d1 = _signed_plane_distance(scan_p, v_np, vertex_normals(v, fit.model.faces_t).double().numpy(),
+                                       cKDTree(v_np))
         _, d2 = _signed_plane_distance(v_np, scan_vertices, scan_normals, scan_tree)
-    return SubjectShape(
-        params["betas"].detach().double().numpy(),
-        model.gender,
-        params["root"].detach().double().numpy(),
-        params["body"].detach().double().numpy(),
-        params["trans"].detach().double().numpy(),
-        float(np.sqrt(np.mean(kp_err**2))),
-        float(np.mean(np.abs(d1))),
-        float(np.mean(np.abs(d2))),
-        int(kp_ok.sum()),
-        losses,
-    )
-
-
+    p = {k: t.detach().double().numpy() for k, t in fit.params.items()}
+    return SubjectShape(p["betas"], fit.model.gender, p["root"], p["body"], p["trans"],
+                        float(np.sqrt(np.mean(kp_err ** 2))), float(np.mean(np.abs(d1))), float(np.mean(np.abs(d2))),
+                        int(ok.sum()), fit.losses)

@@ -65,6 +65,16 @@ MODES = ("fast", "paper")
 
 @dataclass(frozen=True)
 class Stage2Config:
+    """``mode`` "fast" (per-frame problems from a data-driven start, batched L-BFGS on sparse
+    layouts) or "paper" (frame by frame with Adam, warm-started; see the module); ``use_rec`` and
+    ``use_prior`` off give the paper's two ablations. The weights of E_S2 = λ_2D E_2D + λ_rec E*_rec
+    + λ_prior E_prior + λ_pcl E_pcl and of E*_rec's position and rotation parts; the keypoints'
+    confidence threshold τ, Geman-McClure's σ and E_2D's unit (``keypoint_unit_px``). Adam's ``lr``
+    and ``iterations`` per frame in the paper recipe; in fast mode, ``batch`` frames per solve,
+    ``refreshes`` closest-triangle selections with ``max_iter`` L-BFGS evaluations after each, and
+    the lifted start's ``lift_depth_m``; ``face_candidates`` nearest vertices whose triangles are
+    the candidates of each depth point; ``compiled``: E_S2 from the compiled kernel on the CPU."""
+
     mode: str = "fast"
     use_rec: bool = True  # False: the "no E*_rec" ablation
     use_prior: bool = True  # False: the "no E_prior" ablation

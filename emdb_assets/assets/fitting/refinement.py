@@ -129,7 +129,7 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
 
 
 @dg.graph_asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions, automation_condition=EAGER,
-                check_specs=CHECKS)  # 3: the fit carries its gender
+                check_specs=CHECKS)
 def stage3_fit(stage2_fit):
     """Ω^S3: the neural implicit human and background fitted to the phone's RGB frames and person
     masks jointly with the SMPL poses, chunk by chunk (one step each), merged. Follows the body

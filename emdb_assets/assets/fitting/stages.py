@@ -102,7 +102,7 @@ def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyMo
 
 
 @dg.asset(group_name="fitting", code_version="4", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))  # 4: compiled E_S1
+          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
                synced_streams: SyncedStreams, subject_shape: SubjectShape,
                skin_to_sensor_offsets: SkinOffsets):
@@ -122,7 +122,7 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
     @dg.asset(
         name=name,
         group_name="fitting",
-        code_version="5" if variant == "full" else "6",  # 5/6: the compiled E_S2
+        code_version="5" if variant == "full" else "6",
         partitions_def=sequence_partitions,
         deps=[body_model_files],
         automation_condition=EAGER,
@@ -167,7 +167,7 @@ def smoothed_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_mo
 
 
 @dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
-          check_specs=fit_check_specs("stage2_smoothed", world=True))  # 2: the fit carries its gender
+          check_specs=fit_check_specs("stage2_smoothed", world=True))
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                     stage2_fit: SmplSequence):
     """Stage 2 after the light Savitzky-Golay smoothing (window 7, order 2)."""

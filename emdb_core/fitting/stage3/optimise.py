@@ -177,80 +177,101 @@ def _preview(frames: Frames, i: int, out: Rendered) -> np.ndarray:
     return (img.numpy() * 255).round().astype(np.uint8)
 
 
-def fit_chunk(model: BodyModel, stage2: SmplSequence, seq_dir: Path, start: int, stop: int, cfg: Stage3Config,
-              log: Callable[[str], None] = lambda _: None) -> ChunkResult:
-    """Minimise E_S3 on frames [start, stop) of the raw sequence ``seq_dir``, initialised with the
-    world-frame ``stage2`` fit of the whole sequence."""
-    if stage2.frame != "world":
-        raise ValueError(f"stage 3 refines a world-frame fit, got frame {stage2.frame!r}")
-    began = time.perf_counter()
-    torch.manual_seed(cfg.seed + start)
-    rng = np.random.default_rng(cfg.seed + start)
-    generator = torch.Generator(device=cfg.device).manual_seed(cfg.seed + start)
-    frames = load_frames(seq_dir, start, stop, cfg.max_width)
-    scene = _Scene(model, stage2, frames, cfg).to(cfg.device)
-    device = scene.omega_s2.device
-    rgb_t = torch.as_tensor(frames.rgb, device=device).reshape(len(frames.frame_ids), -1, 3)
-    mask_t = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(len(frames.frame_ids), -1)
+def _optimisers(scene: _Scene, cfg: Stage3Config) -> tuple[list[torch.optim.Optimizer], list]:
+    """Adam on the fields' networks (``lr``) and SparseAdam on Ω (``pose_lr``, held at zero for the
+    first ``pose_warmup_epochs`` while the fields learn the stage 2 body), both halved at every
+    milestone epoch; and their schedules, stepped once per epoch."""
     networks = [*scene.human.parameters(), *scene.background.parameters()]
     optimisers = [torch.optim.Adam(networks, lr=cfg.lr), torch.optim.SparseAdam([scene.omega.weight], lr=cfg.pose_lr)]
-    def halvings(epoch):
+
+    def halvings(epoch: int) -> float:
         return 0.5 ** sum(epoch >= m for m in cfg.milestones)
 
     schedules = [
         torch.optim.lr_scheduler.LambdaLR(optimisers[0], halvings),
         torch.optim.lr_scheduler.LambdaLR(optimisers[1], lambda e: halvings(e) * (e >= cfg.pose_warmup_epochs)),
     ]
-    n = len(frames.frame_ids)
-    curves = {k: np.zeros(cfg.epochs) for k in TERMS}
-    steps = skipped = 0
-    for epoch in range(cfg.epochs):
-        order = rng.permutation(n)
+    return optimisers, schedules
+
+
+class _ChunkOptimisation:
+    """The Adam loop of one chunk: its steps, the steps it skipped and their limit."""
+
+    def __init__(self, scene: _Scene, frames: Frames, cfg: Stage3Config, seed: int, where: str,
+                 log: Callable[[str], None]) -> None:
+        self.scene, self.frames, self.cfg, self.where, self.log = scene, frames, cfg, where, log
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator(device=cfg.device).manual_seed(seed)
+        device, n = scene.omega_s2.device, len(frames.frame_ids)
+        self.rgb = torch.as_tensor(frames.rgb, device=device).reshape(n, -1, 3)
+        self.mask = torch.as_tensor(frames.mask, dtype=torch.float32, device=device).reshape(n, -1)
+        self.optimisers, self.schedules = _optimisers(scene, cfg)
+        self.steps = self.skipped = 0
+
+    def step(self, idx: np.ndarray, epoch: int) -> dict[str, torch.Tensor]:
+        """One Adam step on the frames ``idx``, skipped where the loss or a gradient is not finite
+        (FloatingPointError past :data:`MAX_SKIPPED` or 1 % of the steps); returns the terms."""
+        with record_function(STEP_LABEL):
+            for optimiser in self.optimisers:
+                optimiser.zero_grad(set_to_none=True)
+            terms = _step_losses(self.scene, self.frames, idx, self.cfg, self.rng, self.generator, self.rgb, self.mask)
+            with record_function("stage3.backward"):
+                terms["total"].backward()
+            if _finite(terms["total"], self.optimisers):
+                with record_function("stage3.adam"):
+                    for optimiser in self.optimisers:
+                        optimiser.step()
+            else:
+                self.skipped += 1
+                self.log(f"stage 3 {self.where} epoch {epoch + 1}: step {self.steps + 1} has a non-finite loss or "
+                         f"gradient; skipped ({self.skipped} so far)")
+                if self.skipped > max(MAX_SKIPPED, self.steps // 100):
+                    raise FloatingPointError(f"stage 3 on {self.where} diverged: {self.skipped} of {self.steps + 1} "
+                                             "steps had non-finite losses or gradients")
+        self.steps += 1
+        return terms
+
+    def epoch(self, epoch: int) -> dict[str, float]:
+        """One pass over the chunk's frames in a random order, ``frames_per_batch`` a step; the
+        terms' means over its steps (a skipped step's non-finite terms count as 0)."""
+        n, per = len(self.frames.frame_ids), self.cfg.frames_per_batch
+        order = self.rng.permutation(n)
+        batches = [order[s:s + per] for s in range(0, n, per)]
         sums = dict.fromkeys(TERMS, 0.0)
-        batches = [order[s:s + cfg.frames_per_batch] for s in range(0, n, cfg.frames_per_batch)]
         for idx in batches:
-            with record_function(STEP_LABEL):
-                for optimiser in optimisers:
-                    optimiser.zero_grad(set_to_none=True)
-                terms = _step_losses(scene, frames, idx, cfg, rng, generator, rgb_t, mask_t)
-                with record_function("stage3.backward"):
-                    terms["total"].backward()
-                if not _finite(terms["total"], optimisers):
-                    skipped += 1
-                    log(
-                        f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}: step {steps + 1} has a non-finite "
-                        f"loss or gradient; skipped ({skipped} so far)"
-                    )
-                    if skipped > max(MAX_SKIPPED, steps // 100):
-                        raise FloatingPointError(
-                            f"{seq_dir}: stage 3 on frames [{start}, {stop}) diverged: {skipped} of "
-                            f"{steps + 1} steps had non-finite losses or gradients"
-                        )
-                else:
-                    with record_function("stage3.adam"):
-                        for optimiser in optimisers:
-                            optimiser.step()
-            steps += 1
+            terms = self.step(idx, epoch)
             for k in TERMS:
                 sums[k] += float(terms[k].detach()) / len(batches) if torch.isfinite(terms[k]) else 0.0
-        for schedule in schedules:
+        for schedule in self.schedules:
             schedule.step()
+        return sums
+
+
+def fit_chunk(model: BodyModel, stage2: SmplSequence, seq_dir: Path, start: int, stop: int, cfg: Stage3Config,
+              log: Callable[[str], None] = lambda _: None) -> ChunkResult:
+    """Minimise E_S3 on frames [start, stop) of the raw sequence ``seq_dir``, initialised with the
+    world-frame ``stage2`` fit of the whole sequence; ``log`` gets the terms ten times."""
+    if stage2.frame != "world":
+        raise ValueError(f"stage 3 refines a world-frame fit, got frame {stage2.frame!r}")
+    began = time.perf_counter()
+    torch.manual_seed(cfg.seed + start)
+    frames = load_frames(seq_dir, start, stop, cfg.max_width)
+    scene = _Scene(model, stage2, frames, cfg).to(cfg.device)
+    where = f"frames [{start}, {stop})"
+    run = _ChunkOptimisation(scene, frames, cfg, cfg.seed + start, f"{seq_dir}: {where}", log)
+    curves = {k: np.zeros(cfg.epochs) for k in TERMS}
+    for epoch in range(cfg.epochs):
+        sums = run.epoch(epoch)
         for k in TERMS:
             curves[k][epoch] = sums[k]
         if epoch % max(cfg.epochs // 10, 1) == 0 or epoch == cfg.epochs - 1:
-            log(f"stage 3 frames [{start}, {stop}) epoch {epoch + 1}/{cfg.epochs}: "
-                + ", ".join(f"{k} {sums[k]:.4f}" for k in TERMS))
+            log(f"stage 3 {where} epoch {epoch + 1}/{cfg.epochs}: " + ", ".join(f"{k} {sums[k]:.4f}" for k in TERMS))
     scene.eval()
     result = _evaluate(model, stage2, scene, frames, cfg, start, stop, curves)
     seconds = time.perf_counter() - began
-    result.fit.stats.update(
-        epochs=cfg.epochs,
-        steps=steps,
-        skipped_steps=skipped,
-        beta_m=float(scene.human.beta.detach()),
-        seconds=seconds,
-        seconds_per_frame=seconds / n,
-    )
+    result.fit.stats.update(epochs=cfg.epochs, steps=run.steps, skipped_steps=run.skipped,
+                            beta_m=float(scene.human.beta.detach()), seconds=seconds,
+                            seconds_per_frame=seconds / len(frames.frame_ids))
     return result
 
 
