@@ -19,15 +19,17 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 import dagster as dg
-from dagster._core.events import DagsterEvent, EngineEventData
-from dagster._core.execution.retries import RetryMode
-from dagster._core.executor.step_delegating import (
+from distributed import Client, Future, LocalCluster, wait
+
+from emdb_assets.dagster_internals import (
     CheckStepHealthResult,
+    DagsterEvent,
+    EngineEventData,
+    RetryMode,
     StepDelegatingExecutor,
     StepHandler,
     StepHandlerContext,
 )
-from distributed import Client, Future, LocalCluster, wait
 
 
 def run_step_command(command: list[str]) -> tuple[int, str]:

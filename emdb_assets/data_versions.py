@@ -3,7 +3,8 @@
 import hashlib
 
 import dagster as dg
-from dagster._core.definitions.data_version import DATA_VERSION_TAG
+
+from emdb_assets.dagster_internals import DATA_VERSION_TAG
 
 
 def input_aware_version(context: dg.AssetExecutionContext, *raw_fingerprints: str) -> dg.DataVersion:

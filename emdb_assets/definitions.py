@@ -29,3 +29,9 @@ defs = dg.Definitions(
     resources=pipeline_resources(),
     executor=pipeline_executor(),
 )
+
+
+def resolved_job(name: str) -> dg.JobDefinition:
+    """The job ``name`` of :data:`defs`; ``emdb-run`` reconstructs its jobs from it in each run's
+    process (``dg.build_reconstructable_job``)."""
+    return defs.resolve_job_def(name)

@@ -13,7 +13,6 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import dagster as dg
-from dagster._core.definitions.reconstruct import ReconstructableRepository
 
 from emdb_assets.definitions import defs
 from emdb_assets.jobs import LEVELS, OBSERVATIONS, Level
@@ -24,14 +23,12 @@ from emdb_assets.setup_check import setup_problem
 from emdb_core.body.model import SMPL_DIR_ENV
 from emdb_core.help_text import plain
 
-DEFINITIONS = ("emdb_assets.definitions", "defs")
-
 
 def execute(run: PlannedRun, run_config: dict | None = None) -> tuple[bool, str]:
     """Execute ``run`` with ``run_config`` in this process as Dagster's CLI does (the job's
     executor runs the steps) on the instance of ``DAGSTER_HOME``; returns success and the run id."""
-    job = ReconstructableRepository.for_module(*DEFINITIONS, working_directory=os.getcwd()) \
-        .get_reconstructable_job(run.job)
+    job = dg.build_reconstructable_job("emdb_assets.definitions", "resolved_job", (run.job,),
+                                       reconstructor_working_directory=os.getcwd())
     with dg.DagsterInstance.get() as instance:
         selection = [dg.AssetKey.from_user_string(a) for a in run.assets]
         with dg.execute_job(job, instance, run_config=run_config, tags=run_tags(run, "emdb-run"),

@@ -16,14 +16,17 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime
 
 import dagster as dg
-from dagster._core.asset_graph_view.asset_graph_view import AssetGraphView
-from dagster._core.definitions.assets.graph.asset_graph import AssetGraph
-from dagster._core.definitions.data_version import CachingStaleStatusResolver, StaleStatus
-from dagster._core.definitions.temporal_context import TemporalContext
-from dagster._time import get_current_datetime
 
+from emdb_assets.dagster_internals import (
+    AssetGraph,
+    AssetGraphView,
+    CachingStaleStatusResolver,
+    StaleStatus,
+    TemporalContext,
+)
 from emdb_assets.executors import in_process_config
 from emdb_assets.jobs import Level
 
@@ -47,7 +50,7 @@ def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: Seq
                     partition: str | None) -> list[dg.AssetKey]:
     """The keys of ``assets`` missing or stale for ``partition``, with every key of ``assets``
     downstream of one of them (in the order of ``assets``)."""
-    view = AssetGraphView(temporal_context=TemporalContext(effective_dt=get_current_datetime(), last_event_id=None),
+    view = AssetGraphView(temporal_context=TemporalContext(effective_dt=datetime.now(UTC), last_event_id=None),
                           instance=instance, asset_graph=graph)
     resolver = CachingStaleStatusResolver(instance=instance, asset_graph=graph, loading_context=view)
     keys = set(assets)

@@ -10,12 +10,13 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from helpers import run_sim
 
 from emdb_core.body.model import BodyModel
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
-from emdb_core.calibration.shape import register_shape, triangulate_keypoints
+from emdb_core.calibration.shape import e_s, register_shape, triangulate_keypoints, vertex_normals
 from emdb_core.geometry.rotations import geodesic_deg
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
@@ -79,3 +80,30 @@ def test_skin_to_sensor_offsets(capture, rig, shape):
     ang = geodesic_deg(skin.Q, np.asarray(truth["Q_offset"]))
     assert np.median(pos) <= 0.03 and np.median(ang) <= 4.0, (pos, ang)
     assert np.all(skin.n_frames >= 10)
+
+
+def test_the_surface_terms_gradient_is_the_same_on_every_evaluation():
+    """The registration is reproducible to the bit: the gradient of E_S through the normals and the
+    nearest-vertex matches (indices repeated, as many scan points share a vertex) is the same on
+    every evaluation. Indexing's parallel reverse pass made it differ in float32 rounding now and
+    then, and the registered β by up to 0.009 between two runs of the same registration."""
+    model = BodyModel("female")
+    rng = np.random.default_rng(2)
+    params = [torch.tensor(rng.normal(0, s, n), dtype=torch.float32, requires_grad=True)
+              for n, s in ((3, 0.2), (69, 0.2), (3, 0.1), (10, 1.0))]
+    with torch.no_grad():
+        v0 = model(params[0][None], params[1][None], params[2][None], params[3]).vertices[0]
+    match = torch.as_tensor(rng.integers(0, len(v0), 20000))
+    scan = v0[match] + torch.as_tensor(rng.normal(0, 0.01, (20000, 3)), dtype=torch.float32)
+
+    def gradient() -> torch.Tensor:
+        for p in params:
+            p.grad = None
+        v = model(params[0][None], params[1][None], params[2][None], params[3]).vertices[0]
+        n = vertex_normals(v, model.faces_t)
+        d = ((scan - v.index_select(0, match)) * n.index_select(0, match)).sum(-1)
+        e_s(d, d, 5.0).backward()
+        return torch.cat([p.grad for p in params])
+
+    first = gradient()
+    assert all(torch.equal(gradient(), first) for _ in range(20))

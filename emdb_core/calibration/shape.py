@@ -187,7 +187,11 @@ def initial_a_pose(kp3d: np.ndarray, scan_vertices: np.ndarray) -> tuple[np.ndar
 
 def vertex_normals(v: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Unit area-weighted vertex normals (V, 3) of the mesh ``v`` (V, 3), ``faces`` (F, 3)."""
-    fn = torch.linalg.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]], dim=1)
+    # index_select (here and for the matches), whose reverse adds in a fixed order: the reverse of
+    # v[faces[:, k]] adds in parallel, so float32 rounding, and with it the registered β, varied
+    # from run to run
+    a, b, c = (v.index_select(0, faces[:, k]) for k in range(3))
+    fn = torch.linalg.cross(b - a, c - a, dim=1)
     n = torch.zeros_like(v).index_add_(0, faces[:, 0], fn).index_add_(0, faces[:, 1], fn).index_add_(0, faces[:, 2], fn)
     return torch.nn.functional.normalize(n, dim=1)
 
@@ -263,7 +267,7 @@ def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np
         v, kp = fit.posed()
         n = vertex_normals(v, faces)
         s2m, m2s = match["s2m"], match["m2s"]
-        d_s2m = ((sp - v[s2m]) * n[s2m]).sum(-1) - cfg.clothing_m  # > 0: scan point outside the model
+        d_s2m = ((sp - v.index_select(0, s2m)) * n.index_select(0, s2m)).sum(-1) - cfg.clothing_m  # > 0: outside
         d_m2s = ((v - scan_v_t[m2s]) * scan_n_t[m2s]).sum(-1) + cfg.clothing_m  # > 0: model vertex outside the scan
         return e_s(d_s2m, d_m2s, cfg.inside_weight) + fit.e_j(kp) * cfg.keypoint_weights[1] + fit.priors()
 
