@@ -12,6 +12,7 @@ import torch
 
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, model_version, smpl_files
 from emdb_core.fitting.stage3.config import Stage3Config, preset
+from emdb_core.ingest.fingerprint import FingerprintCache
 
 
 class CaptureRoots(dg.ConfigurableResource):
@@ -62,6 +63,12 @@ class CaptureRoots(dg.ConfigurableResource):
     @property
     def reports(self) -> Path:
         return self.outputs / "reports"
+
+    def fingerprint(self, folder: Path) -> str:
+        """The content fingerprint of a raw (or reference) ``folder``, hashed again only where its
+        files changed (:class:`~emdb_core.ingest.fingerprint.FingerprintCache`, kept under the outputs:
+        raw data is never written)."""
+        return FingerprintCache(self.outputs / "cache" / "raw_fingerprints.sqlite").fingerprint(folder)
 
 
 class BodyModelResource(dg.ConfigurableResource):

@@ -32,7 +32,6 @@ from emdb_core.evaluation.report import TABLE1_METRICS, TABLE1_PAPER, paper_tabl
 from emdb_core.evaluation.results_table import Results, from_table, merge, to_table
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.ingest import layout
-from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.ingest.layout import check_subject, sequence_key, split_sequence_key
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.record3d import R3DReader
@@ -79,7 +78,7 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     key = context.partition_key
     p = sequence_paths(roots, key)
     truth = p["ground_truth"].parent
-    version = input_aware_version(context, folder_fingerprint(truth) if truth.is_dir() else "none")
+    version = input_aware_version(context, roots.fingerprint(truth) if truth.is_dir() else "none")
     if not p["ground_truth"].is_file():
         return dg.MaterializeResult(value=to_table({}), data_version=version,
                                     metadata={"ground_truth": f"none at {p['ground_truth']}"})
@@ -222,7 +221,7 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
               "pos_err_m": a.pos_err_m, "rot_err_deg": a.rot_err_deg, "frames": a.frames}
     phone_world = (a.T_world_arkit @ T_arkit_phone[a.frames])[:, :3, 3]
     tag_world = track.T_world_tag[a.frames, 0, :3, 3]
-    return dg.MaterializeResult(value=arrays, data_version=input_aware_version(context, folder_fingerprint(folder)),
+    return dg.MaterializeResult(value=arrays, data_version=input_aware_version(context, roots.fingerprint(folder)),
                                 metadata={"frames_tracked": len(a.frames),
         "position_error_cm": f"{100 * a.pos_err_m.mean():.2f} ± {100 * a.pos_err_m.std():.2f} (paper 1.8 ± 0.9)",
         "rotation_error_deg": f"{a.rot_err_deg.mean():.2f} ± {a.rot_err_deg.std():.2f} (paper 0.4 ± 0.2)",

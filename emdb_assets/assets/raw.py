@@ -11,7 +11,7 @@ import dagster as dg
 from emdb_assets.partitions import sequence_partitions, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.ingest import layout
-from emdb_core.ingest.fingerprint import file_sha256, folder_fingerprint
+from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.layout import check_subject, split_sequence_key
 
 SUBJECT_FOLDERS = (layout.STUDIO_DIR, layout.CALIBRATION_DIR)
@@ -19,7 +19,7 @@ SUBJECT_FOLDERS = (layout.STUDIO_DIR, layout.CALIBRATION_DIR)
 
 def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
     """Content hash of a subject's studio scan, body-calibration recording and ``subject.json``."""
-    parts = [folder_fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
+    parts = [roots.fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
     return "-".join(parts + [file_sha256(roots.raw / subject / layout.SUBJECT_JSON)[:16]])
 
 
@@ -34,7 +34,7 @@ def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
 @dg.observable_source_asset(group_name="raw")
 def raw_rig_recording(roots: CaptureRoots) -> dg.DataVersion:
     """The rig's Apriltag recording (images, EM log, cameras)."""
-    return dg.DataVersion(folder_fingerprint(roots.raw / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR))
+    return dg.DataVersion(roots.fingerprint(roots.raw / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR))
 
 
 @dg.observable_source_asset(group_name="raw", partitions_def=sequence_partitions)
@@ -53,7 +53,7 @@ def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> d
 @dg.observable_source_asset(group_name="raw", partitions_def=subject_partitions)
 def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
-    return dg.DataVersionsByPartition({s: folder_fingerprint(roots.raw / check_subject(s) / layout.PHONE_TAG_DIR)
+    return dg.DataVersionsByPartition({s: roots.fingerprint(roots.raw / check_subject(s) / layout.PHONE_TAG_DIR)
                                        for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
 
 
@@ -63,7 +63,7 @@ def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.Data
     versions = {}
     for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
         subject, sequence = split_sequence_key(key)
-        versions[key] = folder_fingerprint(roots.raw / subject / sequence)
+        versions[key] = roots.fingerprint(roots.raw / subject / sequence)
     return dg.DataVersionsByPartition(versions)
 
 
@@ -74,5 +74,5 @@ def raw_ground_truth(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.
     for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
         subject, sequence = split_sequence_key(key)
         folder = roots.ground_truth / subject / sequence
-        versions[key] = folder_fingerprint(folder) if folder.is_dir() else "none"
+        versions[key] = roots.fingerprint(folder) if folder.is_dir() else "none"
     return dg.DataVersionsByPartition(versions)

@@ -9,7 +9,6 @@ from emdb_assets.data_versions import input_aware_version
 from emdb_assets.metadata import png_md
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import CaptureRoots
-from emdb_core.ingest.fingerprint import folder_fingerprint
 from emdb_core.ingest.layout import split_sequence_key
 from emdb_core.render.plots import twin_plot_png
 from emdb_core.sync.streams import SequenceSync, clap_signals, sync_sequence
@@ -40,7 +39,7 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
     missing = streams.em.missing_fraction
     ok = streams.sync.confidence >= MIN_CLAP_SNR and missing < MAX_MISSING_SHARE
     return dg.MaterializeResult(
-        value=streams.streams(), data_version=input_aware_version(context, folder_fingerprint(raw)),
+        value=streams.streams(), data_version=input_aware_version(context, roots.fingerprint(raw)),
         metadata={"clock_offset_s": streams.sync.offset_s,
                   "clap_audio_s": streams.sync.audio.time_s, "clap_em_s": streams.sync.em.time_s,
                   "clap_confidence": streams.sync.confidence, "missing_fraction": missing,
