@@ -35,3 +35,18 @@ def test_every_command_answers_help_in_plain_text():
             assert done.returncode == 0, (name, done.stderr[-2000:])
             assert done.stdout.startswith("usage: ") and name in done.stdout.splitlines()[0], name
             assert not MARKUP.search(done.stdout), (name, MARKUP.search(done.stdout).group())
+
+
+def test_render_frame_reports_a_missing_folder_or_frame_in_one_line(sim, tmp_path):
+    """emdb-render-frame on a folder that is not there and on a frame past the recording's end:
+    exit code 2 and one line naming the path (and the field), no traceback."""
+    command = [Path(sys.executable).parent / "emdb-render-frame"]
+    seq = sim.out / "P0" / "00_arm_rotations"
+    for args, expected in ((["/no/such/sequence"], "/no/such/sequence: sequence folder not found"),
+                           ([str(seq), "--frame", "100000"], f"{seq}/phone.r3d [frame]: no frame 100000")):
+        done = subprocess.run([*command, *args, "--out", str(tmp_path / "f.png")], capture_output=True, text=True,
+                              timeout=300)
+        lines = done.stderr.strip().splitlines()
+        assert done.returncode == 2 and len(lines) == 1, done.stderr[-2000:]
+        assert lines[0].startswith(f"emdb-render-frame: error: {expected}"), lines
+    assert not (tmp_path / "f.png").exists()

@@ -189,3 +189,20 @@ def test_male_and_female_only_smpl_folders(pipeline, tmp_path, capsys):
     assert exit_.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("emdb-evaluate: error:") and "neutral" in err and "SMPL_NEUTRAL.pkl" in err
+
+
+def test_a_bad_prediction_stops_the_evaluation_with_one_line(pipeline, tmp_path, capsys):
+    """A prediction whose shape lies 40 SD from the mean: exit code 2 and one line naming the file
+    and the field, no traceback."""
+    roots, _, _ = pipeline
+    data = read_emdb_pickle(roots.release / "P0" / MOVING / f"P0_{MOVING}_data.pkl")
+    s = data["smpl"]
+    preds = tmp_path / "predictions"
+    path = prediction_path(preds, "wild", "P0", MOVING)
+    write_prediction(path, SmplSequence(s["poses_root"], s["poses_body"], s["trans"], np.full(10, 40.0), "male",
+                                        "world"))
+    with pytest.raises(SystemExit) as exit_:
+        _evaluate(tmp_path, roots, preds, "emdb2")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"emdb-evaluate: error: {path} [betas]: |β| up to 40 SD"), err

@@ -1,12 +1,15 @@
-"""Property-based input hardening: every reader, fed a damaged copy of a real simulated file
-(truncated, bytes flipped, garbage spliced in) or a JSON file with one value replaced (wrong type,
-extreme or non-finite number, huge dimension, unicode), either reads it or raises the project's
-:class:`InputFileError` naming the file, never another exception, and leaves the original intact."""
+"""Property-based input hardening: every reader (the raw formats', and the predictions' and
+recorded motions' that ``emdb-evaluate`` and ``emdb-simulate --motion`` take), fed a damaged copy
+of a real simulated file (truncated, bytes flipped, garbage spliced in) or a JSON file with one
+value replaced (wrong type, extreme or non-finite number, huge dimension, unicode), either reads it
+or raises the project's :class:`InputFileError` naming the file, never another exception, and
+leaves the original intact."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import pickle
 import shutil
 import tempfile
 import zipfile
@@ -18,6 +21,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.evaluation.predictions import read_hybrik_frame, read_prediction, write_prediction
+from emdb_core.geometry.rotations import random_rotation
 from emdb_core.io.arkit_poses import read_arkit_poses
 from emdb_core.io.artefacts import read_arrays, read_table, write_arrays, write_table
 from emdb_core.io.audio import read_wav
@@ -28,6 +34,7 @@ from emdb_core.io.images import read_mask
 from emdb_core.io.openpose import read_openpose_frame
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.studio import read_mesh, read_studio_cameras
+from emdb_core.synthetic.recorded_motion import read_motion
 
 
 def _r3d(path: Path) -> None:
@@ -50,6 +57,9 @@ READERS: dict[str, Callable[[Path], object]] = {
     "arkit_poses.json": read_arkit_poses,
     "artefact.npz": read_arrays,
     "artefact.parquet": read_table,
+    "prediction.npz": read_prediction,
+    "hybrik.pkl": read_hybrik_frame,
+    "motion.npz": read_motion,
 }
 JSON_FILES = ["keypoints.json", "cameras.json", "arkit_poses.json"]
 
@@ -67,6 +77,15 @@ def samples(sim) -> Path:
                       ("arkit_poses.json", subject / "phone_tag" / "arkit_poses.json")]:
         shutil.copy(src, folder / name)
     write_arrays(folder / "artefact.npz", {"poses": np.arange(60.0).reshape(10, 6), "frame": np.asarray("world")})
+    rng = np.random.default_rng(0)
+    write_prediction(folder / "prediction.npz", SmplSequence(rng.normal(0, 0.3, (8, 3)), rng.normal(0, 0.3, (8, 69)),
+                                                             rng.normal(0, 1, (8, 3)), rng.normal(0, 1, 10), "male",
+                                                             "camera"))
+    with open(folder / "hybrik.pkl", "wb") as fh:
+        pickle.dump({"pred_theta_mats": random_rotation(rng, np.pi, 24).reshape(1, 24 * 9),
+                     "pred_shape": rng.normal(0, 1, (1, 10)), "transl": np.array([[0.1, 0.2, 4.0]])}, fh)
+    np.savez(folder / "motion.npz", poses=rng.normal(0, 0.3, (240, 156)), trans=rng.normal(0, 0.1, (240, 3)),
+             betas=rng.normal(0, 1, 16), gender=np.asarray("female"), mocap_framerate=np.asarray(60.0))
     import pyarrow as pa
     write_table(folder / "artefact.parquet", pa.table({"metric": ["mpjpe"] * 5, "value": np.arange(5.0)}))
     for name, read in READERS.items():

@@ -158,3 +158,47 @@ def test_atomic_directory_replaces_whole_or_not_at_all(tmp_path):
     with atomic_directory(target) as tmp:
         (tmp / "b.txt").write_text("new")
     assert [p.name for p in target.iterdir()] == ["b.txt"] and [p.name for p in tmp_path.iterdir()] == ["seq"]
+
+
+def _hybrik_frame(path, R=None, **over):
+    frame = {"pred_theta_mats": np.tile(np.eye(3), (24, 1, 1)) if R is None else R, "pred_shape": np.zeros((1, 10)),
+             "transl": np.ones((1, 3)), **over}
+    with open(path, "wb") as fh:
+        pickle.dump(frame, fh)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("pred_theta_mats", np.tile(np.diag([1.0, 1.0, -1.0]), (24, 1, 1)), "not rotation matrices"),  # a reflection
+    ("pred_theta_mats", np.tile(2 * np.eye(3), (24, 1, 1)), "not rotation matrices"),
+    ("pred_shape", np.full((1, 10), 40.0), r"\|β\| up to 40 SD"),
+    ("transl", np.array([[np.nan, 0.0, 1.0]]), "NaN"),
+    ("pred_shape", np.zeros((1, 9)), "shape"),
+    ("transl", "far", "not a numeric array"),
+])
+def test_hybrik_frames_are_checked_field_by_field(tmp_path, field, value, message):
+    """Each HybrIK field against what the format (its size, numbers) and physics (a rotation, a
+    human shape) allow; the error names the file and the field."""
+    folder = tmp_path / "hybrIK-out"
+    folder.mkdir()
+    _hybrik_frame(folder / "0000.pkl")
+    _hybrik_frame(folder / "0001.pkl", **{field: value})
+    with pytest.raises(InputFileError, match=rf"0001.pkl \[{field}\]: .*({message})"):
+        read_hybrik(folder)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("betas", np.full(10, 11.0), r"\[betas\]: \|β\| up to 11 SD"),
+    ("trans", np.full((5, 3), 4000.0), r"\[trans\]: up to 6.93e\+03 m"),
+    ("gender", np.asarray("robot"), r"\[gender\]: must be one of"),
+    ("frame", np.asarray("image"), r"\[frame\]: must be one of"),
+    ("poses_body", np.zeros((5, 72)), r"\[poses_body\]: shape \(5, 72\)"),
+    ("poses_root", np.full((5, 3), np.inf), r"\[poses_root\]: contains NaN or inf"),
+])
+def test_project_predictions_are_checked_field_by_field(tmp_path, field, value, message):
+    arrays = {"poses_root": np.zeros((5, 3)), "poses_body": np.zeros((5, 69)), "trans": np.zeros((5, 3)),
+              "betas": np.zeros(10), "frame": np.asarray("camera"), field: value}
+    path = prediction_path(tmp_path, "mine", "P1", "s")
+    path.parent.mkdir(parents=True)
+    np.savez(path, **arrays)
+    with pytest.raises(InputFileError, match=rf"s.npz {message}"):
+        load_method(tmp_path, "mine", "P1", "s", 5)

@@ -21,7 +21,7 @@ from emdb_core.evaluation.results_table import to_table
 from emdb_core.evaluation.split_evaluation import FRAME_OF_SPLIT, evaluate_split, folder_sources, split_report
 from emdb_core.help_text import plain
 from emdb_core.io.artefacts import write_table
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.errors import InputFileError, one_line_errors
 from emdb_core.io.release_reader import SPLITS, sequence_roots
 
 EXAMPLE = """example:
@@ -54,7 +54,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     a = parser().parse_args(argv)
-    try:
+    with one_line_errors("emdb-evaluate", ModelFileError, ValueError):
         if not a.release.is_dir():
             raise InputFileError(a.release, "release root not found")
         if not a.predictions.is_dir():
@@ -71,9 +71,6 @@ def main(argv: list[str] | None = None) -> None:
             raise InputFileError(a.predictions, f"no {FRAME_OF_SPLIT[a.split]}-frame prediction of any {a.split} "
                                                 f"sequence ({len(skipped)} skipped; {a.split} needs "
                                                 f"frame='{FRAME_OF_SPLIT[a.split]}')")
-    except (InputFileError, ModelFileError, ValueError) as exc:
-        print(f"emdb-evaluate: error: {exc}", file=sys.stderr)
-        raise SystemExit(2) from None
     for line in skipped:
         print(f"emdb-evaluate: {line}", file=sys.stderr)
     out = a.out or Path(f"emdb_evaluation_{a.split}.parquet")

@@ -19,11 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from emdb_core.atomic import atomic_savez
+from emdb_core.body.model import GENDERS
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.rotations import matrix_to_aa
 from emdb_core.io.artefacts import load_npz
 from emdb_core.io.emdb_pickle import read_restricted_pickle
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.errors import InputFileError, checked_array
 
 HYBRIK = "HybrIK"
 HYBRIK_FOLDER = "hybrIK-out"
@@ -39,45 +40,88 @@ def write_prediction(path: str | os.PathLike, seq: SmplSequence) -> None:
     atomic_savez(path, **seq.arrays())
 
 
+BETA_LIMIT = 10.0  # |β| [SD]: SMPL's shape space is a PCA in units of standard deviations; 10 SD is no human body
+TRANS_LIMIT_M = 3000.0  # |trans| [m]: 10 minutes at a runner's 5 m/s, longer than any EMDB sequence lasts
+ORTHONORMAL_TOL = 1e-3  # |RᵀR - I| of a rotation matrix: HybrIK's are orthonormal to float32 rounding
+
+
+def _choice(path: Path, a: dict, key: str, allowed: tuple[str, ...], default: str | None = None) -> str:
+    """``a[key]`` as a string of ``allowed`` (``default`` where absent and one is given)."""
+    if key not in a and default is not None:
+        return default
+    value = a.get(key)
+    text = str(value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value)
+    if text not in allowed:
+        raise InputFileError(path, f"must be one of {allowed}, got {text[:40]!r}", key)
+    return text
+
+
 def read_prediction(path: str | os.PathLike, n_frames: int | None = None) -> SmplSequence:
-    """Read and check one project-format prediction file."""
+    """Read and check one project-format prediction file: every field's type, shape and range."""
     path = Path(path)
     a = load_npz(path, ("betas", "frame", "poses_body", "poses_root", "trans"))
-    frame = str(a["frame"])
-    if frame not in FRAMES:
-        raise InputFileError(path, f"frame must be one of {FRAMES}, got {frame!r}", "frame")
-    return _checked(path, a["poses_root"], a["poses_body"], a["trans"], a["betas"], str(a.get("gender", "neutral")),
-                    frame, n_frames)
+    frame, gender = _choice(path, a, "frame", FRAMES), _choice(path, a, "gender", GENDERS, "neutral")
+    root = checked_array(path, a, "poses_root", (None, 3))
+    body = checked_array(path, a, "poses_body", (len(root), 69))
+    trans = checked_array(path, a, "trans", (len(root), 3))
+    betas = checked_array(path, a, "betas", (len(root), 10) if np.ndim(a["betas"]) == 2 else (10,))
+    _human(path, betas, trans, ("betas", "trans"))
+    return _checked(path, root, body, trans, betas, gender, frame, n_frames)
 
 
-def _checked(path: Path, poses_root, poses_body, trans, betas, gender: str, frame: str,
-             n_frames: int | None) -> SmplSequence:
+def _human(path: Path, betas: np.ndarray, trans: np.ndarray, fields: tuple[str, str]) -> None:
+    """β (..., 10) within :data:`BETA_LIMIT` and translations (..., 3) within :data:`TRANS_LIMIT_M`,
+    else the error names ``fields`` (β's, the translation's)."""
+    if np.abs(betas).max(initial=0.0) > BETA_LIMIT:
+        raise InputFileError(path, f"|β| up to {np.abs(betas).max():.3g} SD, more than {BETA_LIMIT:g}", fields[0])
+    far = float(np.linalg.norm(trans, axis=-1).max(initial=0.0))
+    if far > TRANS_LIMIT_M:
+        raise InputFileError(path, f"up to {far:.3g} m from the origin, more than {TRANS_LIMIT_M:g}", fields[1])
+
+
+def _checked(path: Path, poses_root: np.ndarray, poses_body: np.ndarray, trans: np.ndarray, betas: np.ndarray,
+             gender: str, frame: str, n_frames: int | None) -> SmplSequence:
+    """The prediction, its length checked against the sequence's ``n_frames``."""
+    if n_frames is not None and len(poses_root) != n_frames:
+        raise InputFileError(path, f"{len(poses_root)} frames, the sequence has {n_frames}", "poses_root")
+    return SmplSequence(poses_root, poses_body, trans, betas, gender, frame)
+
+
+def _flat(path: Path, d: dict, key: str, n: int) -> np.ndarray:
+    """``d[key]``, any shape holding ``n`` numbers (HybrIK keeps a batch axis), as checked (n,)."""
+    if key not in d:
+        raise InputFileError(path, "missing", key)
     try:
-        seq = SmplSequence(poses_root, poses_body, trans, betas, gender, frame)
-    except ValueError as exc:
-        raise InputFileError(path, str(exc)) from None
-    if not seq.finite():
-        raise InputFileError(path, "non-finite SMPL parameters")
-    if n_frames is not None and seq.n_frames != n_frames:
-        raise InputFileError(path, f"{seq.n_frames} frames, the sequence has {n_frames}")
-    return seq
+        value = np.asarray(d[key], dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputFileError(path, "not a numeric array", key) from None
+    return checked_array(path, {key: value}, key, (n,))
+
+
+def read_hybrik_frame(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One HybrIK frame pickle (restricted unpickling): its 24 rotation matrices (24, 3, 3),
+    checked orthonormal with a positive determinant, β (10,) and translation (3,) [m]."""
+    path = Path(path)
+    d = read_restricted_pickle(path)
+    if not isinstance(d, dict):
+        raise InputFileError(path, f"not a HybrIK frame (a {type(d).__name__}, expected a dict)")
+    R = _flat(path, d, "pred_theta_mats", 24 * 9).reshape(24, 3, 3)
+    gap = np.abs(np.einsum("jki,jkl->jil", R, R) - np.eye(3)).max()
+    if gap > ORTHONORMAL_TOL or (np.linalg.det(R) <= 0).any():
+        raise InputFileError(path, f"not rotation matrices (|RᵀR - I| up to {gap:.3g}, or a reflection)",
+                             "pred_theta_mats")
+    betas, trans = _flat(path, d, "pred_shape", 10), _flat(path, d, "transl", 3)
+    _human(path, betas, trans, ("pred_shape", "transl"))
+    return R, betas, trans
 
 
 def read_hybrik(folder: str | os.PathLike, n_frames: int | None = None) -> SmplSequence:
-    """Read a ``hybrIK-out`` folder of per-frame pickles (restricted unpickling)."""
+    """Read a ``hybrIK-out`` folder of per-frame pickles (:func:`read_hybrik_frame`)."""
     folder = Path(folder)
     files = sorted(folder.glob("*.pkl"))
     if not files:
         raise InputFileError(folder, "no HybrIK *.pkl files")
-    rots, betas, trans = [], [], []
-    for f in files:
-        d = read_restricted_pickle(f)
-        try:
-            rots.append(np.asarray(d["pred_theta_mats"], np.float64).reshape(24, 3, 3))
-            betas.append(np.asarray(d["pred_shape"], np.float64).reshape(10))
-            trans.append(np.asarray(d["transl"], np.float64).reshape(3))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputFileError(f, f"not a HybrIK frame ({type(exc).__name__}: {exc})") from None
+    rots, betas, trans = zip(*(read_hybrik_frame(f) for f in files))
     aa = matrix_to_aa(np.stack(rots)).reshape(len(files), 72)
     return _checked(folder, aa[:, :3], aa[:, 3:], np.stack(trans), np.stack(betas), "neutral", "camera", n_frames)
 

@@ -12,18 +12,28 @@ import numpy as np
 from emdb_core.help_text import plain
 from emdb_core.ingest import layout
 from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.errors import InputFileError, one_line_errors
 from emdb_core.io.images import read_mask, write_image
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.record3d import R3DReader
 
 
 def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
-    """RGB | depth | mask panel (H, 3W, 3) of ``frame``; keypoints drawn, GT kp2d as circles."""
+    """RGB | depth | mask panel (H, 3W, 3) of ``frame``; keypoints drawn, GT kp2d as circles.
+    Raises :class:`InputFileError` for a missing folder or a frame the recording does not hold."""
+    if not seq_dir.is_dir():
+        raise InputFileError(seq_dir, "sequence folder not found")
     r3d = R3DReader(seq_dir / layout.PHONE_R3D)
+    if not 0 <= frame < r3d.n_frames:
+        raise InputFileError(seq_dir / layout.PHONE_R3D, f"no frame {frame}: the recording has {r3d.n_frames} "
+                                                         f"(0-{r3d.n_frames - 1})", "frame")
     rgb = r3d.rgb(frame).copy()
     H, W = rgb.shape[:2]
     if gt_pkl is not None:
-        for x, y in read_emdb_pickle(gt_pkl)["kp2d"][frame]:
+        kp2d = read_emdb_pickle(gt_pkl)["kp2d"]
+        if frame >= len(kp2d):
+            raise InputFileError(gt_pkl, f"no frame {frame}: the pickle has {len(kp2d)}", "kp2d")
+        for x, y in kp2d[frame]:
             cv2.circle(rgb, (int(round(x)), int(round(y))), 3, (255, 255, 0), 1, cv2.LINE_AA)
     for person in read_openpose_frame(seq_dir / layout.KEYPOINTS_DIR / frame_name(frame)):
         for x, y, c in person:
@@ -44,7 +54,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--frame", type=int, default=60, help="frame index")
     ap.add_argument("--out", type=Path, required=True, help="PNG to write")
     a = ap.parse_args(argv)
-    write_image(a.out, preview_frame(a.sequence, a.gt, a.frame))
+    with one_line_errors("emdb-render-frame"):
+        write_image(a.out, preview_frame(a.sequence, a.gt, a.frame))
     print(a.out)
 
 

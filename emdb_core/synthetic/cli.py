@@ -8,7 +8,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from emdb_core.help_text import plain
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.errors import one_line_errors
 from emdb_core.synthetic.motion import ACTIVITIES
 from emdb_core.synthetic.profiles import PROFILES
 from emdb_core.synthetic.simulate import SimConfig, simulate
@@ -81,11 +81,9 @@ def main(argv: list[str] | None = None) -> None:
         motions=a.motion,
         overrides=dict(a.set),
     )
-    try:
+    with one_line_errors("emdb-simulate", ValueError):
         _ = cfg.noise  # validate profile, overrides and motion files before writing anything
         plan = cfg.plan()
-    except (ValueError, InputFileError) as exc:
-        ap.exit(2, f"emdb-simulate: error: {exc}\n")
     total = 1 + sum(1 + len(p.sequences) for p in plan)
     with tqdm(total=total, desc="simulating", unit="unit") as bar:
         for done in simulate(cfg):

@@ -32,8 +32,9 @@ from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import rest_pelvis
 from emdb_core.geometry.camera import reroot
 from emdb_core.geometry.rotations import aa_to_matrix
+from emdb_core.io.artefacts import load_npz
 from emdb_core.io.emdb_pickle import read_emdb_pickle
-from emdb_core.io.errors import InputFileError
+from emdb_core.io.errors import InputFileError, checked_array
 from emdb_core.synthetic.motion import (
     ACTIVITIES,
     BLEND_S,
@@ -124,22 +125,6 @@ def motion_files(paths: list[Path]) -> list[Path]:
     return out
 
 
-def _array(path: Path, data: dict, key: str, shape: tuple) -> np.ndarray:
-    """``data[key]`` as float64, checked against ``shape`` (None: any length) and for NaN/inf."""
-    if key not in data:
-        raise InputFileError(path, "missing", field=key)
-    try:
-        x = np.asarray(data[key], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputFileError(path, "not a numeric array", field=key) from None
-    if x.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, x.shape)):
-        raise InputFileError(path, f"shape {x.shape}, expected {tuple('T' if s is None else s for s in shape)}",
-                             field=key)
-    if not np.isfinite(x).all():
-        raise InputFileError(path, "contains NaN or inf", field=key)
-    return x
-
-
 def _gender(path: Path, value: object) -> str:
     g = value.item() if isinstance(value, np.ndarray) and value.ndim == 0 else value
     g = g.decode() if isinstance(g, bytes) else g
@@ -162,7 +147,7 @@ def _betas(path: Path, data: dict) -> np.ndarray:
 
 
 def _from_amass(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, str, float]:
-    poses = _array(path, data, "poses", (None, None))
+    poses = checked_array(path, data, "poses", (None, None))
     if poses.shape[1] == 156:
         hands = poses[:, 66:].reshape(-1, 2, 15, 3)[:, :, SMPLH_MIDDLE1]
         poses = np.concatenate([poses[:, :66].reshape(-1, 22, 3), hands], axis=1)
@@ -170,8 +155,8 @@ def _from_amass(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray, np.ndar
         poses = poses.reshape(-1, 24, 3)
     else:
         raise InputFileError(path, f"shape {poses.shape}, expected (T, 156) SMPL-H or (T, 72) SMPL", field="poses")
-    trans = _array(path, data, "trans", (len(poses), 3))
-    fps = _array(path, data, "mocap_framerate", ())
+    trans = checked_array(path, data, "trans", (len(poses), 3))
+    fps = checked_array(path, data, "mocap_framerate", ())
     if not 1.0 <= float(fps) <= 1000.0:
         raise InputFileError(path, f"{float(fps)} Hz is out of range (1-1000)", field="mocap_framerate")
     if "gender" not in data:
@@ -183,9 +168,9 @@ def _from_emdb(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray, np.ndarr
     smpl = data["smpl"]
     if not isinstance(smpl, dict):
         raise InputFileError(path, "expected a dict", field="smpl")
-    root = _array(path, smpl, "poses_root", (None, 3))
-    body = _array(path, smpl, "poses_body", (len(root), 69))
-    trans = _array(path, smpl, "trans", (len(root), 3))
+    root = checked_array(path, smpl, "poses_root", (None, 3))
+    body = checked_array(path, smpl, "poses_body", (len(root), 69))
+    trans = checked_array(path, smpl, "trans", (len(root), 3))
     if "gender" not in data:
         raise InputFileError(path, "missing", field="gender")
     poses = np.concatenate([root[:, None], body.reshape(-1, 23, 3)], axis=1)
@@ -198,11 +183,7 @@ def read_motion(path: str | Path) -> RecordedMotion:
     gender."""
     path = Path(path)
     if path.suffix == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except Exception as exc:  # noqa: BLE001 - numpy's zip and format readers fail in many ways on a bad file
-            raise InputFileError(path, f"cannot read .npz ({type(exc).__name__}: {exc})") from None
+        data = load_npz(path)
     elif path.suffix == ".pkl":
         data = read_emdb_pickle(path)
     else:
