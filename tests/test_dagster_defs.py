@@ -150,3 +150,19 @@ def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys)
     assert "unknown level stage9" in refusal(raw, tmp_path / "out", "stage9")
     monkeypatch.setenv("EMDB_SMPL_DIR", str(tmp_path))  # no SMPL files there
     assert "smpl.is.tue.mpg.de" in refusal(raw, tmp_path / "out")
+
+
+def test_dg_and_the_workspace_name_one_code_location():
+    """``dg dev`` (pyproject's [tool.dg.project]) and ``scripts/ui.sh`` (workspace.yaml) load the
+    same location under the same name, so the daemon's sensor and schedule state is one."""
+    import tomllib
+
+    import yaml
+    from dagster_dg_core.context import DgContext
+
+    repo = Path(__file__).resolve().parents[1]
+    workspace = yaml.safe_load((repo / "workspace.yaml").read_text())["load_from"][0]["python_module"]
+    dg_context = DgContext.for_project_environment(repo, {})
+    project = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["dg"]["project"]
+    assert dg_context.code_location_name == workspace["location_name"] == "emdb_pipeline"
+    assert project["code_location_target_module"] == workspace["module_name"]
