@@ -6,6 +6,7 @@ import functools
 import os
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import dagster as dg
 import torch
@@ -107,11 +108,11 @@ class BodyModelResource(dg.ConfigurableResource):
 
 
 class Stage3Resource(dg.ConfigurableResource):
-    """Stage 3 settings: ``preset`` ("cpu", "full" or "tiny"; empty: "full" on a GPU, "cpu" on the CPU)
+    """Stage 3 settings: ``preset`` ("cpu" or "full"; empty: "full" on a GPU, "cpu" on the CPU)
     and overrides of its ``epochs`` and ``chunk_frames`` (0: the preset's). Environment:
     ``EMDB_STAGE3_PRESET``, ``EMDB_STAGE3_EPOCHS``, ``EMDB_STAGE3_CHUNK_FRAMES``."""
 
-    preset: str = os.environ.get("EMDB_STAGE3_PRESET", "")
+    preset: Literal["", "cpu", "full"] = os.environ.get("EMDB_STAGE3_PRESET", "")  # type: ignore[assignment]
     epochs: int = int(os.environ.get("EMDB_STAGE3_EPOCHS", "0"))
     chunk_frames: int = int(os.environ.get("EMDB_STAGE3_CHUNK_FRAMES", "0"))
 

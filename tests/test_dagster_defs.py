@@ -166,3 +166,24 @@ def test_dg_and_the_workspace_name_one_code_location():
     project = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["dg"]["project"]
     assert dg_context.code_location_name == workspace["location_name"] == "emdb_pipeline"
     assert project["code_location_target_module"] == workspace["module_name"]
+
+
+def test_config_fields_with_fixed_values_are_checked_by_the_launchpad():
+    """The launchpad validates a fit's mode, the split evaluation's reference and the stage 3
+    preset against their values (Literal types), as ``dg.validate_run_config`` does."""
+    from typing import get_args
+
+    from emdb_assets.assets.evaluation import SplitEvaluationConfig
+    from emdb_assets.assets.fitting.stages import FitConfig
+    from emdb_assets.definitions import defs
+    from emdb_assets.resources import Stage3Resource
+    from emdb_core.fitting.stage1 import MODES
+    from emdb_core.fitting.stage3.config import PRESETS
+
+    assert set(get_args(FitConfig.model_fields["mode"].annotation)) == set(MODES)
+    assert set(get_args(Stage3Resource.model_fields["preset"].annotation)) == {"", *PRESETS}
+    assert set(get_args(SplitEvaluationConfig.model_fields["reference"].annotation)) == {"release", "ground_truth"}
+    job = defs.resolve_job_def("sequences")
+    assert dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "paper"}}}})
+    with pytest.raises(dg.DagsterInvalidConfigError, match="not in enum type"):
+        dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "quick"}}}})

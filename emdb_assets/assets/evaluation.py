@@ -5,6 +5,7 @@ EMDB2 and each subject's phone-pose accuracy. Results are long Parquet tables
 Markdown files under ``outputs/reports`` and in the materialisation metadata."""
 
 from functools import partial
+from typing import Literal
 
 import dagster as dg
 import numpy as np
@@ -137,7 +138,7 @@ class SplitEvaluationConfig(dg.Config):
     """``reference``: "release" (the published EMDB pickles, as the public evaluation code) or
     "ground_truth" (the studio/simulator truth in the same format)."""
 
-    reference: str = "release"
+    reference: Literal["release", "ground_truth"] = "release"
 
 
 def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
@@ -146,8 +147,6 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
     for our world fits (moved into the phone's cameras for EMDB1) and every external method under
     ``roots.predictions``; the report goes to ``reports/`` and the metadata."""
     model_for = body_model.loader()
-    if config.reference not in ("release", "ground_truth"):
-        raise ValueError(f"reference must be 'release' or 'ground_truth', got {config.reference!r}")
     ref_root = roots.release if config.reference == "release" else roots.ground_truth
     ours = [n for n in FIT_NAMES if n != "stage1_fit" and not (config.reference == "release" and n == RELEASED_FIT)]
 

@@ -5,6 +5,8 @@ manager; the synced streams, the subject's shape and skin-to-sensor offsets and 
 inputs.
 """
 
+from typing import Literal
+
 import dagster as dg
 import numpy as np
 
@@ -35,7 +37,7 @@ class FitConfig(dg.Config):
     ablations are fitted on every sequence or (default) only on the studio (MVS) sequences, the
     only ones whose accuracy Table 1 reports."""
 
-    mode: str = "fast"
+    mode: Literal["fast", "paper"] = "fast"
     max_points: int = DEPTH_POINTS
     ablations_outside_studio: bool = False
 
