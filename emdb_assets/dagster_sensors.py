@@ -4,7 +4,7 @@ that appear under the raw root; run the run plan in the daemon."""
 import dagster as dg
 
 from emdb_assets.jobs import LEVELS, OBSERVATIONS
-from emdb_assets.partitions import discovered, register
+from emdb_assets.partitions import discovered, sequence_partitions, subject_partitions, unregistered
 from emdb_assets.planning import PLAN_TAG, PlannedRun, level_runs, partition_tags, run_config, run_tags
 from emdb_assets.resources import CaptureRoots
 
@@ -12,15 +12,18 @@ SENSOR = "run_plan_sensor"
 
 
 @dg.sensor(minimum_interval_seconds=60, default_status=dg.DefaultSensorStatus.RUNNING)
-def raw_data_sensor(context: dg.SensorEvaluationContext, roots: CaptureRoots) -> dg.SkipReason:
-    """Adds a partition for every new subject and sequence folder of the raw root; folders whose
-    names are not valid keys are reported, not registered."""
-    subjects, sequences = register(context.instance, roots.raw)
+def raw_data_sensor(context: dg.SensorEvaluationContext, roots: CaptureRoots) -> dg.SensorResult:
+    """Requests a partition for every new subject and sequence folder of the raw root, so each tick
+    records what it added; folders whose names are not valid keys are reported, not registered."""
+    subjects, sequences = unregistered(context.instance, roots.raw)
     rejected = discovered(roots.raw)[2]
     if rejected:
         context.log.warning(f"not registered, names outside the key patterns: {rejected}")
-    return dg.SkipReason(f"registered {len(subjects)} new subjects and {len(sequences)} new sequences"
-                         + (f"; rejected {rejected}" if rejected else ""))
+    requests = [definition.build_add_request(keys) for definition, keys in
+                ((subject_partitions, subjects), (sequence_partitions, sequences)) if keys]
+    if requests:
+        return dg.SensorResult(dynamic_partitions_requests=requests)
+    return dg.SensorResult(skip_reason="no new subjects or sequences" + (f"; rejected {rejected}" if rejected else ""))
 
 
 IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,

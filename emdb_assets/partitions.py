@@ -61,17 +61,20 @@ def discovered(raw_root: Path) -> tuple[list[str], list[str], list[str]]:
     return sorted({s for s, _ in keys}), [k for _, k in keys], rejected
 
 
+def unregistered(instance: dg.DagsterInstance, raw_root: Path) -> tuple[list[str], list[str]]:
+    """The subject and sequence keys found under ``raw_root`` that the instance lacks."""
+    subjects, sequences, _ = discovered(raw_root)
+    return tuple([k for k in keys if k not in set(instance.get_dynamic_partitions(definition.name))]
+                 for definition, keys in ((subject_partitions, subjects), (sequence_partitions, sequences)))
+
+
 def register(instance: dg.DagsterInstance, raw_root: Path) -> tuple[list[str], list[str]]:
     """Add the partitions found under ``raw_root`` that the instance lacks; returns the new keys."""
-    subjects, sequences, _ = discovered(raw_root)
-    new = []
-    for definition, keys in ((subject_partitions, subjects), (sequence_partitions, sequences)):
-        have = set(instance.get_dynamic_partitions(definition.name))
-        add = [k for k in keys if k not in have]
+    subjects, sequences = unregistered(instance, raw_root)
+    for definition, add in ((subject_partitions, subjects), (sequence_partitions, sequences)):
         if add:
             instance.add_dynamic_partitions(definition.name, add)
-        new.append(add)
-    return new[0], new[1]
+    return subjects, sequences
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -60,7 +60,11 @@ def test_raw_folders_with_bad_names_are_reported_not_registered(tmp_path):
         ["P 1/00_walk", "P0/seq.01", "P0/seq00_walk", "S3/00_run"],
     )
     instance = dg.DagsterInstance.ephemeral()
+    roots = {"roots": CaptureRoots(raw_root=str(tmp_path))}
+    tick = raw_data_sensor(dg.build_sensor_context(instance=instance, resources=roots))  # the tick records its adds
+    assert {(r.partitions_def_name, tuple(r.partition_keys)) for r in tick.dynamic_partitions_requests} == {
+        ("subject", ("P0", "P2")), ("sequence", ("P0_00_walk", "P2_00_run"))}
     assert register(instance, tmp_path) == (["P0", "P2"], ["P0_00_walk", "P2_00_run"])
-    context = dg.build_sensor_context(instance=instance, resources={"roots": CaptureRoots(raw_root=str(tmp_path))})
-    reason = raw_data_sensor(context)
-    assert "rejected ['P 1/00_walk', 'P0/seq.01', 'P0/seq00_walk', 'S3/00_run']" in reason.skip_message
+    tick = raw_data_sensor(dg.build_sensor_context(instance=instance, resources=roots))
+    assert not tick.dynamic_partitions_requests
+    assert "rejected ['P 1/00_walk', 'P0/seq.01', 'P0/seq00_walk', 'S3/00_run']" in tick.skip_reason.skip_message
