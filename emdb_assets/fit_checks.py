@@ -16,6 +16,7 @@ from collections.abc import Callable
 import dagster as dg
 import numpy as np
 
+from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
@@ -49,9 +50,11 @@ SILHOUETTE_TOLERANCE = 0.01
 
 
 def fit_check_specs(name: str, world: bool, extra: tuple[str, ...] = ()) -> list[dg.AssetCheckSpec]:
-    """The checks of fit asset ``name`` (the depth check for world-frame fits; ``extra`` ones)."""
+    """The checks of fit asset ``name`` (the depth check for world-frame fits; ``extra`` ones), per
+    sequence: each partition's result is its own in the UI and the instance."""
     names = [FINITE, JOINTS, *([DEPTH] if world else []), *extra, STUDIO]
-    return [dg.AssetCheckSpec(n, asset=name, blocking=n != STUDIO, description=DESCRIPTIONS[n]) for n in names]
+    return [dg.AssetCheckSpec(n, asset=name, blocking=n != STUDIO, description=DESCRIPTIONS[n],
+                              partitions_def=sequence_partitions) for n in names]
 
 
 def _studio(roots: CaptureRoots, key: str, name: str, fit: SmplSequence, model: BodyModel, finite: bool) -> Check:

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from dagster._core.definitions.data_version import StaleStatus
 from dagster._core.definitions.observe import observe
+from dagster._core.storage.asset_check_execution_record import AssetCheckExecutionRecordStatus
 from dagster._utils.test.data_versions import get_stale_status_resolver
 from helpers import run_sim
 
@@ -202,6 +203,13 @@ def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage,
     with pytest.raises(dg.Failure, match=f"{key} is not released.*stage2_fit: finite_and_bounded, near_depth_points"):
         release_gate(instance, key, RELEASE_CHAIN)
     release_gate(instance, keys[0], RELEASE_CHAIN)  # the other sequence's fits passed theirs
+    # the instance holds each partition's own check status, as the UI shows it
+    history = instance.event_log_storage.get_asset_check_execution_history(
+        dg.AssetCheckKey(stage2_fits[0].key, "finite_and_bounded"), limit=20)
+    latest = {}
+    for record in history:  # newest first
+        latest.setdefault(record.partition, record.status)
+    assert latest == {key: AssetCheckExecutionRecordStatus.FAILED, keys[0]: AssetCheckExecutionRecordStatus.SUCCEEDED}
     # A person judges the failures false alarms: accepted, they report as warnings, block nothing,
     # and the materialisation and the release gate name them.
     entries = (f"{key}:stage2_fit:finite_and_bounded,stage2_fit:near_depth_points,"  # this sequence's

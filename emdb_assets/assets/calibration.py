@@ -78,7 +78,8 @@ def cache_key(*parts: str) -> str:
 
 @dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
           deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
-          check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True)])
+          check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True,
+                                         partitions_def=sequence_partitions)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource):
     """β of the sequence's subject, registered to the A-pose scan (3D keypoints, then the two-sided
     surface term). Computed once per subject (``P{k}/cache/subject_shape.npz``, keyed by the
@@ -121,7 +122,8 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
           deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
-          check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True)])
+          check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True,
+                                         partitions_def=sequence_partitions)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                            subject_shape: SubjectShape, em_source_offsets: SourceOffsets):
     """(v_s, Q_s) of the 12 sensors of the sequence's subject from the 3 s calibration sequence;

@@ -30,7 +30,8 @@ MAX_MISSING_SHARE = 0.2
 
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
           automation_condition=EAGER,
-          check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True)])
+          check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True,
+                                         partitions_def=sequence_partitions)])
 def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
     """EM->phone clock offset from the clap and the EM resampled to the video frames."""
     subject, sequence = split_sequence_key(context.partition_key)
