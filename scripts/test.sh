@@ -5,5 +5,5 @@ cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 bash scripts/system-packages.sh
 .venv/bin/ruff check .  # the lint rules in pyproject.toml
-.venv/bin/dg check defs  # Dagster's own check that the definitions load
+VIRTUAL_ENV="$PWD/.venv" .venv/bin/dg check defs  # Dagster's own check that the definitions load (in this venv)
 .venv/bin/python -m pytest -q tests
