@@ -1,14 +1,12 @@
 """``emdb-gallery``: the pictures of the latest materialisations written out as PNG files, for the
 README's gallery: the clap alignment, an overlay of the released fit, the root trajectories against
 the ground truth and the per-frame MPJPE-PA. They are the very images the Dagster UI shows in the
-assets' metadata (decoded from it), so the README shows what the pipeline drew."""
+assets' metadata (copied from the files it names), so the README shows what the pipeline drew."""
 
 from __future__ import annotations
 
 import argparse
-import base64
 import os
-import re
 import sys
 from pathlib import Path
 
@@ -24,7 +22,6 @@ PICTURES = [("clap_alignment.png", "synced_streams", "clap_alignment"),
             ("root_trajectories.png", "sequence_evaluation", "root_trajectory_top_down"),
             ("mpjpe_pa_per_frame.png", "sequence_evaluation", "mpjpe_pa_per_frame"),
             ("stage2_terms_per_frame.png", "stage2_fit", "residuals_per_frame")]
-PNG_MD = re.compile(r"!\[[^\]]*\]\(data:image/png;base64,([A-Za-z0-9+/=]+)\)")
 
 
 def picture(instance: dg.DagsterInstance, asset: str, entry: str, partition: str) -> bytes:
@@ -37,12 +34,14 @@ def picture(instance: dg.DagsterInstance, asset: str, entry: str, partition: str
 
 
 def metadata_png(metadata: dict, entry: str, what: str) -> bytes:
-    """The PNG bytes of metadata ``entry`` (an inline Markdown image) of ``what``."""
+    """The PNG bytes of the picture file that metadata ``entry`` of ``what`` names
+    (:class:`emdb_assets.metadata.Pictures`)."""
     value = metadata.get(entry)
-    found = PNG_MD.search(str(value.value)) if value is not None else None
-    if found is None:
-        raise LookupError(f"{what}: metadata entry '{entry}' holds no PNG")
-    return base64.b64decode(found.group(1))
+    path = Path(value.value) if isinstance(value, dg.PathMetadataValue) else None
+    if path is None or not path.is_file():
+        raise LookupError(f"{what}: metadata entry '{entry}' names no picture file"
+                          + (f" ({path} is gone)" if path is not None else ""))
+    return path.read_bytes()
 
 
 def write_gallery(instance: dg.DagsterInstance, partition: str, out: Path) -> list[Path]:

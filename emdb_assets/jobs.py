@@ -24,6 +24,7 @@ import dagster as dg
 from emdb_assets.assets import ASSETS
 from emdb_assets.assets.raw import (
     body_model_files,
+    method_predictions,
     raw_ground_truth,
     raw_phone_tag,
     raw_rig_recording,
@@ -71,16 +72,16 @@ LEVELS = (
     _level("dataset", _dataset, None, "The release's index and statistics and the evaluations on EMDB1/EMDB2."),
 )
 
-REPORTS = ["accuracy_report", "baseline_evaluation", "global_evaluation", "dataset_statistics"]
+SPLIT_EVALUATIONS = ["baseline_evaluation", "global_evaluation"]
 OBSERVE = "Observe the {}: a changed file or another EMDB_SMPL_DIR shows as a new data version, and exactly " \
           "what depends on it as stale. emdb-run runs it first."
 
 # a job holds one partitioning (plus unpartitioned assets): the subject-level source has its own
 observe_sources_job = dg.define_asset_job(
     "observe_sources", executor_def=dg.in_process_executor,  # hashing files: a step process costs more
-    description=OBSERVE.format("body model, the rig and every sequence's raw files"),
+    description=OBSERVE.format("body model, the rig, every sequence's raw files and the methods' predictions"),
     selection=dg.AssetSelection.assets(*(s.key for s in (body_model_files, raw_rig_recording, raw_subject_studio,
-                                                         raw_sequence, raw_ground_truth))))
+                                                         raw_sequence, raw_ground_truth, method_predictions))))
 observe_subject_sources_job = dg.define_asset_job(
     "observe_subject_sources", executor_def=dg.in_process_executor,
     description=OBSERVE.format("subjects' phone-with-tag recordings"),
@@ -88,8 +89,8 @@ observe_subject_sources_job = dg.define_asset_job(
 OBSERVATIONS = (observe_sources_job, observe_subject_sources_job)
 
 nightly_reevaluation_job = dg.define_asset_job(
-    "nightly_reevaluation", selection=dg.AssetSelection.assets(*REPORTS),
-    description="Re-run the dataset-level evaluations and statistics (e.g. after new external predictions "
-                "arrived under EMDB_PREDICTIONS_ROOT).")
+    "nightly_reevaluation", selection=dg.AssetSelection.assets(method_predictions.key, *SPLIT_EVALUATIONS),
+    description="Observe the methods' predictions under EMDB_PREDICTIONS_ROOT, then score them on EMDB1 and "
+                "EMDB2 beside our fits (the nightly schedule requests it when the folder changed).")
 
 JOBS = [*(level.job for level in LEVELS), *OBSERVATIONS, nightly_reevaluation_job]

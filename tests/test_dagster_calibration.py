@@ -1,5 +1,6 @@
 import dagster as dg
 import numpy as np
+from helpers import picture
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.sync import synced_streams
@@ -37,7 +38,7 @@ def test_calibration_and_sync_assets(sim, tmp_path):
                             resources=resources, instance=instance)
     assert result.success
     meta = result.get_asset_materialization_events()[0].event_specific_data.materialization.metadata
-    assert meta["clap_alignment"].value.startswith("![clap](data:image/png;base64,")
+    assert picture(meta, "clap_alignment").std() > 0
     raw_frames = read_openpose_folder(sim.out / "P0" / "01_jog_circle" / "keypoints", 150)
     assert meta["keypoint_frames_with_several_people"].value == sum(len(people) > 1 for people in raw_frames)
     streams = read_arrays(tmp_path / "P0" / "01_jog_circle" / "synced_streams.npz")

@@ -5,12 +5,17 @@ import sys
 from pathlib import Path
 
 import dagster as dg
+import numpy as np
 import pytest
+from dagster._core.definitions.observe import observe
 
 from emdb_assets.assets.fitting.refinement import chosen_refinement
 from emdb_assets.assets.ingest import demo_frame_preview, raw_capture_inventory
+from emdb_assets.assets.raw import method_predictions, predictions_version
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.resources import CaptureRoots
+from emdb_core.body.sequence import SmplSequence
+from emdb_core.evaluation.predictions import prediction_path, write_prediction
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -40,13 +45,37 @@ def test_code_location_levels_versions_and_schedule():
     assert level["em_source_offsets"] is None and level["accuracy_report"] is None and level["emdb_release"] is None
     assert level["subject_shape"] == sequence_partitions == level["stage2_fit"] == level["release_sequence"]
     assert level["phone_pose_accuracy"] == subject_partitions
+
+
+def test_the_nightly_schedule_runs_only_when_new_predictions_arrived(tmp_path):
+    """Ticks: new predictions before any release (skipped, says why); after the release (a run that
+    observes and scores them); the same folder again once observed (skipped); a method added (a new run)."""
+    from emdb_assets.definitions import defs
+
     job = defs.resolve_job_def("nightly_reevaluation")
     assert {k.to_user_string() for k in job.asset_layer.selected_asset_keys} == {
-        "accuracy_report", "baseline_evaluation", "global_evaluation", "dataset_statistics"}
+        "method_predictions", "baseline_evaluation", "global_evaluation"}
     schedule = defs.resolve_schedule_def("nightly_reevaluation")
     assert schedule.cron_schedule == "0 3 * * *" and schedule.default_status == dg.DefaultScheduleStatus.STOPPED
-    with dg.build_schedule_context() as context:
-        assert len(schedule.evaluate_tick(context).run_requests) == 1
+    roots = CaptureRoots(raw_root=str(tmp_path / "raw"), output_root=str(tmp_path / "out"),
+                         predictions_root=str(tmp_path / "predictions"))
+    seq = SmplSequence(np.zeros((4, 3)), np.zeros((4, 69)), np.zeros((4, 3)), np.zeros(10), "male", "camera")
+    write_prediction(prediction_path(roots.predictions, "mine", "P1", "00_walk"), seq)
+    with dg.instance_for_test() as instance:
+        def tick():
+            with dg.build_schedule_context(instance=instance, resources={"roots": roots}) as context:
+                return schedule.evaluate_tick(context)
+
+        assert "no release to score them on yet" in tick().skip_message
+        instance.report_runless_asset_event(dg.AssetMaterialization("emdb_release"))
+        first = tick()
+        assert [r.run_key for r in first.run_requests] == [f"predictions-{predictions_version(roots)}"]
+        # the run's first step: the observation, which the next tick compares with
+        assert observe([method_predictions], instance=instance, resources={"roots": roots}).success
+        assert tick().skip_message.startswith("no new predictions under")
+        write_prediction(prediction_path(roots.predictions, "other", "P1", "00_walk"), seq)
+        again = tick().run_requests
+        assert len(again) == 1 and again[0].run_key not in {r.run_key for r in first.run_requests}
 
 
 @pytest.mark.parametrize(("env", "chosen"), [({}, "temporal"), ({"EMDB_DEVICE": "cuda"}, "stage3"),

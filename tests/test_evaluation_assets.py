@@ -11,11 +11,11 @@ import pickle
 import cv2
 import numpy as np
 import pytest
-from helpers import KEYS, MOVING, STUDIO
+from helpers import KEYS, MOVING, STUDIO, picture, table_column
 
 import emdb_core
 from emdb_assets.assets.evaluation import baseline_evaluation, global_evaluation, phone_pose_accuracy
-from emdb_assets.gallery import PICTURES, metadata_png
+from emdb_assets.gallery import PICTURES
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence, world_to_camera
 from emdb_core.evaluation import metrics as M
@@ -75,7 +75,12 @@ def test_accuracy_report_matches_an_independent_recomputation(sim, fitted, pipel
     assert "23.7 ± 7.5" in s2 and "1 studio sequences, 150 frames" in report
     assert events["accuracy_report", None]["report"].value == report
     meta = events["sequence_evaluation", KEYS[1]]
-    assert meta["root_trajectory_top_down"].value.startswith("![trajectories](data:image/png;base64,")
+    assert picture(meta, "root_trajectory_top_down").std() > 0
+    summary = events["sequence_evaluation", KEYS[0]]["summary"]  # the studio sequence's, typed
+    assert table_column(summary, "fit")[-1] == "ground truth" and {c.name: c.type for c in summary.schema.columns}[
+        "MPJPE-PA [mm]"] == "float"
+    s2 = table_column(summary, "MPJPE-PA [mm]")[table_column(summary, "fit").index("stage2_fit")]
+    assert s2 == pytest.approx(pools["stage2_fit"]["pa"].mean(), rel=1e-6)
 
 
 def test_splits_and_statistics(pipeline):
@@ -221,7 +226,7 @@ def test_metadata_pictures_for_the_gallery(pipeline, fitted, sim):
     images = {}
     for name, asset, entry in PICTURES:
         meta = events.get((asset, key)) or fitted[1][STUDIO][asset]
-        images[name] = cv2.imdecode(np.frombuffer(metadata_png(meta, entry, asset), np.uint8), cv2.IMREAD_COLOR)
+        images[name] = picture(meta, entry)
         assert images[name].shape[0] > 100 and images[name].shape[1] > 150, name
     r3d = R3DReader(sim.out / "P0" / STUDIO / "phone.r3d")
     frame = r3d.rgb(r3d.n_frames // 2)[..., ::-1]

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from helpers import MOVING, STUDIO
+from helpers import MOVING, STUDIO, picture, table_column
 
 from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence
@@ -87,8 +87,12 @@ def test_smoothing_reduces_jitter(evaluated):
 def test_fit_metadata(fitted):
     _, events = fitted
     meta = events[STUDIO]
-    assert meta["stage2_fit"]["residuals_per_frame"].value.startswith("![residuals](data:image/png;base64,")
-    assert {"2d", "pcl", "rec_star", "prior"} <= set(meta["stage2_fit"]["energies"].value.split())
+    assert picture(meta["stage2_fit"], "residuals_per_frame").std() > 0
+    energies = meta["stage2_fit"]["energies"]
+    terms = table_column(energies, "term")
+    assert {"2d", "pcl", "rec_star", "prior"} <= set(terms)
+    # the table's sums add up to the fit's objective
+    assert sum(table_column(energies, "sum")) == pytest.approx(meta["stage2_fit"]["objective"].value, rel=1e-6)
     assert meta["stage2_fit"]["seconds_per_frame"].value > 0 and meta["stage1_fit"]["evaluations"].value > 0
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from helpers import run_sim
+from helpers import picture, run_sim
 
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import sequence_evaluation
@@ -188,9 +188,7 @@ def test_stage3_runs_one_step_per_chunk(refined):
         "stage3_plan_result_frames_00000_00036.npz", "stage3_plan_result_frames_00024_00060.npz"]
     meta = events["stage3_fit"]
     assert meta["chunks"].value == 2 and meta["frames"].value == 60
-    assert (
-        "data:image/png;base64" in meta["rendered_frame"].value and "data:image/png;base64" in meta["loss_curves"].value
-    )
+    assert picture(meta, "rendered_frame").std() > 0 and picture(meta, "loss_curves").std() > 0
     fit = SmplSequence.load(folder / "stage3_fit.npz")
     assert fit.n_frames == 60 and fit.frame == "world" and np.isfinite(fit.poses_body).all()
 

@@ -9,6 +9,7 @@ import json
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 
 from emdb_assets.assets.raw import (
     body_model_files,
@@ -20,7 +21,7 @@ from emdb_assets.automation import EAGER
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.fit_checks import check_outputs, failure_lines
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.metadata import markdown_table
+from emdb_assets.metadata import table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
@@ -55,7 +56,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
                   "median_position_residual_mm": 1000 * offsets.pos_median_m,
                   "median_rotation_residual_deg": offsets.rot_median_deg,
                   "tags_seen_fraction": float(track.seen().mean()),
-                  "t_source_mm": markdown_table(["x", "y", "z"], [list(1000 * offsets.t_source)])},
+                  "t_source_mm": table(pd.DataFrame([1000 * offsets.t_source], columns=["x", "y", "z"]))},
         check_results=[dg.AssetCheckResult(check_name="residuals_plausible", passed=bool(ok), metadata={
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
@@ -113,7 +114,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
     return dg.MaterializeResult(
         value=shape, data_version=input_aware_version(context, raw),
         metadata={"subject": subject, "reused": reused, "gender": gender,
-                  "betas": markdown_table([f"b{i}" for i in range(10)], [list(shape.betas)]),
+                  "betas": table(pd.DataFrame([shape.betas], columns=[f"b{i}" for i in range(len(shape.betas))])),
                   "keypoint_rms_mm": 1000 * shape.keypoint_rms_m, "scan_to_model_mm": 1000 * shape.scan_to_model_m,
                   "model_to_scan_mm": 1000 * shape.model_to_scan_m, "keypoints_used": shape.keypoints_used,
                   **failed},
@@ -150,15 +151,16 @@ def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoot
     skin = SkinOffsets.from_arrays(a)
     ok = (float(np.median(skin.pos_rms_m)) < EM_RESIDUAL_POSITION_M
           and bool(np.all(skin.n_frames >= MIN_CALIBRATION_FRAMES)))
-    rows = [[n, 1000 * float(np.linalg.norm(v)), 1000 * float(r), float(d), int(k)]
-            for n, v, r, d, k in zip(skin.sensor_names, skin.v, skin.pos_rms_m, skin.rot_rms_deg, skin.n_frames)]
+    offsets = pd.DataFrame({"sensor": skin.sensor_names, "|v| mm": 1000 * np.linalg.norm(skin.v, axis=1),
+                            "pos residual mm": 1000 * skin.pos_rms_m, "rot residual deg": skin.rot_rms_deg,
+                            "frames": skin.n_frames})
     return dg.MaterializeResult(
         value=skin,
         data_version=input_aware_version(context, raw),
         metadata={
             "subject": subject,
             "reused": reused,
-            "offsets": markdown_table(["sensor", "|v| mm", "pos residual mm", "rot residual deg", "frames"], rows),
+            "offsets": table(offsets),
         },
         check_results=[
             dg.AssetCheckResult(

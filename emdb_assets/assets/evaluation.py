@@ -9,15 +9,16 @@ from typing import Literal
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 
 from emdb_assets.assets.fitting.refinement import EVALUATED_FITS, FIT_NAMES
-from emdb_assets.assets.raw import body_model_files, raw_ground_truth, raw_phone_tag
+from emdb_assets.assets.raw import body_model_files, method_predictions, raw_ground_truth, raw_phone_tag
 from emdb_assets.assets.release import RELEASED_FIT, split_members
 from emdb_assets.automation import EAGER
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.metadata import markdown_table, png_md
+from emdb_assets.metadata import Pictures, table
 from emdb_assets.partitions import sequence_partitions, subject_partitions
 from emdb_assets.paths import fit_exists, fit_sequence, location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -49,9 +50,9 @@ SUMMARY_COLUMNS = [("accuracy", "mpjpe_pa_mm", "MPJPE-PA [mm]"), ("accuracy", "m
 SUMMARY_HEADER = ["fit"] + [label for _, _, label in SUMMARY_COLUMNS]
 
 
-def summary_rows(results: Results, methods: list[str]) -> list[list]:
+def summary(results: Results, methods: list[str]) -> pd.DataFrame:
     """Per method: accuracy (both jitter conventions), camera-relative and global headline numbers;
-    then the ground truth's own jitters."""
+    then the ground truth's own jitters (columns :data:`SUMMARY_HEADER`)."""
     means = {key: {k: v[0] for k, v in pooled(r).items()} for key, r in results.items()}
     rows = [[m] + [means.get((protocol, m), {}).get(k, float("nan")) for protocol, k, _ in SUMMARY_COLUMNS]
             for m in methods if ("accuracy", m) in results]
@@ -59,7 +60,7 @@ def summary_rows(results: Results, methods: list[str]) -> list[list]:
         truth = means["accuracy", rows[0][0]]
         rows.append([GROUND_TRUTH] + [truth.get(f"{k}_gt", float("nan")) if k.startswith("jitter") else float("nan")
                                       for _, k, _ in SUMMARY_COLUMNS])
-    return rows
+    return pd.DataFrame(rows, columns=SUMMARY_HEADER)
 
 
 @dg.asset(
@@ -100,12 +101,13 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
     paths = [(ground_xz(reference_sequence(ref)[0]), GROUND_TRUTH)]
     paths += [(ground_xz(fits[name]), name) for name in ("stage2_fit", RELEASED_FIT)
               if name in fits]
+    pictures = Pictures.of_context(roots.outputs, context)
     return dg.MaterializeResult(value=to_table(results), data_version=version, metadata={
         "good_frames": int(good.sum()), "body_model": body_model.describe(),
-        "fits": ", ".join(fits), "summary": markdown_table(SUMMARY_HEADER, summary_rows(results, FIT_NAMES)),
-        "mpjpe_pa_per_frame": png_md(line_plot_png(curves, "MPJPE-PA per good frame", "good frame", "MPJPE-PA [mm]"),
-                                     "MPJPE-PA per frame"),
-        "root_trajectory_top_down": png_md(top_down_png(paths, "root, world x-z"), "trajectories")})
+        "fits": ", ".join(fits), "summary": table(summary(results, FIT_NAMES)),
+        **pictures("mpjpe_pa_per_frame", line_plot_png(curves, "MPJPE-PA per good frame", "good frame",
+                                                       "MPJPE-PA [mm]"), "MPJPE-PA per frame"),
+        **pictures("root_trajectory_top_down", top_down_png(paths, "root, world x-z"), "trajectories")})
 
 
 REPORTS = {FOLDER_KEY: "reports"}
@@ -176,7 +178,8 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
         "skipped": len(skipped), "body_model": body_model.describe(), "markdown": dg.MetadataValue.path(str(report))})
 
 
-@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", body_model_files, *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2",
+          deps=["emdb_release", body_model_files, method_predictions, *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                         body_model: BodyModelResource, emdb1_split: pa.Table) -> dg.MaterializeResult:
@@ -186,7 +189,8 @@ def baseline_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluati
     return _split_evaluation(context, roots, body_model, config, "emdb1", split_members(emdb1_split))
 
 
-@dg.asset(group_name="evaluation", code_version="2", deps=["emdb_release", body_model_files, *EVALUATED_FITS],
+@dg.asset(group_name="evaluation", code_version="2",
+          deps=["emdb_release", body_model_files, method_predictions, *EVALUATED_FITS],
           io_manager_key="table_io_manager", metadata=REPORTS)
 def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluationConfig, roots: CaptureRoots,
                       body_model: BodyModelResource, emdb2_split: pa.Table) -> dg.MaterializeResult:
@@ -225,6 +229,7 @@ def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) 
         "position_error_cm": f"{100 * a.pos_err_m.mean():.2f} ± {100 * a.pos_err_m.std():.2f} (paper 1.8 ± 0.9)",
         "rotation_error_deg": f"{a.rot_err_deg.mean():.2f} ± {a.rot_err_deg.std():.2f} (paper 0.4 ± 0.2)",
         "position_error_mean_m": float(a.pos_err_m.mean()), "rotation_error_mean_deg": float(a.rot_err_deg.mean()),
-        "tracks_top_down": png_md(top_down_png([(tag_world[:, [0, 2]], GROUND_TRUTH + " (studio's Apriltag)"),
-                                                (phone_world[:, [0, 2]], "ARKit, aligned")],
-                                               "phone, studio x-z"), "phone tracks")})
+        **Pictures.of_context(roots.outputs, context)(
+            "tracks_top_down", top_down_png([(tag_world[:, [0, 2]], GROUND_TRUTH + " (studio's Apriltag)"),
+                                             (phone_world[:, [0, 2]], "ARKit, aligned")], "phone, studio x-z"),
+            "phone tracks")})

@@ -4,8 +4,9 @@
 import json
 
 import dagster as dg
+import pandas as pd
 
-from emdb_assets.metadata import markdown_table, png_md
+from emdb_assets.metadata import THUMBNAIL, table, thumbnail
 from emdb_assets.resources import CaptureRoots
 from emdb_core.atomic import atomic_write_json
 from emdb_core.ingest.inventory import inventory
@@ -24,7 +25,7 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
     return dg.MaterializeResult(metadata={
         "sequences": len(rows),
         "frames": sum(r["n_frames"] for r in rows),
-        "inventory": markdown_table(list(rows[0]) if rows else [], [list(r.values()) for r in rows]),
+        "inventory": table(pd.DataFrame(rows)),
         "path": dg.MetadataValue.path(str(roots.outputs / INVENTORY_FILE)),
     })
 
@@ -44,5 +45,5 @@ def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots) -
     context.log.info(f"preview written to {out}")
     return dg.MaterializeResult(metadata={
         "preview": dg.MetadataValue.path(str(out)),
-        "image": png_md(out.read_bytes(), "preview"),
+        "preview" + THUMBNAIL: thumbnail(out.read_bytes(), "preview"),
     })

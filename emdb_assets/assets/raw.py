@@ -23,6 +23,20 @@ def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
     return "-".join(parts + [file_sha256(roots.raw / subject / layout.SUBJECT_JSON)[:16]])
 
 
+def predictions_version(roots: CaptureRoots) -> str:
+    """The content fingerprint of the external methods' predictions folder ("none" while there is none)."""
+    return roots.fingerprint(roots.predictions) if roots.predictions.is_dir() else "none"
+
+
+@dg.observable_source_asset(group_name="raw")
+def method_predictions(roots: CaptureRoots) -> dg.DataVersion:
+    """External methods' predictions under ``EMDB_PREDICTIONS_ROOT`` (project ``.npz`` or HybrIK's
+    layout, :mod:`emdb_core.evaluation.predictions`), which the EMDB1/EMDB2 evaluations score beside
+    our fits: a method dropped into the folder shows as a new data version, and the evaluations as
+    stale. The nightly schedule observes it (:mod:`emdb_assets.schedules`)."""
+    return dg.DataVersion(predictions_version(roots))
+
+
 @dg.observable_source_asset(group_name="raw")
 def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
     """The body model's files: real SMPL from ``EMDB_SMPL_DIR``, else the embedded procedural model.

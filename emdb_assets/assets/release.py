@@ -11,13 +11,14 @@ import json
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 
 from emdb_assets.assets.fitting.refinement import PRESET_KEY, REFINEMENT, REFINEMENT_ASSETS, emp_fit
 from emdb_assets.assets.raw import body_model_files
 from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import FOLDER_KEY
-from emdb_assets.metadata import markdown_table, overlay_md, png_md
+from emdb_assets.metadata import Pictures, overlay_png, table
 from emdb_assets.partitions import sequence_keys, sequence_partitions
 from emdb_assets.paths import location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -86,13 +87,13 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
     rows = choose_splits(features, cfg)
     header = ["name", "location", "difficulty", "pose_spread_rad", "occlusion", "local_speed_m_s", "root_path_m",
               "camera_path_m", "emdb1", "emdb2"]
-    table = markdown_table(header, [[r[h] for h in header] for r in rows])
+    criteria = table(pd.DataFrame(rows, columns=header))
     schema = pa.Table.from_pylist(rows).schema if rows else pa.schema([("name", pa.string())])
     for split in SPLITS:
         members = [r for r in rows if r[split]]
         yield dg.Output(pa.Table.from_pylist(members, schema=schema), output_name=f"{split}_split", metadata={
             "sequences": len(members), "frames": sum(r["n_frames"] for r in members),
-            "members": ", ".join(r["name"] for r in members) or "none", "criteria": table})
+            "members": ", ".join(r["name"] for r in members) or "none", "criteria": criteria})
 
 
 @dg.asset(group_name="release", code_version="5", partitions_def=sequence_partitions,
@@ -134,7 +135,8 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
         PROVENANCE_KEY: dg.MetadataValue.json(provenance),
         "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
         **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
-        "middle_frame": overlay_md(p["raw"], model, seq.poses_root, seq.poses_body, seq.trans, seq.betas, mid)})
+        **Pictures.of_context(roots.outputs, context)(
+            "middle_frame", *overlay_png(p["raw"], model, seq.poses_root, seq.poses_body, seq.trans, seq.betas, mid))})
 
 
 def kp2d_reprojection_px(data: dict, model_for) -> float:
@@ -202,7 +204,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
         metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),
                   **{f"{s}_sequences": len(v) for s, v in splits.items()},
                   **{f"{s}_frames": sum(r["n_frames"] for r in v) for s, v in splits.items()},
-                  "index": markdown_table(list(index[0]) if index else [], [list(r.values()) for r in index]),
+                  "index": table(pd.DataFrame(index)),
                   "body_model": body_model.version(), "path": dg.MetadataValue.path(str(roots.release))},
         check_results=[dg.AssetCheckResult(check_name="kp2d_match_reprojected_joints", passed=worst < KP2D_MATCH_PX,
                                            metadata={"max_error_px": worst, "bound_px": KP2D_MATCH_PX}),
@@ -229,5 +231,6 @@ def dataset_statistics(context: dg.AssetExecutionContext, roots: CaptureRoots) -
                          "length [s]")
     return dg.MaterializeResult(metadata={
         "statistics": dg.MetadataValue.md(md), "subjects": stats["subjects"], "sequences": stats["sequences"],
-        "minutes": stats["minutes"], "sequence_length_histogram": png_md(hist, "sequence lengths"),
+        "minutes": stats["minutes"],
+        **Pictures.of_context(roots.outputs, context)("sequence_length_histogram", hist, "sequence lengths"),
         "path": dg.MetadataValue.path(str(roots.reports / "dataset_statistics.md"))})

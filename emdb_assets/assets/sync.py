@@ -6,7 +6,7 @@ import dagster as dg
 from emdb_assets.assets.raw import raw_sequence
 from emdb_assets.automation import EAGER
 from emdb_assets.data_versions import input_aware_version
-from emdb_assets.metadata import png_md
+from emdb_assets.metadata import Pictures
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import CaptureRoots
 from emdb_core.ingest.layout import split_sequence_key
@@ -47,6 +47,6 @@ def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):
                   "keypoint_frames_with_several_people": streams.keypoints.choices,
                   "keypoint_frames_without_detection": streams.keypoints.empty,
                   "frames": len(streams.em.frame_times_s),
-                  "clap_alignment": png_md(clap_png(streams), "clap")},
+                  **Pictures.of_context(roots.outputs, context)("clap_alignment", clap_png(streams), "clap")},
         check_results=[dg.AssetCheckResult(check_name="clap_and_packets", passed=bool(ok), metadata={
             "clap_confidence": streams.sync.confidence, "missing_fraction": missing})])

@@ -18,6 +18,7 @@ from collections.abc import Mapping
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 
 from emdb_assets.assets.fitting.stages import (
     FIT_ASSETS,
@@ -37,7 +38,7 @@ from emdb_assets.fit_checks import (
     fit_checks,
     silhouette_check,
 )
-from emdb_assets.metadata import markdown_table, png_md
+from emdb_assets.metadata import Pictures, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
@@ -107,10 +108,12 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     ious = {k: np.concatenate([getattr(r, k) for r in results]) for k in IOU_KINDS}
     value = {**fit.arrays(), "iou_frames": np.concatenate([r.eval_frames for r in results]), **ious}
     preview = results[len(results) // 2]
-    rows = [[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
-            zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))]
+    iou = pd.DataFrame([[name, float(ious[k].mean()), float(ious[k].min())] for k, name in
+                        zip(IOU_KINDS, ("stage 2 mesh", "stage 3 mesh", "stage 3 rendered human"))],
+                       columns=["silhouette vs person mask", "mean IoU", "min IoU"])
     model = body_model.load(fit.gender)
     key = context.partition_key
+    pictures = Pictures.of(roots.outputs, NAME, key)
     checks = fit_checks(roots, key, NAME, fit, "stage3", model,
                         extra={SILHOUETTE: silhouette_check(ious["iou_stage2"], ious["iou_mesh"])})
     check_results, failed = check_outputs(NAME, checks, lambda check: roots.accepts(key, NAME, check))
@@ -118,11 +121,10 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
         context.log.error(line)
     yield dg.Output(value, output_name="result", metadata={
         "frames": fit.n_frames, "chunks": len(results), PRESET_KEY: stage3.describe(body_model.device),
-        "body_model": model.describe(), **failed, **fit_pictures(roots, context.partition_key, fit, model),
-        "silhouette_iou": markdown_table(["silhouette vs person mask", "mean IoU", "min IoU"], rows),
-        "loss_curves": png_md(_curves_png(results), "E_S3 per epoch"),
-        "rendered_frame": png_md(encode_image(preview.preview),
-                                 f"frame {preview.preview_frame}: input, human, background, composite"),
+        "body_model": model.describe(), **failed, **fit_pictures(roots, key, fit, model, pictures),
+        "silhouette_iou": table(iou), **pictures("loss_curves", _curves_png(results), "E_S3 per epoch"),
+        **pictures("rendered_frame", encode_image(preview.preview),
+                   f"frame {preview.preview_frame}: input, human, background, composite"),
         "seconds": float(sum(r.fit.stats.get("seconds", 0.0) for r in results)),
         **{f"final_{k}": float(np.mean([r.curves[k][-1] for r in results])) for k in TERMS}})
     yield from check_results
@@ -153,7 +155,8 @@ def temporal_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: Ca
     fit = refine_in_time(BodySensors(model), inputs, stage1_fit, stage2_fit, log=context.log.info)
     moved = np.linalg.norm(fit.trans - stage2_fit.trans, axis=1)
     return checked_fit(context, roots, fit, "stage2", model, {
-        **fit_metadata(fit, "temporal refinement"), "max_translation_change_mm": 1000 * float(moved.max())},
+        **fit_metadata(fit, "temporal refinement", Pictures.of_context(roots.outputs, context)),
+        "max_translation_change_mm": 1000 * float(moved.max())},
         (inputs.points_world, inputs.n_points))
 
 

@@ -9,12 +9,13 @@ from typing import Literal
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 
 from emdb_assets.assets.raw import body_model_files
 from emdb_assets.automation import EAGER
 from emdb_assets.fit_checks import check_outputs, failure_lines, fit_check_specs, fit_checks
 from emdb_assets.io_managers import artefact_path
-from emdb_assets.metadata import markdown_table, overlay_md, png_md
+from emdb_assets.metadata import Pictures, overlay_png, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import location, sequence_paths
 from emdb_assets.resources import BodyModelResource, CaptureRoots
@@ -42,17 +43,17 @@ class FitConfig(dg.Config):
     ablations_outside_studio: bool = False
 
 
-def fit_metadata(fit: SmplSequence, title: str) -> dict:
+def fit_metadata(fit: SmplSequence, title: str, pictures: Pictures) -> dict:
     """Energies per term, solver facts and a plot of the per-frame terms (fits with energies)."""
-    rows = [[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()]
+    energies = pd.DataFrame([[k, float(v.sum()), float(v.mean()), float(v.max())] for k, v in fit.energies.items()],
+                            columns=["term", "sum", "mean per frame", "max"])
     frames = np.arange(fit.n_frames)
     series = [(frames, v, k) for k, v in fit.energies.items() if np.ptp(v) > 0]
-    meta = {"frames": fit.n_frames, "objective": fit.objective,
-            "energies": markdown_table(["term", "sum", "mean per frame", "max"], rows),
+    meta = {"frames": fit.n_frames, "objective": fit.objective, "energies": table(energies),
             **{k: float(v) for k, v in fit.stats.items()}}
     if series:
-        meta["residuals_per_frame"] = png_md(line_plot_png(series, f"{title}: weighted terms per frame", "frame",
-                                                           "weighted energy", log_y=True), "residuals")
+        meta |= pictures("residuals_per_frame", line_plot_png(series, f"{title}: weighted terms per frame", "frame",
+                                                              "weighted energy", log_y=True), "residuals")
     return meta
 
 
@@ -76,7 +77,7 @@ def checked_fit(
         value=fit,
         metadata={
             **metadata,
-            **fit_pictures(roots, context.partition_key, fit, model),
+            **fit_pictures(roots, context.partition_key, fit, model, Pictures.of_context(roots.outputs, context)),
             "body_model": model.describe(),
             **failed,
         },
@@ -95,12 +96,12 @@ def not_fitted(roots: CaptureRoots, key: str, name: str, reason: str) -> dg.Mate
     return dg.MaterializeResult(metadata={"fitted": f"no: {reason}", **failed}, check_results=results)
 
 
-def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyModel) -> dict:
+def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyModel, pictures: Pictures) -> dict:
     """The middle frame's overlay of a finite world-frame fit (an EM-local one has no camera)."""
     if fit.frame != "world" or not fit.finite():
         return {}
-    return {"overlay": overlay_md(sequence_paths(roots, key)["raw"], model, fit.poses_root, fit.poses_body, fit.trans,
-                                  fit.betas)}
+    return pictures("overlay", *overlay_png(sequence_paths(roots, key)["raw"], model, fit.poses_root, fit.poses_body,
+                                            fit.trans, fit.betas))
 
 
 @dg.asset(group_name="fitting", code_version="4", partitions_def=sequence_partitions, deps=[body_model_files],
@@ -114,7 +115,8 @@ def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: Capt
     context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
     model = body_model.load(inputs.gender)
     fit = fit_stage1(BodySensors(model), inputs, Stage1Config(mode=config.mode), context.log.info)
-    return checked_fit(context, roots, fit, "stage1", model, {**fit_metadata(fit, "stage 1"), "mode": config.mode})
+    return checked_fit(context, roots, fit, "stage1", model, {
+        **fit_metadata(fit, "stage 1", Pictures.of_context(roots.outputs, context)), "mode": config.mode})
 
 
 def stage2_asset(variant: str) -> dg.AssetsDefinition:
@@ -146,7 +148,8 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
         model = body_model.load(inputs.gender)
         fit = fit_stage2(BodySensors(model), inputs, stage1_fit, cfg, context.log.info)
         context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
-        return checked_fit(context, roots, fit, "stage2", model, {**fit_metadata(fit, name), "mode": config.mode},
+        return checked_fit(context, roots, fit, "stage2", model, {
+            **fit_metadata(fit, name, Pictures.of_context(roots.outputs, context)), "mode": config.mode},
                            (inputs.points_world, inputs.n_points))
 
     return _stage2
