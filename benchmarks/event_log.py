@@ -3,7 +3,8 @@ instance with each picture kept as a file and an inline thumbnail
 (:class:`emdb_assets.metadata.Pictures`, after) against the full PNG inlined in Markdown (before).
 
 Simulates one subject's studio sequence (it has every asset, the ablations and the evaluation
-included) at a phone resolution, runs ``emdb-run`` on it with a fresh instance, then reads every
+included) at a phone resolution, the rig and studio as small as the tests' capture, runs
+``emdb-run`` on it with a fresh instance, then reads every
 materialisation back: its size as the instance stores it (Dagster's serialisation of the event),
 and the size the same event has with each picture's thumbnail replaced by its full PNG inline, as
 the metadata held it before. Writes ``benchmarks/results/event_log.md``.
@@ -25,8 +26,10 @@ import dagster as dg
 from support.results import REPO, write_results
 from support.runs import EMDB_RUN, fresh_run_env
 
+from emdb_assets.definitions import defs
 from emdb_assets.metadata import THUMBNAIL
-from emdb_core.synthetic.simulate import SimConfig, simulate
+from emdb_assets.partitions import sequence_partitions
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 EMDB_SEQUENCES = 81  # supplementary, Table 5
 PASSES_PER_DAY = 1  # the nightly pass
@@ -52,17 +55,18 @@ def event_sizes(entry: dg.EventLogEntry) -> tuple[int, int, int]:
     return len(dg.serialize_value(entry)), len(dg.serialize_value(inlined)), len(pictures)
 
 
-def measure(instance: dg.DagsterInstance) -> list[tuple[str, bool, int, int, int, int]]:
-    """Per asset: name, partitioned, materialisations, pictures, bytes stored, bytes inlined."""
+def measure(instance: dg.DagsterInstance) -> list[tuple[str, str, int, int, int, int]]:
+    """Per asset: name, partitioning, materialisations, pictures, bytes stored, bytes inlined."""
+    graph = defs.resolve_asset_graph()
     rows = []
     for key in sorted(instance.get_asset_keys(), key=lambda k: k.to_user_string()):
         records = instance.fetch_materializations(dg.AssetRecordsFilter(asset_key=key), limit=10_000).records
         if not records:
             continue
         sizes = [event_sizes(r.event_log_entry) for r in records]
-        partitioned = records[0].event_log_entry.asset_materialization.partition is not None
-        rows.append((key.to_user_string(), partitioned, len(records), sum(s[2] for s in sizes),
-                     sum(s[0] for s in sizes), sum(s[1] for s in sizes)))
+        partitions = graph.get(key).partitions_def
+        rows.append((key.to_user_string(), partitions.name if partitions else "none", len(records),
+                     sum(s[2] for s in sizes), sum(s[0] for s in sizes), sum(s[1] for s in sizes)))
     return rows
 
 
@@ -78,8 +82,8 @@ def main() -> None:
         args.work.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(dir=args.work, prefix="event_log."))
     try:
-        sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", subjects=1, sequences=1,
-                        seconds=args.seconds, resolution=(width, height), seed=0)
+        sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", **{
+            **SMALL_CAPTURE, "subjects": 1, "sequences": 1, "seconds": args.seconds, "width": width, "height": height})
         for _ in simulate(sim):
             pass
         env = fresh_run_env(sim, work / "home", work / "outputs", work / "predictions", {})
@@ -92,21 +96,22 @@ def main() -> None:
         picture_bytes = sum(p.stat().st_size for p in (work / "outputs" / "pictures").rglob("*.png"))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    table = "\n".join(f"| {name} | {'sequence' if part else 'capture'} | {n} | {pics} | {after / 1e3:.1f} | "
-                      f"{before / 1e3:.1f} |" for name, part, n, pics, after, before in rows)
-    seq_after = sum(r[4] for r in rows if r[1])
-    seq_before = sum(r[5] for r in rows if r[1])
-    pictures = sum(r[3] for r in rows if r[1])
+    table = "\n".join(f"| {name} | {part} | {n} | {pics} | {after / 1e3:.1f} | {before / 1e3:.1f} |"
+                      for name, part, n, pics, after, before in rows)
+    per_sequence = [r for r in rows if r[1] == sequence_partitions.name]
+    seq_after, seq_before = sum(r[4] for r in per_sequence), sum(r[5] for r in per_sequence)
+    pictures = sum(r[3] for r in per_sequence)
     write_results(args.out, f"""The Dagster event log's materialisations of one simulated studio sequence \
 ({args.seconds:g} s at {width}×{height}, every asset of `emdb-run`'s default chain, a fresh instance): the bytes \
 each asset's materialisation events take as stored (Dagster's serialisation), now (each picture a PNG file, the \
 metadata its path and an inline JPEG thumbnail of at most 256 px) and before (the full PNG inlined).
 
-| asset | partition | materialisations | pictures | kB now | kB before |
+| asset | partitions | materialisations | pictures | kB now | kB before |
 |---|---|---|---|---|---|
 {table}
 
-Per sequence (the sequence-partitioned assets): {pictures} pictures, {seq_after / 1e3:.0f} kB of event log now \
+Per sequence (the `sequence`-partitioned assets; the `subject` and unpartitioned ones are once per subject and per \
+capture): {pictures} pictures, {seq_after / 1e3:.0f} kB of event log now \
 against {seq_before / 1e3:.0f} kB before ({seq_before / max(seq_after, 1):.1f}×); the picture files themselves \
 take {picture_bytes / 1e3:.0f} kB on disk, outside the instance. A full pass over EMDB's {EMDB_SEQUENCES} \
 sequences at this resolution adds {EMDB_SEQUENCES * seq_after / 1e6:.1f} MB to the event log now against \

@@ -1,10 +1,21 @@
-"""Which assets follow their inputs on their own.
+"""Declarative automation: the one way the daemon keeps the pipeline up to date.
 
-Calibration, sync, the fits, their evaluation and the accuracy report follow their inputs
-whenever Dagster's automation sensor runs: new partitions (registered by ``raw_data_sensor``) and
-updated inputs are materialised. The release, the splits and the split evaluations are published
-by hand (or the nightly schedule)."""
+With the automation sensor on (``emdb_automation``, Automation in the UI), the raw sources and the
+body model are observed every quarter hour (:data:`OBSERVED`: the fingerprint cache makes an
+observation of an EMDB-sized raw root cost seconds, ``benchmarks/results/raw_observation.md``),
+and calibration, sync, the fits, their evaluation and the accuracy report follow their inputs
+(:data:`FOLLOWS_INPUTS`): new partitions (``raw_data_sensor`` registers them), changed raw files or
+body model (a new data version) and changed code (a new code version) are materialised, as
+``emdb-run`` would. The release, the splits and the split evaluations are published by hand, with
+``emdb-run``, or (the methods' predictions) by the nightly schedule."""
 
 import dagster as dg
 
-EAGER = dg.AutomationCondition.eager()
+AC = dg.AutomationCondition
+
+# A code version that changed since the sensor's previous tick stales every partition of the asset:
+# requested like an updated input, once its own inputs exist and no run of it is in flight.
+FOLLOWS_INPUTS = AC.eager() | (AC.code_version_changed() & ~AC.any_deps_missing() & ~AC.in_progress())
+
+OBSERVATION_CRON = "*/15 * * * *"
+OBSERVED = AC.cron_tick_passed(OBSERVATION_CRON) & ~AC.in_progress()

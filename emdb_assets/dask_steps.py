@@ -11,6 +11,12 @@ PostgreSQL when workers are on other machines).
 ``dagster-dask``'s own executor is not used: with Dagster 1.13 and any current ``distributed`` it
 fails before the first step, because ``Client.submit`` walks its tuple arguments and Dagster's
 records (named tuples) forbid iteration. Here the only argument is the step's command line.
+
+A step of the ``gpu`` pool (:func:`emdb_assets.resources.device_pool`) asks Dask for the worker
+resource :data:`DASK_GPU`, so it runs only on a worker started with it
+(``dask worker tcp://host:8786 --resources GPU=1``); every other step runs on any worker. The
+local cluster's workers share this machine's GPU, so they all declare it when the device is cuda;
+the pool's limit keeps the GPU steps one at a time.
 """
 
 import subprocess
@@ -30,6 +36,9 @@ from emdb_assets.dagster_internals import (
     StepHandler,
     StepHandlerContext,
 )
+from emdb_assets.resources import DEVICE_POOL, GPU_POOL
+
+DASK_GPU = "GPU"  # the Dask worker resource a GPU step needs, one unit per step
 
 
 def run_step_command(command: list[str]) -> tuple[int, str]:
@@ -61,7 +70,7 @@ class DaskStepHandler(StepHandler):
         cluster = None
         if self._address is None:
             cluster = LocalCluster(n_workers=self._n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                   dashboard_address=None)
+                                   dashboard_address=None, resources={DASK_GPU: 1} if DEVICE_POOL else None)
         try:
             with Client(self._address or cluster) as client:
                 self._client = client
@@ -84,8 +93,9 @@ class DaskStepHandler(StepHandler):
     def launch_step(self, context: StepHandlerContext) -> Iterator[DagsterEvent]:
         step_key = self._step_key(context)
         command = list(context.execute_step_args.get_command_args())
+        gpu = context.get_step_context(step_key).step.pool == GPU_POOL
         future = self._client.submit(run_step_command, command, key=f"{context.execute_step_args.run_id}-{step_key}",
-                                     pure=False)
+                                     pure=False, resources={DASK_GPU: 1} if gpu else None)
         self._futures[step_key] = future
         yield DagsterEvent.step_worker_starting(
             context.get_step_context(step_key), f"Submitted step {step_key} to the Dask scheduler "

@@ -13,7 +13,7 @@ import dagster as dg
 from threadpoolctl import threadpool_limits
 
 from emdb_assets.assets import ASSETS
-from emdb_assets.dagster_sensors import raw_data_sensor, run_plan_sensor
+from emdb_assets.dagster_sensors import automation_sensor, raw_data_sensor
 from emdb_assets.executors import pipeline_executor
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.jobs import JOBS
@@ -23,7 +23,7 @@ threadpool_limits(int(os.environ.get("EMDB_BLAS_THREADS", "1")))
 
 defs = dg.Definitions(
     assets=ASSETS,
-    sensors=[raw_data_sensor, run_plan_sensor],
+    sensors=[raw_data_sensor, automation_sensor],
     schedules=[nightly_reevaluation],
     jobs=JOBS,
     resources=pipeline_resources(),

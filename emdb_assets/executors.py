@@ -2,12 +2,14 @@
 
 ``EMDB_EXECUTOR``:
 
-- ``multiprocess`` (default): one process per step on this machine, at most
-  ``EMDB_MAX_CONCURRENT`` at a time (default: the number of CPUs); or, with the run config
-  :data:`IN_PROCESS` (``execution: config: in_process: true``), every step in the run's own
-  process, which ``emdb-run`` chooses for every run but a lone partition's
+- ``multiprocess`` (default): by default every step in the run's own process (run config
+  ``execution: config: in_process: true``), as many runs side by side as the run queue allows
+  (``dagster_home/dagster.yaml``: the cores); with ``in_process: false``, one process per step on
+  this machine, at most ``EMDB_MAX_CONCURRENT`` at a time (default: the number of CPUs), which
+  ``emdb-run`` chooses for a lone partition's run only
   (:func:`emdb_assets.planning.steps_in_process`): a step process costs seconds of start, imports
-  and resources before its first line of work.
+  and resources before its first line of work, so whole partitions side by side fill the cores
+  sooner. Runs launched by the UI, the automation sensor and the schedule take the default.
 - ``in_process``: every step in the run's own process (debugging).
 - ``dask``: each step is a process on a Dask worker (:mod:`emdb_assets.dask_steps`): the
   scheduler at ``EMDB_DASK_ADDRESS`` (``tcp://host:8786``) if set, else a
@@ -25,14 +27,15 @@ import dagster as dg
 from emdb_assets.dask_steps import dask_steps_executor
 
 EXECUTORS = ("multiprocess", "in_process", "dask")
-IN_PROCESS = {"execution": {"config": {"in_process": True}}}  # the run config of multiprocess's in-process mode
 
 
-def in_process_config(env: Mapping[str, str] = os.environ) -> dict:
-    """The run config that keeps a run's steps in its own process under the executor ``env`` asks
-    for: :data:`IN_PROCESS` for ``multiprocess``, nothing for the others (``in_process`` already
-    does; ``dask`` spreads steps over its workers, which is what it is for)."""
-    return IN_PROCESS if env.get("EMDB_EXECUTOR", "multiprocess") == "multiprocess" else {}
+def steps_config(in_process: bool, env: Mapping[str, str] = os.environ) -> dict:
+    """The run config that puts a run's steps in its own process (``in_process``) or in a process
+    each, under the executor ``env`` asks for: ``multiprocess`` chooses; the others have one way
+    (``in_process`` keeps them, ``dask`` spreads them over its workers, which is what it is for)."""
+    if env.get("EMDB_EXECUTOR", "multiprocess") != "multiprocess":
+        return {}
+    return {"execution": {"config": {"in_process": in_process}}}
 
 
 def pipeline_executor(env: Mapping[str, str] = os.environ) -> dg.ExecutorDefinition:
@@ -42,7 +45,7 @@ def pipeline_executor(env: Mapping[str, str] = os.environ) -> dg.ExecutorDefinit
         limit = int(env.get("EMDB_MAX_CONCURRENT", "0")) or os.cpu_count() or 1
         return dg.multi_or_in_process_executor.configured(
             lambda c: {"in_process": {}} if c["in_process"] else {"multiprocess": {"max_concurrent": limit}},
-            config_schema={"in_process": dg.Field(bool, default_value=False)}, name="multiprocess")
+            config_schema={"in_process": dg.Field(bool, default_value=True)}, name="multiprocess")
     if kind == "in_process":
         return dg.in_process_executor
     if kind == "dask":

@@ -1,7 +1,6 @@
 """The run plan: what each level's job (:mod:`emdb_assets.jobs`) still has to do, by Dagster's own
-state, and the run config its runs get. ``emdb-run`` (:mod:`emdb_assets.emdb_run`) and
-``run_plan_sensor`` (:mod:`emdb_assets.dagster_sensors`) both plan with it, so both launch the same
-runs with the same run config.
+state, and the run config its runs get, for ``emdb-run`` (:mod:`emdb_assets.emdb_run`). In the
+daemon, declarative automation (:mod:`emdb_assets.automation`) follows the same stale status.
 
 For every partition of a level, the plan selects the job's assets that have no materialisation (a
 crash, a kill, a full disk), those Dagster calls stale (changed code, raw files or body model, as
@@ -27,7 +26,7 @@ from emdb_assets.dagster_internals import (
     StaleStatus,
     TemporalContext,
 )
-from emdb_assets.executors import in_process_config
+from emdb_assets.executors import steps_config
 from emdb_assets.jobs import Level
 
 PLAN_TAG = "emdb/run_plan"  # tags the runs the plan launched, with who launched them
@@ -80,14 +79,9 @@ def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, leve
     return runs
 
 
-def partition_tags(run: PlannedRun) -> dict[str, str]:
-    """Dagster's partition tag of ``run`` (none when unpartitioned)."""
-    return {"dagster/partition": run.partition} if run.partition else {}
-
-
 def run_tags(run: PlannedRun, launched_by: str) -> dict[str, str]:
     """The tags of a planned run: its partition and who planned it."""
-    return {PLAN_TAG: launched_by, **partition_tags(run)}
+    return {PLAN_TAG: launched_by, **({"dagster/partition": run.partition} if run.partition else {})}
 
 
 def steps_in_process(runs: list[PlannedRun]) -> bool:
@@ -100,6 +94,6 @@ def steps_in_process(runs: list[PlannedRun]) -> bool:
 
 
 def run_config(runs: list[PlannedRun], env: Mapping[str, str] = os.environ) -> dict:
-    """The run config of a level's ``runs``: the executor's in-process mode
-    (:func:`emdb_assets.executors.in_process_config`) where :func:`steps_in_process`, else none."""
-    return in_process_config(env) if runs and steps_in_process(runs) else {}
+    """The run config of a level's ``runs``: their steps in each run's process where
+    :func:`steps_in_process`, else a process each (:func:`emdb_assets.executors.steps_config`)."""
+    return steps_config(not runs or steps_in_process(runs), env)

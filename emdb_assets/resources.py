@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -14,6 +14,19 @@ import torch
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, model_version, smpl_files
 from emdb_core.fitting.stage3.config import Stage3Config, preset
 from emdb_core.ingest.fingerprint import FingerprintCache
+
+GPU_POOL = "gpu"
+
+
+def device_pool(env: Mapping[str, str] = os.environ) -> str | None:
+    """The Dagster pool of the steps that compute on the body model's device (the fits, stage 3's
+    chunks): :data:`GPU_POOL` when ``EMDB_DEVICE`` is ``cuda``, whose limit in the instance
+    (``dagster_home/dagster.yaml``: 1) keeps two of them off one GPU whichever run, executor or
+    Dask worker they are in; none on the CPU, where the run queue and the executor share the cores."""
+    return GPU_POOL if env.get("EMDB_DEVICE", "cpu").startswith("cuda") else None
+
+
+DEVICE_POOL = device_pool()  # chosen when the definitions load, as the body model's device is
 
 
 class CaptureRoots(dg.ConfigurableResource):

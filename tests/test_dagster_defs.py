@@ -2,6 +2,7 @@ import json
 import os
 import subprocess
 import sys
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import dagster as dg
@@ -134,27 +135,41 @@ def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
                                                                           "emdb2_split"}
 
 
-def test_the_run_plan_sensor_observes_then_requests_the_first_level_with_work(sim):
-    from emdb_assets.dagster_sensors import run_plan_sensor
-    from emdb_assets.definitions import defs
-    from emdb_assets.executors import IN_PROCESS
-    from emdb_assets.partitions import register
+def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_path):
+    """A fresh instance with the capture's partitions: the first tick requests nothing (no cron tick
+    has passed, nothing is observed); a quarter hour later, the observation of every raw source;
+    once they are observed, what reads only them and what follows in the same run."""
+    from emdb_assets.assets import ASSETS
+    from emdb_assets.automation import OBSERVED
+    from emdb_assets.partitions import register, subject_partitions
 
-    with dg.DagsterInstance.ephemeral() as instance:
-        register(instance, sim.out)
-        ticks = []
-        cursor = None
-        for _ in range(2):
-            context = dg.build_sensor_context(instance=instance, cursor=cursor, definitions=defs)
-            ticks.append(run_plan_sensor.evaluate_tick(context))
-            cursor = ticks[-1].cursor
-        observe, plan = ticks
-        assert [r.job_name for r in observe.run_requests] == ["observe_sources", "observe_subject_sources"]
-        assert [(r.job_name, r.partition_key, sorted(k.to_user_string() for k in r.asset_selection))
-                for r in plan.run_requests] == [("rig", None, ["demo_frame_preview", "em_source_offsets",
-                                                                "raw_capture_inventory"])]
-        assert plan.cursor == "planned" and plan.run_requests[0].tags["emdb/run_plan"] == "run_plan_sensor"
-        assert plan.run_requests[0].run_config == IN_PROCESS  # as emdb-run runs an unpartitioned level
+    sources = [a for a in ASSETS if isinstance(a, dg.SourceAsset) and a.automation_condition == OBSERVED]
+    resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path / "out"),
+                                                ground_truth_root=str(sim.gt_out)))
+    defs = dg.Definitions(assets=ASSETS, resources=resources)
+    start = datetime(2026, 12, 22, 9, 1, tzinfo=UTC)
+    with dg.instance_for_test() as instance:
+        _, keys = register(instance, sim.out)
+
+        def tick(minutes: float, cursor=None):
+            result = dg.evaluate_automation_conditions(defs=defs, instance=instance, cursor=cursor,
+                                                       evaluation_time=start + timedelta(minutes=minutes))
+            return result, {(k.to_user_string(), p) for k in defs.resolve_asset_graph().get_all_asset_keys()
+                            for p in (result.get_requested_partitions(k) if result.get_num_requested(k) else ())}
+
+        first, requested = tick(0)
+        assert requested == set()
+        observation, requested = tick(16, first.cursor)
+        assert {name for name, _ in requested} == {a.key.to_user_string() for a in sources} and "method_predictions" \
+            not in {name for name, _ in requested}
+        assert {p for name, p in requested if name == "raw_sequence"} == set(keys)
+        subject_level = [a for a in sources if a.partitions_def == subject_partitions]
+        for group in (subject_level, [a for a in sources if a not in subject_level]):  # one partitioning per run
+            assert observe(group, instance=instance, resources=resources).success
+        _, requested = tick(17, observation.cursor)
+        rig = {("em_source_offsets", None)}  # unpartitioned: its own run, before the sequences' calibration
+        per_sequence = {(name, k) for name in ("subject_shape", "synced_streams") for k in keys}
+        assert requested == rig | per_sequence
 
 
 def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys):

@@ -1,5 +1,5 @@
 """The command line end to end (``emdb-run``, sqlite): a run killed mid-chain (``dg launch``, the
-multiprocess executor), resumed by Dagster's state with only what is missing (in-process), then
+steps in the run's process, the default), resumed by Dagster's state with only what is missing (in-process), then
 nothing left to do; and the same capture on the Dask executor with the instance on a real
 PostgreSQL server writes byte-identical artefacts (the H.264 release video, whose bytes x264 does not keep under varying
 load, decodes to the same pictures)."""

@@ -135,6 +135,16 @@ def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineag
     _, instance, resources, assets, keys = lineage
     bumped = stage2_smoothed.map_asset_specs(lambda s: s.replace_attributes(code_version=f"{s.code_version}+1"))
     changed = [bumped if a is stage2_smoothed else a for a in assets]
+    # the automation sensor's view: nothing to do before the bump; after it, every partition of the
+    # asset with what follows it in the same partition (the aggregate on a later tick, as above)
+    before = dg.evaluate_automation_conditions(defs=dg.Definitions(assets=assets, resources=resources),
+                                               instance=instance)
+    assert before.total_requested == 0
+    tick = dg.evaluate_automation_conditions(defs=dg.Definitions(assets=changed, resources=resources),
+                                             instance=instance, cursor=before.cursor)
+    requested = {(_name(a), p) for a in changed if a not in SOURCES and tick.get_num_requested(a.key)
+                 for p in tick.get_requested_partitions(a.key)}
+    assert requested == {(n, k) for n in ("stage2_smoothed", "sequence_evaluation") for k in keys}
     waves, rerun = _rerun_until_fresh(instance, resources, changed, keys)
     assert waves[0] == {("stage2_smoothed", k) for k in keys}
     assert rerun == ({(n, k) for n in ("stage2_smoothed", "sequence_evaluation") for k in keys}

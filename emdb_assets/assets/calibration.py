@@ -17,7 +17,7 @@ from emdb_assets.assets.raw import (
     raw_subject_studio,
     subject_fingerprint,
 )
-from emdb_assets.automation import EAGER
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.fit_checks import check_outputs, failure_lines
 from emdb_assets.io_managers import FOLDER_KEY
@@ -38,7 +38,7 @@ from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
 
 
-@dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording], automation_condition=EAGER,
+@dg.asset(group_name="calibration", code_version="1", deps=[raw_rig_recording], automation_condition=FOLLOWS_INPUTS,
           metadata={FOLDER_KEY: "rig"},
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="em_source_offsets", blocking=True)])
 def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
@@ -78,7 +78,7 @@ def cache_key(*parts: str) -> str:
 
 
 @dg.asset(group_name="calibration", code_version=SHAPE_VERSION, partitions_def=sequence_partitions,
-          deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
+          deps=[raw_subject_studio, body_model_files], automation_condition=FOLLOWS_INPUTS,
           check_specs=[dg.AssetCheckSpec("fits_scan", asset="subject_shape", blocking=True,
                                          partitions_def=sequence_partitions)])
 def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource):
@@ -122,7 +122,7 @@ def subject_shape(context: dg.AssetExecutionContext, roots: CaptureRoots, body_m
 
 
 @dg.asset(group_name="calibration", code_version=OFFSETS_VERSION, partitions_def=sequence_partitions,
-          deps=[raw_subject_studio, body_model_files], automation_condition=EAGER,
+          deps=[raw_subject_studio, body_model_files], automation_condition=FOLLOWS_INPUTS,
           check_specs=[dg.AssetCheckSpec("residuals_plausible", asset="skin_to_sensor_offsets", blocking=True,
                                          partitions_def=sequence_partitions)])
 def skin_to_sensor_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,

@@ -15,7 +15,7 @@ import pyarrow as pa
 from emdb_assets.assets.fitting.refinement import EVALUATED_FITS, FIT_NAMES
 from emdb_assets.assets.raw import body_model_files, method_predictions, raw_ground_truth, raw_phone_tag
 from emdb_assets.assets.release import RELEASED_FIT, split_members
-from emdb_assets.automation import EAGER
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import Pictures, table
@@ -68,7 +68,7 @@ def summary(results: Results, methods: list[str]) -> pd.DataFrame:
     code_version="6",
     partitions_def=sequence_partitions,
     deps=[raw_ground_truth, body_model_files, *EVALUATED_FITS],
-    automation_condition=EAGER,
+    automation_condition=FOLLOWS_INPUTS,
     io_manager_key="table_io_manager",
 )
 def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
@@ -113,7 +113,8 @@ def sequence_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots,
 REPORTS = {FOLDER_KEY: "reports"}
 
 
-@dg.asset(group_name="evaluation", code_version="1", automation_condition=EAGER, io_manager_key="table_io_manager",
+@dg.asset(group_name="evaluation", code_version="1", automation_condition=FOLLOWS_INPUTS,
+          io_manager_key="table_io_manager",
           metadata=REPORTS)
 def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                     sequence_evaluation: dict[str, pa.Table]) -> dg.MaterializeResult:

@@ -4,7 +4,7 @@ resampled to the video frames, with the selected person's 2D keypoints."""
 import dagster as dg
 
 from emdb_assets.assets.raw import raw_sequence
-from emdb_assets.automation import EAGER
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.metadata import Pictures
 from emdb_assets.partitions import sequence_partitions
@@ -29,7 +29,7 @@ MAX_MISSING_SHARE = 0.2
 
 
 @dg.asset(group_name="sync", code_version="1", partitions_def=sequence_partitions, deps=[raw_sequence],
-          automation_condition=EAGER,
+          automation_condition=FOLLOWS_INPUTS,
           check_specs=[dg.AssetCheckSpec("clap_and_packets", asset="synced_streams", blocking=True,
                                          partitions_def=sequence_partitions)])
 def synced_streams(context: dg.AssetExecutionContext, roots: CaptureRoots):

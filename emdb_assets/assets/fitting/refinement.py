@@ -29,7 +29,7 @@ from emdb_assets.assets.fitting.stages import (
     smoothed_fit,
 )
 from emdb_assets.assets.raw import body_model_files
-from emdb_assets.automation import EAGER
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.fit_checks import (
     SILHOUETTE,
     check_outputs,
@@ -41,7 +41,7 @@ from emdb_assets.fit_checks import (
 from emdb_assets.metadata import Pictures, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
-from emdb_assets.resources import BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_assets.resources import DEVICE_POOL, BodyModelResource, CaptureRoots, Stage3Resource
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.calibration.shape import SubjectShape
 from emdb_core.calibration.skin_offsets import SkinOffsets
@@ -74,7 +74,7 @@ def stage3_plan(context: dg.OpExecutionContext, stage3: Stage3Resource, body_mod
         yield dg.DynamicOutput({"range": np.array([start, stop])}, mapping_key=f"frames_{start:05d}_{stop:05d}")
 
 
-@dg.op(out=dg.Out(dict, io_manager_key="step_io_manager"))
+@dg.op(out=dg.Out(dict, io_manager_key="step_io_manager"), pool=DEVICE_POOL)
 def stage3_chunk(context: dg.OpExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                  stage3: Stage3Resource, chunk: dict, stage2_fit: SmplSequence) -> dict:
     """E_S3 on one chunk (its own networks), initialised with stage 2."""
@@ -130,7 +130,8 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     yield from check_results
 
 
-@dg.graph_asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions, automation_condition=EAGER,
+@dg.graph_asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions,
+                automation_condition=FOLLOWS_INPUTS,
                 check_specs=CHECKS)
 def stage3_fit(stage2_fit):
     """Ω^S3: the neural implicit human and background fitted to the phone's RGB frames and person
@@ -142,7 +143,8 @@ def stage3_fit(stage2_fit):
 
 
 @dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("temporal_fit", world=True))
+          automation_condition=FOLLOWS_INPUTS, pool=DEVICE_POOL,
+          check_specs=fit_check_specs("temporal_fit", world=True))
 def temporal_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
                  body_model: BodyModelResource, stage1_fit: SmplSequence, stage2_fit: SmplSequence,
                  synced_streams: SyncedStreams, subject_shape: SubjectShape, skin_to_sensor_offsets: SkinOffsets):
@@ -174,7 +176,7 @@ def emp_asset(refinement: str) -> dg.AssetsDefinition:
     source = REFINEMENTS[refinement]
 
     @dg.asset(name="emp_fit", group_name="fitting", code_version=f"3-{refinement}", partitions_def=sequence_partitions,
-              automation_condition=EAGER, check_specs=fit_check_specs("emp_fit", world=True),
+              automation_condition=FOLLOWS_INPUTS, check_specs=fit_check_specs("emp_fit", world=True),
               ins={"refined": dg.AssetIn(source)},
               description=f"The final EMP fit: {source} after the light Savitzky-Golay smoothing (window 7, order 2).")
     def _emp(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,

@@ -12,13 +12,13 @@ import numpy as np
 import pandas as pd
 
 from emdb_assets.assets.raw import body_model_files
-from emdb_assets.automation import EAGER
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.fit_checks import check_outputs, failure_lines, fit_check_specs, fit_checks
 from emdb_assets.io_managers import artefact_path
 from emdb_assets.metadata import Pictures, overlay_png, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import location, sequence_paths
-from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.resources import DEVICE_POOL, BodyModelResource, CaptureRoots
 from emdb_core.body.model import BodyModel
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.calibration.shape import SubjectShape
@@ -105,7 +105,7 @@ def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyMo
 
 
 @dg.asset(group_name="fitting", code_version="4", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=EAGER, check_specs=fit_check_specs("stage1_fit", world=False))
+          automation_condition=FOLLOWS_INPUTS, pool=DEVICE_POOL, check_specs=fit_check_specs("stage1_fit", world=False))
 def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
                synced_streams: SyncedStreams, subject_shape: SubjectShape,
                skin_to_sensor_offsets: SkinOffsets):
@@ -129,7 +129,8 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
         code_version="5" if variant == "full" else "6",
         partitions_def=sequence_partitions,
         deps=[body_model_files],
-        automation_condition=EAGER,
+        automation_condition=FOLLOWS_INPUTS,
+        pool=DEVICE_POOL,
         check_specs=fit_check_specs(name, world=True),
         description=f"Ω^S2 in the world frame ({'all terms' if variant == 'full' else 'ablation ' + variant}"
         f"{'' if variant == 'full' else ', on studio sequences unless ablations_outside_studio'}).",
@@ -171,7 +172,8 @@ def smoothed_fit(context: dg.AssetExecutionContext, roots: CaptureRoots, body_mo
         "frame_to_frame_step_mm_after": 1000 * float(step.mean())})
 
 
-@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions, automation_condition=EAGER,
+@dg.asset(group_name="fitting", code_version="2", partitions_def=sequence_partitions,
+          automation_condition=FOLLOWS_INPUTS,
           check_specs=fit_check_specs("stage2_smoothed", world=True))
 def stage2_smoothed(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                     stage2_fit: SmplSequence):
