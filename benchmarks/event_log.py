@@ -17,14 +17,12 @@ from __future__ import annotations
 import argparse
 import base64
 import os
-import shutil
 import subprocess
-import tempfile
 from pathlib import Path
 
 import dagster as dg
 from support.results import REPO, write_results
-from support.runs import EMDB_RUN, fresh_run_env
+from support.runs import EMDB_RUN, fresh_run_env, scratch
 
 from emdb_assets.definitions import defs
 from emdb_assets.metadata import THUMBNAIL
@@ -78,10 +76,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "event_log.md")
     args = ap.parse_args()
     width, height = map(int, args.resolution.split("x"))
-    if args.work is not None:
-        args.work.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(dir=args.work, prefix="event_log."))
-    try:
+    with scratch(args.work, "event_log.") as work:
         sim = SimConfig(out=work / "raw", gt_out=work / "ground_truth", **{
             **SMALL_CAPTURE, "subjects": 1, "sequences": 1, "seconds": args.seconds, "width": width, "height": height})
         for _ in simulate(sim):
@@ -94,8 +89,6 @@ def main() -> None:
         with dg.DagsterInstance.get() as instance:
             rows = measure(instance)
         picture_bytes = sum(p.stat().st_size for p in (work / "outputs" / "pictures").rglob("*.png"))
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
     table = "\n".join(f"| {name} | {part} | {n} | {pics} | {after / 1e3:.1f} | {before / 1e3:.1f} |"
                       for name, part, n, pics, after, before in rows)
     per_sequence = [r for r in rows if r[1] == sequence_partitions.name]

@@ -17,12 +17,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 from support.results import REPO, write_results
+from support.runs import scratch
 
 from emdb_core.ingest import layout
 from emdb_core.ingest.fingerprint import FingerprintCache, folder_fingerprint
@@ -71,10 +70,7 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=None, help="where the raw root goes (removed after)")
     ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "raw_observation.md")
     args = ap.parse_args()
-    if args.work is not None:
-        args.work.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(dir=args.work, prefix="raw_observation."))
-    try:
+    with scratch(args.work, "raw_observation.") as work:
         start = time.perf_counter()
         folders = write_raw_root(work / "raw", args.gb, args.sequences, args.frames)
         files = sum(1 for f in folders for p in f.rglob("*") if p.is_file())
@@ -105,8 +101,6 @@ rewritten sequence's changed, no other's).
 {table}
 """)
         print(table)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
 
 
 if __name__ == "__main__":

@@ -30,9 +30,12 @@ SMOKE = {
     # one subject, one 2.5 s sequence through emdb-run, no recorded-motion capture
     "human_ranges.py": (["--seeds", "0", "--subjects", "1", "--sequences", "1", "--seconds", "2.5", "--recorded",
                          "--set-env", "EMDB_STAGE3_EPOCHS=1", "--work", "{data}", "--out", "{out}"], None),
+    # one 2 s sequence through emdb-run at 160x120
+    "event_log.py": (["--seconds", "2", "--resolution", "160x120", "--work", "{data}", "--out", "{out}"], None),
     "overlay.py": (["--frames", "2", "--width", "240", "--height", "320", "--out", "{out}"], None),
     "raw_observation.py": (["--gb", "0.001", "--sequences", "3", "--frames", "30", "--work", "{data}",
                             "--out", "{out}"], None),
+    "viewer.py": (["--seconds", "2", "--work", "{data}", "--out", "{out}"], None),
     "stage3.py": (["--epochs", "1", "--profile-epochs", "1", "--threads", "1", "--data", "{data}", "--out", "{out}"],
                   "out_cpu_cpu"),
     "stage_fits.py": (["--frames", "4", "--threads", "1", "--in-process", "--data", "{data}", "--out", "{out}"],

@@ -1,10 +1,13 @@
-"""What the benchmarks share: a fresh Dagster instance and output root for ``emdb-run`` on a
-simulated capture, and example recorded-motion files to simulate from."""
+"""What the benchmarks share: a scratch folder, a fresh Dagster instance and output root for
+``emdb-run`` on a simulated capture, and example recorded-motion files to simulate from."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +17,19 @@ from emdb_core.synthetic.simulate import SimConfig
 from support.results import REPO
 
 EMDB_RUN = str(REPO / ".venv" / "bin" / "emdb-run")
+
+
+@contextmanager
+def scratch(parent: Path | None, prefix: str) -> Iterator[Path]:
+    """A new folder under ``parent`` (made if missing; default the system's temporary folder),
+    removed with what it holds afterwards."""
+    if parent is not None:
+        parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(dir=parent, prefix=prefix))
+    try:
+        yield work
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
 
 
 def fresh_run_env(sim: SimConfig, home: Path, out: Path, predictions: Path, env: dict[str, str]) -> dict[str, str]:

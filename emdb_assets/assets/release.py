@@ -38,6 +38,7 @@ from emdb_core.release.export import export_sequence, release_record
 from emdb_core.release.provenance import code_version
 from emdb_core.release.splits import SplitConfig, choose_splits, sequence_features
 from emdb_core.release.statistics import SequenceInfo, release_statistics, statistics_markdown
+from emdb_core.release.viewer import write_viewer
 from emdb_core.release.visibility import mask_visibility
 from emdb_core.render.plots import histogram_png
 from emdb_core.sync.streams import SyncedStreams
@@ -96,15 +97,17 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
             "members": ", ".join(r["name"] for r in members) or "none", "criteria": criteria})
 
 
-@dg.asset(group_name="release", code_version="5", partitions_def=sequence_partitions,
+@dg.asset(group_name="release", code_version="6", partitions_def=sequence_partitions,
           ins={"released_fit": dg.AssetIn(RELEASED_FIT)}, deps=[body_model_files])
 def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
                      released_fit: SmplSequence, emdb1_split: pa.Table,
                      emdb2_split: pa.Table) -> dg.MaterializeResult:
     """The sequence's EMDB release folder: ``images/%05d.jpg``, ``{name}_data.pkl`` (the released
     fit in the phone's world, ARKit cameras, kp2d from its joints, visibility from the masks, the
-    split flags) and ``{name}_video.mp4`` (RGB beside the body drawn over it). Refused while a fit
-    EMP is made from failed a blocking check (:func:`~emdb_assets.fit_checks.release_gate`)."""
+    split flags), ``{name}_video.mp4`` (RGB beside the body drawn over it) and ``{name}_viewer.html``
+    (the browser viewer, :mod:`emdb_core.release.viewer`, with the studio truth where there is
+    one). Refused while a fit EMP is made from failed a blocking check
+    (:func:`~emdb_assets.fit_checks.release_gate`)."""
     key = context.partition_key
     accepted = release_gate(context.instance, key, ["subject_shape", *RELEASE_CHAIN])
     subject, sequence = split_sequence_key(key)
@@ -123,6 +126,9 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
             context.log.info(f"{key}: overlay video frame {i}/{n}")
 
     folder = export_sequence(roots.release, subject, sequence, record, r3d, model, progress)
+    truth = p["ground_truth"].parent
+    viewer = write_viewer(folder, model_for, truth if p["ground_truth"].is_file() else None)
+    context.log.info(f"{key}: viewer written to {viewer}")
     mid = record["n_frames"] // 2
     refined = context.instance.fetch_materializations(
         dg.AssetRecordsFilter(asset_key=dg.AssetKey(REFINED_FIT), asset_partitions=[key]), limit=1).records
@@ -133,7 +139,8 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
                   "accepted_checks": accepted or "none"}
     return dg.MaterializeResult(metadata={
         PROVENANCE_KEY: dg.MetadataValue.json(provenance),
-        "path": dg.MetadataValue.path(str(folder)), "frames": record["n_frames"], "good_frames": int(good.sum()),
+        "path": dg.MetadataValue.path(str(folder)), "viewer": dg.MetadataValue.path(str(viewer)),
+        "frames": record["n_frames"], "good_frames": int(good.sum()),
         **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
         **Pictures.of_context(roots.outputs, context)(
             "middle_frame", *overlay_png(p["raw"], model, seq.poses_root, seq.poses_body, seq.trans, seq.betas, mid))})

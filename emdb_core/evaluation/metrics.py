@@ -80,14 +80,20 @@ def mpjae_pa_deg(
     return mpjae_deg(pred_rot, gt_rot, procrustes(pred_joints, gt_joints)[1])
 
 
-def jitter(joints: np.ndarray, fps: float = 30.0) -> float:
-    """Mean third-difference magnitude × fps³ over joints and frames, /10 [10 m/s³], with
-    :data:`JITTER_ZEROED_JOINTS` set to zero (kept in the mean), of the positions as given: world
-    joints with the translation, as WHAM, TRAM and GVHMR score EMDB2."""
+def jitter_per_frame(joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
+    """Third-difference magnitude × fps³ averaged over the joints, /10, for each window of four
+    frames (T-3,) [10 m/s³], with :data:`JITTER_ZEROED_JOINTS` set to zero (kept in the mean), of
+    the positions (T, J, 3) as given."""
     x = np.array(joints, dtype=float, copy=True)
     x[:, list(JITTER_ZEROED_JOINTS)] = 0.0
     jerk = x[3:] - 3 * x[2:-1] + 3 * x[1:-2] - x[:-3]
-    return float(np.linalg.norm(jerk, axis=-1).mean() * fps ** 3 / 10.0)
+    return np.linalg.norm(jerk, axis=-1).mean(-1) * fps ** 3 / 10.0
+
+
+def jitter(joints: np.ndarray, fps: float = 30.0) -> float:
+    """Mean of :func:`jitter_per_frame` [10 m/s³], of the positions as given: world joints with
+    the translation, as WHAM, TRAM and GVHMR score EMDB2."""
+    return float(jitter_per_frame(joints, fps).mean())
 
 
 def jitter_no_trans(joints: np.ndarray, fps: float = 30.0) -> float:
