@@ -52,8 +52,9 @@ def release_folder(work: Path, seconds: float) -> tuple[Path, Path]:
     return folder, truth
 
 
-def open_and_play(page_path: Path) -> tuple[float, float, int]:
-    """Seconds to the first drawn frame, frames drawn per second while playing, frames."""
+def open_and_play(page_path: Path) -> tuple[float, float, float, int]:
+    """Seconds to the first drawn frame, frames drawn per second while playing, the drawing
+    resolution the page settled at (its pixel ratio, 1: full) and the frames."""
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         page = browser.new_page(viewport=VIEWPORT)
@@ -66,8 +67,9 @@ def open_and_play(page_path: Path) -> tuple[float, float, int]:
         page.keyboard.press(" ")
         page.wait_for_timeout(PLAY_SECONDS * 1000)
         drawn = page.evaluate("viewerState.framesShown") - before
+        ratio = page.evaluate("viewerState.pixelRatio")
         browser.close()
-    return loaded, drawn / PLAY_SECONDS, n
+    return loaded, drawn / PLAY_SECONDS, ratio, n
 
 
 def main() -> None:
@@ -83,26 +85,28 @@ def main() -> None:
             start = time.perf_counter()
             page = write_viewer(folder, BodyModel, truth)
             written = time.perf_counter() - start
-            loaded, fps, n = open_and_play(page)
-            rows.append((n, page.stat().st_size, written, loaded, fps))
-    table = "\n".join(f"| {n} | {size / 1e6:.1f} | {written:.1f} | {loaded:.2f} | {fps:.0f} |"
-                      for n, size, written, loaded, fps in rows)
+            loaded, fps, ratio, n = open_and_play(page)
+            rows.append((n, page.stat().st_size, written, loaded, fps, ratio))
+    table = "\n".join(f"| {n} | {size / 1e6:.1f} | {written:.1f} | {loaded:.2f} | {fps:.0f} | {ratio:.2f} |"
+                      for n, size, written, loaded, fps, ratio in rows)
     (n0, s0, *_), (n1, s1, *_) = rows[0], rows[-1]
     per_frame = (s1 - s0) / max(n1 - n0, 1)
     write_results(args.out, f"""The viewer's page of one simulated studio sequence of {args.seconds:g} s (the release \
 and its truth, two bodies; RGB frames embedded at {IMAGE_PX} px), written by `emdb_core.release.viewer`, opened from \
 disk in Debian's headless Chromium at {VIEWPORT['width']}×{VIEWPORT['height']} (WebGL in software, SwiftShader: no \
-GPU) and played for {PLAY_SECONDS:g} s.
+GPU) and played for {PLAY_SECONDS:g} s: seconds from opening the file to the first frame drawn, frames drawn per \
+second while playing, and the drawing resolution the page settled at (1: full).
 
-| frames | page MB | s to write | s to open (first frame drawn) | frames drawn per s, playing |
-|---|---|---|---|---|
+| frames | page MB | s to write | s to open | frames drawn per s, playing | pixel ratio, playing |
+|---|---|---|---|---|---|
 {table}
 
 Size: {per_frame * 1000 / 1e6:.1f} MB per 1,000 frames, over a fixed {(s0 - per_frame * n0) / 1e6:.1f} MB (the \
 script with three.js, the two bodies' models).
 
 Playback advances the sequence by the clock at its 30 fps whatever the drawing rate; a drawing rate below 30 \
-skips frames of the sequence, one at or above shows each.
+skips frames of the sequence, one at or above shows each. While playing, the page lowers its drawing resolution \
+(the pixel ratio, down to 0.5) until it draws at the capture's rate, and draws a paused frame at full resolution.
 """)
     print(table)
 

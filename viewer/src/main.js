@@ -82,41 +82,57 @@ function line(points, colour) {
   return new THREE.Line(geometry, new THREE.LineBasicMaterial({ color: colour }));
 }
 
-function drawPlots(canvas, data, frame) {
-  const ctx = canvas.getContext("2d");
-  const w = (canvas.width = canvas.clientWidth * devicePixelRatio);
-  const h = (canvas.height = canvas.clientHeight * devicePixelRatio);
-  ctx.clearRect(0, 0, w, h);
-  const n = data.n_frames;
-  const x = (i) => (i / Math.max(n - 1, 1)) * (w - 1);
-  ctx.fillStyle = "rgba(120,120,120,0.25)"; // frames outside the good-frames mask
-  data.goodMask.forEach((g, i) => { if (!g) ctx.fillRect(x(i) - w / n / 2, 0, Math.max(w / n, 1), h); });
-  const rows = data.plots.length;
-  data.plots.forEach((plot, r) => {
-    const values = plot.valuesArray;
-    const top = (r * h) / rows, height = h / rows;
-    let max = 0;
-    values.forEach((v) => { if (Number.isFinite(v)) max = Math.max(max, v); });
-    ctx.strokeStyle = plot.colour;
-    ctx.lineWidth = devicePixelRatio;
-    ctx.beginPath();
-    let pen = false;
-    values.forEach((v, i) => {
-      if (!Number.isFinite(v)) { pen = false; return; }
-      const y = top + height - 4 - (v / (max || 1)) * (height - 16);
-      if (pen) ctx.lineTo(x(i), y); else ctx.moveTo(x(i), y);
-      pen = true;
+// The plots (every frame's values, the good-frames mask) drawn once per canvas size into an
+// offscreen canvas; each shown frame copies it and adds the cursor.
+function plotter(canvas, data) {
+  const still = document.createElement("canvas");
+  function drawStill(w, h) {
+    still.width = w;
+    still.height = h;
+    const ctx = still.getContext("2d");
+    const n = data.n_frames;
+    const x = (i) => (i / Math.max(n - 1, 1)) * (w - 1);
+    ctx.fillStyle = "rgba(120,120,120,0.25)"; // frames outside the good-frames mask
+    data.goodMask.forEach((g, i) => { if (!g) ctx.fillRect(x(i) - w / n / 2, 0, Math.max(w / n, 1), h); });
+    const rows = data.plots.length;
+    data.plots.forEach((plot, r) => {
+      const values = plot.valuesArray;
+      const top = (r * h) / rows, height = h / rows;
+      let max = 0;
+      values.forEach((v) => { if (Number.isFinite(v)) max = Math.max(max, v); });
+      ctx.strokeStyle = plot.colour;
+      ctx.lineWidth = devicePixelRatio;
+      ctx.beginPath();
+      let pen = false;
+      values.forEach((v, i) => {
+        if (!Number.isFinite(v)) { pen = false; return; }
+        const y = top + height - 4 - (v / (max || 1)) * (height - 16);
+        if (pen) ctx.lineTo(x(i), y); else ctx.moveTo(x(i), y);
+        pen = true;
+      });
+      ctx.stroke();
+      ctx.fillStyle = "#ddd";
+      ctx.font = `${11 * devicePixelRatio}px sans-serif`;
+      ctx.fillText(`${plot.label} (max ${max.toFixed(1)} ${plot.unit})`, 4, top + 12 * devicePixelRatio);
     });
+  }
+  return (frame) => {
+    const w = Math.round(canvas.clientWidth * devicePixelRatio), h = Math.round(canvas.clientHeight * devicePixelRatio);
+    if (canvas.width !== w || canvas.height !== h || still.width !== w || still.height !== h) {
+      canvas.width = w;
+      canvas.height = h;
+      drawStill(w, h);
+    }
+    const ctx = canvas.getContext("2d");
+    ctx.clearRect(0, 0, w, h);
+    ctx.drawImage(still, 0, 0);
+    const x = (frame / Math.max(data.n_frames - 1, 1)) * (w - 1);
+    ctx.strokeStyle = "#fff";
+    ctx.beginPath();
+    ctx.moveTo(x, 0);
+    ctx.lineTo(x, h);
     ctx.stroke();
-    ctx.fillStyle = "#ddd";
-    ctx.font = `${11 * devicePixelRatio}px sans-serif`;
-    ctx.fillText(`${plot.label} (max ${max.toFixed(1)} ${plot.unit})`, 4, top + 12 * devicePixelRatio);
-  });
-  ctx.strokeStyle = "#fff";
-  ctx.beginPath();
-  ctx.moveTo(x(frame), 0);
-  ctx.lineTo(x(frame), h);
-  ctx.stroke();
+  };
 }
 
 function main() {
@@ -169,11 +185,11 @@ function main() {
   const image = document.getElementById("rgb");
   const slider = document.getElementById("frame");
   const label = document.getElementById("frame-label");
-  const plots = document.getElementById("plots");
+  const drawPlots = plotter(document.getElementById("plots"), data);
   const play = document.getElementById("play");
   slider.max = String(n - 1);
   const state = { frame: 0, nFrames: n, playing: false, ready: false, framesShown: 0, frustum: null,
-                  visible: {} };
+                  visible: {}, pixelRatio: devicePixelRatio };
   window.viewerState = state;
 
   function show(frame) {
@@ -189,7 +205,7 @@ function main() {
     if (data.images) image.src = "data:image/jpeg;base64," + data.images[state.frame];
     slider.value = String(state.frame);
     label.textContent = `frame ${state.frame + 1} / ${n}${data.goodMask[state.frame] ? "" : " (not a good frame)"}`;
-    drawPlots(plots, data, state.frame);
+    drawPlots(state.frame);
   }
 
   const toggles = {
@@ -217,6 +233,10 @@ function main() {
   let last = performance.now(), carry = 0;
   function setPlaying(on) {
     state.playing = on;
+    if (!on && state.pixelRatio !== devicePixelRatio) { // a still at full resolution
+      state.pixelRatio = devicePixelRatio;
+      renderer.setPixelRatio(devicePixelRatio);
+    }
     play.textContent = on ? "pause [space]" : "play [space]";
     last = performance.now();
     carry = 0;
@@ -241,11 +261,30 @@ function main() {
     renderer.setSize(w, h);
     camera.aspect = w / Math.max(h, 1);
     camera.updateProjectionMatrix();
-    drawPlots(plots, data, state.frame);
+    drawPlots(state.frame);
   }
   window.addEventListener("resize", resize);
   resize();
   show(0);
+
+  // While playing, the drawing resolution follows the frame time: where WebGL is drawn in software
+  // (no GPU) a full-resolution frame can take longer than the capture's frame interval, so the
+  // resolution drops (to half at most) until frames are drawn at the capture's rate, and comes
+  // back when there is time to spare.
+  const budget = 1000 / data.fps;
+  const intervals = [];
+  function adapt(interval) {
+    intervals.push(interval);
+    if (intervals.length < 15) return;
+    const mean = intervals.reduce((a, b) => a + b) / intervals.length;
+    intervals.length = 0;
+    const ratio = mean > 1.1 * budget ? Math.max(0.5 * devicePixelRatio, state.pixelRatio * 0.8)
+      : mean < 0.6 * budget ? Math.min(devicePixelRatio, state.pixelRatio / 0.8) : state.pixelRatio;
+    if (ratio !== state.pixelRatio) {
+      state.pixelRatio = ratio;
+      renderer.setPixelRatio(ratio);
+    }
+  }
 
   renderer.setAnimationLoop((now) => {
     if (state.playing) { // frames at the capture's rate, whatever the display's
@@ -253,6 +292,7 @@ function main() {
       const step = Math.floor(carry);
       carry -= step;
       if (step) show((state.frame + step) % n);
+      adapt(now - last);
     }
     last = now;
     controls.update();
