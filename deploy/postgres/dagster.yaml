@@ -14,3 +14,7 @@ telemetry:
 concurrency:
   runs:
     max_concurrent_runs: 4
+  # the "gpu" pool of the steps on EMDB_DEVICE=cuda: one at a time per GPU (as dagster_home/dagster.yaml);
+  # with N GPU workers, `dagster instance concurrency set gpu N`
+  pools:
+    default_limit: 1
