@@ -50,6 +50,7 @@ IMAGE_PX = 240  # longest side of the embedded RGB frames: a side panel, a few k
 IMAGE_QUALITY = 70
 FLOOR_PERCENTILE = 5  # of the per-frame lowest vertex height: the floor, robust to the frames of a jump
 BATCH = 256  # frames posed at a time
+RELEASE_FPS = 30.0  # EMDB's frame rate: the release's pickles do not carry one
 BACKGROUND = "#20232a"
 FRUSTUM_DEPTH_M = 0.3  # how far the drawn frustum reaches in front of the phone
 COLOURS = {"fit": "#d9a066", "truth": "#6fa8dc"}
@@ -147,7 +148,7 @@ class Viewer:
         d, n = self.record, self.record["n_frames"]
         model = self.model_for(d["gender"])
         bodies, models = [], []
-        shown = [("fit", "EMP (released)", d, "f")]
+        shown = [("fit", "the release", d, "f")]
         if self.truth:
             shown.append(("truth", "ground truth", self.truth, "g"))
         joints = {}
@@ -162,8 +163,10 @@ class Viewer:
         pelvis = joints["fit"][:, 0]
         lowest = _lowest(model, d["smpl"])
         good = d["good_frames_mask"]
+        # the jitter of the frames i-2 .. i+1 at frame i
+        jitter = jitter_per_frame(joints["fit"] - joints["fit"][:, :1], RELEASE_FPS)
         plots = [{"label": "jitter without the translation", "unit": "10 m/s³", "colour": "#e06666",
-                  "values": _b64(_per_frame(jitter_per_frame(joints["fit"] - joints["fit"][:, :1]), n, 2), "f4")}]
+                  "values": _b64(_per_frame(jitter, n, 2), "f4")}]
         if self.truth:
             plots.append({"label": "MPJPE-PA against the ground truth", "unit": "mm", "colour": "#93c47d",
                           "values": _b64(mpjpe_pa_mm(joints["fit"], joints["truth"]), "f4")})
@@ -171,7 +174,7 @@ class Viewer:
         centre = np.median(pelvis[:, [0, 2]], axis=0)
         extent = np.ptp(pelvis[:, [0, 2]], axis=0).max() if n > 1 else 0.0
         licence = (SMPL_LOCAL_ONLY.format(file=model.path.name) if model.source == "smpl" else FREE_TO_SHARE)
-        return {"name": d["name"], "n_frames": n, "fps": 30.0, "good": _b64(good, "u1"), "background": BACKGROUND,
+        return {"name": d["name"], "n_frames": n, "fps": RELEASE_FPS, "good": _b64(good, "u1"), "background": BACKGROUND,
                 "models": models, "bodies": bodies, "root_path": _b64(pelvis, "f4"),
                 "floor": {"y": float(np.percentile(lowest, FLOOR_PERCENTILE)), "centre": centre.tolist(),
                           "size": int(np.ceil(extent + 4))},
