@@ -174,8 +174,8 @@ class Viewer:
         centre = np.median(pelvis[:, [0, 2]], axis=0)
         extent = np.ptp(pelvis[:, [0, 2]], axis=0).max() if n > 1 else 0.0
         licence = (SMPL_LOCAL_ONLY.format(file=model.path.name) if model.source == "smpl" else FREE_TO_SHARE)
-        return {"name": d["name"], "n_frames": n, "fps": RELEASE_FPS, "good": _b64(good, "u1"), "background": BACKGROUND,
-                "models": models, "bodies": bodies, "root_path": _b64(pelvis, "f4"),
+        return {"name": d["name"], "n_frames": n, "fps": RELEASE_FPS, "good": _b64(good, "u1"),
+                "background": BACKGROUND, "models": models, "bodies": bodies, "root_path": _b64(pelvis, "f4"),
                 "floor": {"y": float(np.percentile(lowest, FLOOR_PERCENTILE)), "centre": centre.tolist(),
                           "size": int(np.ceil(extent + 4))},
                 "camera": {"K": np.asarray(cam["intrinsics"], float).ravel().tolist(), "width": cam["width"],
