@@ -108,12 +108,18 @@ def test_only_the_chosen_refinement_is_defined_and_emp_is_made_from_it(refinemen
     assert out.splitlines()[-1] == f"{last} ['{refined}'] {last}"
 
 
-def test_the_instance_queues_runs_one_at_a_time(tmp_path):
-    """Eager automation and the UI cannot start runs beside each other on a laptop."""
+def test_the_instance_queues_in_process_runs_side_by_side_and_one_gpu_step(tmp_path):
+    """The layout emdb-run measured fastest for the UI's and the daemon's runs: a run per core of
+    this project's machines, each keeping its steps in its own process; GPU steps one at a time."""
+    from emdb_assets.definitions import defs
+
     (tmp_path / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
     with dg.DagsterInstance.from_config(str(tmp_path)) as instance:
         assert type(instance.run_coordinator).__name__ == "QueuedRunCoordinator"
-        assert instance.get_concurrency_config().run_queue_config.max_concurrent_runs == 1
+        config = instance.get_concurrency_config()
+        assert config.run_queue_config.max_concurrent_runs == 2 and config.pool_config.default_pool_limit == 1
+    executor = defs.resolve_job_def("sequences").executor_def
+    assert executor.config_schema.config_type.fields["in_process"].default_value is True
 
 
 def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
