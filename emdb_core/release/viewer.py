@@ -66,30 +66,35 @@ def _b64(a: np.ndarray, dtype: str) -> dict[str, str]:
     return {"dtype": dtype, "data": base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode()}
 
 
-def rest_pose(model: BodyModel, betas: np.ndarray) -> dict[str, Any]:
-    """The page's skinned model for ``betas`` (10,): shaped rest vertices (V, 3) and joints (24, 3)
-    [m], faces, each vertex's :data:`INFLUENCES` largest skinning weights (renormalised) and
-    their joints, and the kinematic tree's parents."""
+def _skeleton(model: BodyModel, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What the page skins with for ``betas`` (10,): shaped rest vertices (V, 3) and joints (24, 3)
+    [m], and each vertex's :data:`INFLUENCES` largest skinning weights, renormalised, with their
+    joints (V, INFLUENCES)."""
     zeros = np.zeros((1, 3))
     rest = numpy_forward(model, zeros, np.zeros((1, 69)), zeros, betas)
     weights = model.smpl.lbs_weights.detach().cpu().numpy()
     index = np.argsort(-weights, axis=1)[:, :INFLUENCES]
     top = np.take_along_axis(weights, index, axis=1)
+    return rest["vertices"][0], rest["joints"][0], index, top / top.sum(1, keepdims=True)
+
+
+def rest_pose(model: BodyModel, betas: np.ndarray) -> dict[str, Any]:
+    """The page's skinned model for ``betas`` (:func:`_skeleton`), with the faces and the
+    kinematic tree's parents."""
+    v_rest, joints, index, weights = _skeleton(model, betas)
     parents = model.smpl.parents.cpu().numpy().astype(int)
-    return {"v_rest": _b64(rest["vertices"][0], "f4"), "joints_rest": _b64(rest["joints"][0], "f4"),
+    return {"v_rest": _b64(v_rest, "f4"), "joints_rest": _b64(joints, "f4"),
             "faces": _b64(model.faces, "u2" if model.faces.max() < 2 ** 16 else "u4"),
-            "skin_index": _b64(index, "u1"), "skin_weight": _b64(top / top.sum(1, keepdims=True), "f4"),
+            "skin_index": _b64(index, "u1"), "skin_weight": _b64(weights, "f4"),
             "parents": [int(p) if i else -1 for i, p in enumerate(parents)]}
 
 
 def skinning_error_mm(model: BodyModel, smpl: dict[str, np.ndarray], frames: np.ndarray) -> tuple[float, float]:
     """Mean and largest vertex distance [mm] between the page's skinning (rest pose, 4 weights, no
     pose-corrective shapes) and the body model's own vertices, on ``frames`` of ``smpl``."""
-    rest = numpy_forward(model, np.zeros((1, 3)), np.zeros((1, 69)), np.zeros((1, 3)), smpl["betas"])
-    v_rest, J = rest["vertices"][0], rest["joints"][0]
-    weights = model.smpl.lbs_weights.detach().cpu().numpy().astype(float)
-    weights[weights < np.sort(weights, axis=1)[:, -INFLUENCES][:, None]] = 0.0
-    weights /= weights.sum(1, keepdims=True)
+    v_rest, J, index, top = _skeleton(model, smpl["betas"])
+    weights = np.zeros((len(v_rest), len(J)))
+    np.put_along_axis(weights, index, top, axis=1)
     posed = numpy_forward(model, smpl["poses_root"][frames], smpl["poses_body"][frames], smpl["trans"][frames],
                           smpl["betas"])
     errors = []
@@ -102,18 +107,16 @@ def skinning_error_mm(model: BodyModel, smpl: dict[str, np.ndarray], frames: np.
     return float(e.mean()), float(e.max())
 
 
-def _lowest(model: BodyModel, smpl: dict[str, np.ndarray]) -> np.ndarray:
-    """Each frame's lowest vertex height (T,) [m]."""
-    out = []
+def _posed(model: BodyModel, smpl: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Each frame's joints (T, 24, 3) and lowest vertex height (T,) [m], posed :data:`BATCH` frames
+    at a time."""
+    joints, lowest = [], []
     for s in range(0, len(smpl["trans"]), BATCH):
         sl = slice(s, s + BATCH)
-        v = numpy_forward(model, smpl["poses_root"][sl], smpl["poses_body"][sl], smpl["trans"][sl], smpl["betas"])
-        out.append(v["vertices"][..., 1].min(axis=1))
-    return np.concatenate(out)
-
-
-def _joints(model: BodyModel, smpl: dict[str, np.ndarray]) -> np.ndarray:
-    return numpy_forward(model, smpl["poses_root"], smpl["poses_body"], smpl["trans"], smpl["betas"])["joints"]
+        out = numpy_forward(model, smpl["poses_root"][sl], smpl["poses_body"][sl], smpl["trans"][sl], smpl["betas"])
+        joints.append(out["joints"])
+        lowest.append(out["vertices"][..., 1].min(axis=1))
+    return np.concatenate(joints), np.concatenate(lowest)
 
 
 def _frames(images: Path, n: int) -> list[str]:
@@ -151,7 +154,7 @@ class Viewer:
         shown = [("fit", "the release", d, "f")]
         if self.truth:
             shown.append(("truth", "ground truth", self.truth, "g"))
-        joints = {}
+        joints, lowest = {}, {}
         for kind, label, rec, key in shown:
             m = self.model_for(rec["gender"])
             s = rec["smpl"]
@@ -159,9 +162,8 @@ class Viewer:
             poses = np.concatenate([s["poses_root"], s["poses_body"]], axis=1)
             bodies.append({"label": label, "key": key, "colour": COLOURS[kind], "model": len(models) - 1,
                            "poses": _b64(poses, "f4"), "trans": _b64(s["trans"], "f4")})
-            joints[kind] = _joints(m, s)
+            joints[kind], lowest[kind] = _posed(m, s)
         pelvis = joints["fit"][:, 0]
-        lowest = _lowest(model, d["smpl"])
         good = d["good_frames_mask"]
         # the jitter of the frames i-2 .. i+1 at frame i
         jitter = jitter_per_frame(joints["fit"] - joints["fit"][:, :1], RELEASE_FPS)
@@ -176,7 +178,7 @@ class Viewer:
         licence = (SMPL_LOCAL_ONLY.format(file=model.path.name) if model.source == "smpl" else FREE_TO_SHARE)
         return {"name": d["name"], "n_frames": n, "fps": RELEASE_FPS, "good": _b64(good, "u1"),
                 "background": BACKGROUND, "models": models, "bodies": bodies, "root_path": _b64(pelvis, "f4"),
-                "floor": {"y": float(np.percentile(lowest, FLOOR_PERCENTILE)), "centre": centre.tolist(),
+                "floor": {"y": float(np.percentile(lowest["fit"], FLOOR_PERCENTILE)), "centre": centre.tolist(),
                           "size": int(np.ceil(extent + 4))},
                 "camera": {"K": np.asarray(cam["intrinsics"], float).ravel().tolist(), "width": cam["width"],
                            "height": cam["height"], "T_cam_world": _b64(cam["extrinsics"], "f4"),
