@@ -33,6 +33,8 @@ SMOKE = {
     # one 2 s sequence through emdb-run at 160x120
     "event_log.py": (["--seconds", "2", "--resolution", "160x120", "--work", "{data}", "--out", "{out}"], None),
     "overlay.py": (["--frames", "2", "--width", "240", "--height", "320", "--out", "{out}"], None),
+    # one subject: its scan, calibration and joint-centre movement, three registrations
+    "shape_registration.py": (["--subjects", "1", "--seeds", "0", "--out", "{out}"], None),
     "raw_observation.py": (["--gb", "0.001", "--sequences", "3", "--frames", "30", "--work", "{data}",
                             "--out", "{out}"], None),
     "viewer.py": (["--seconds", "2", "--work", "{data}", "--out", "{out}"], None),

@@ -16,11 +16,23 @@ from helpers import run_sim
 from emdb_core.body.model import BodyModel
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
-from emdb_core.calibration.shape import e_s, register_shape, triangulate_keypoints, vertex_normals
+from emdb_core.calibration.shape import (
+    PAPER_REGISTRATION,
+    e_s,
+    register_shape,
+    triangulate_keypoints,
+    vertex_normals,
+)
 from emdb_core.geometry.rotations import geodesic_deg
+from emdb_core.ingest import layout
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.studio import read_mesh, read_studio_cameras
 from emdb_core.sensors.body_sensors import BodySensors
+from emdb_core.synthetic.apriltag_recordings import studio_cameras
+from emdb_core.synthetic.profiles import PROFILES
+from emdb_core.synthetic.simulate import SOURCE_V_OFFSET_M
+from emdb_core.synthetic.studio_subject import write_scan
+from emdb_core.synthetic.subject import make_subject
 
 
 def tpose_vertex_error(model: BodyModel, betas_a: np.ndarray, betas_b: np.ndarray) -> float:
@@ -107,3 +119,39 @@ def test_the_surface_terms_gradient_is_the_same_on_every_evaluation():
 
     first = gradient()
     assert all(torch.equal(gradient(), first) for _ in range(20))
+
+
+def _clean_scan(tmp_path, seed: int, k: int):
+    """Subject ``k`` of ``seed`` (men even, women odd) and its A-pose scan on the bench without
+    noise: the SMPL body of its β under a uniform 4 mm layer, keypoints exact."""
+    noise = PROFILES["clean"]
+    gender = ("male", "female")[k % 2]
+    model = BodyModel(gender)
+    subject = make_subject(f"P{k}", gender, np.random.default_rng([seed, k, 0]), model, noise, SOURCE_V_OFFSET_M)
+    write_scan(tmp_path, subject, studio_cameras(8, 1280, 720), noise, np.random.default_rng([seed, k, 1]))
+    cams = read_studio_cameras(tmp_path / layout.CAMERAS_JSON)
+    keypoints = tmp_path / layout.SCAN_KEYPOINTS_DIR
+    kp3d = triangulate_keypoints(cams, [read_openpose_frame(keypoints / c.name / frame_name(0))[0] for c in cams])
+    scan = read_mesh(tmp_path / layout.SCAN_PLY)
+    return model, subject.betas, (np.asarray(scan.vertices), np.asarray(scan.vertex_normals), kp3d)
+
+
+def _skeleton_error_m(model: BodyModel, betas: np.ndarray, truth: np.ndarray) -> float:
+    """Mean distance [m] of the 24 T-pose joints of ``betas`` from those of ``truth``, pelvis-aligned."""
+    J = model.J_regressor.cpu().numpy()
+    ja, jb = J @ model.rest_vertices(betas), J @ model.rest_vertices(truth)
+    return float(np.linalg.norm((ja - ja[0]) - (jb - jb[0]), axis=1).mean())
+
+
+@pytest.mark.parametrize("k", [0, 1])
+def test_the_registration_started_from_the_truth_stays_there(tmp_path, k):
+    """Without noise the default registration, started from the true β, ends within 2 mm of its
+    T-pose joints (measured 0.8 mm for the man, 0.5 mm for the woman); the paper's weighting, where
+    scan points inside the model count 5 times, shrinks the man's body away from it (1.7 mm)."""
+    model, truth, data = _clean_scan(tmp_path, 0, k)
+    fit = register_shape(model, *data, betas_init=truth)
+    err = _skeleton_error_m(model, fit.betas, truth)
+    assert err <= 0.002, err
+    if k == 0:
+        paper = register_shape(model, *data, PAPER_REGISTRATION, betas_init=truth)
+        assert _skeleton_error_m(model, paper.betas, truth) > err + 0.0005

@@ -61,7 +61,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-SHAPE_VERSION = "3"
+SHAPE_VERSION = "4"
 # Residual bounds of the EM calibrations (docs/checks.md): 3 SD of the EM sensors' own error (the paper:
 # 1 cm and 2-3°), which the Apriltag tracking (millimetres) does not add to; enough observations for the
 # medians to mean something.

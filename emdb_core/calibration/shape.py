@@ -5,9 +5,10 @@ to Multi-View Data"), in two stages:
    against the model's, fitting root, pose, translation and β, with small pose/shape priors.
 2. + the two-sided robust surface term E_S: scan points to the model surface and model vertices to
    the scan surface (point-to-plane distances at the nearest vertex, Geman-McClure robustifier).
-   Signed distances make the model lie within the scan: model vertices outside the scan and scan
-   points inside the model get ``inside_weight`` times the weight. The scan is taken as the body
-   plus a thin layer of tight clothing, ``clothing_m`` thick.
+   The scan is taken as the body plus a thin layer of tight clothing, ``clothing_m`` thick. In the
+   paper's recipe (:data:`PAPER_REGISTRATION`) signed distances make the model lie within the
+   scan: model vertices outside the scan and scan points inside the model get ``inside_weight``
+   times the weight; by default both sides weigh the same, as the layer is modelled.
 
 β is then fixed for the subject. Positions in metres, in the studio frame.
 """
@@ -24,6 +25,7 @@ from scipy.spatial import cKDTree
 from emdb_core.body.model import BodyModel
 from emdb_core.body.openpose import BODY25_NAMES, body25_from_body
 from emdb_core.body.skeleton import JOINT
+from emdb_core.calibration.joint_centres import BoneLengths
 from emdb_core.geometry.robust import geman_mcclure
 from emdb_core.geometry.triangulation import projection_matrix, triangulate
 from emdb_core.io.artefacts import require
@@ -156,20 +158,32 @@ class RegistrationConfig:
     - The priors are weak on purpose: ``beta_prior`` per SD² of β (1 SD costs what a 3 mm keypoint
       error does in the keypoint phase) and ``pose_prior`` per rad² from the A-pose, so only what the
       data does not see (β's smallest directions, a bone's twist) stays at its start.
+    - ``bone_weight`` per unit of χ² of the functional bone lengths (:mod:`joint_centres`), in both
+      phases, where ``register_shape`` is given them (the pipeline gives none: the paper's recipe,
+      scan and keypoints only): a bone 1 σ (7-12 mm) off costs what a 14 mm keypoint error does in
+      the keypoint phase. ``benchmarks/shape_registration.py`` compares the two.
     - ``refresh`` steps between nearest-vertex correspondence updates (two k-d tree queries).
     - The scan is the body plus ``clothing_m`` of tight clothing; model vertices outside the scan and
       scan points inside the model weigh ``inside_weight`` times more; ``n_scan_points`` of the
-      scan's vertices are matched."""
+      scan's vertices are matched. The paper weighs them more (5 in :data:`PAPER_REGISTRATION`) so
+      that the model lies within clothing it does not model; here the layer is subtracted, and the
+      extra weight only turns the scan's symmetric errors into a shrunken body: on the bench without
+      noise, started from the true β, 1.2-2.0 mm mean T-pose joint error with 5 against 0.3-0.8 mm
+      with 1 (``docs/experiments.md``)."""
 
     iters: tuple[int, int] = (150, 400)
     keypoint_weights: tuple[float, float] = (100.0, 10.0)
     learning_rates: tuple[float, float] = (0.02, 0.01)
     beta_prior: float = 1e-3
     pose_prior: float = 1e-2
+    bone_weight: float = 2e-2
     refresh: int = 10
     clothing_m: float = 0.004
-    inside_weight: float = 5.0
+    inside_weight: float = 1.0
     n_scan_points: int = 20000
+
+
+PAPER_REGISTRATION = RegistrationConfig(inside_weight=5.0)  # the paper's recipe: points outside weigh more
 
 
 def initial_a_pose(kp3d: np.ndarray, scan_vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -199,7 +213,8 @@ def vertex_normals(v: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 class _Registration:
     """The parameters being fitted (β, root, body pose, translation; float32) and their terms."""
 
-    def __init__(self, model: BodyModel, kp3d: np.ndarray, scan_vertices: np.ndarray, cfg: RegistrationConfig) -> None:
+    def __init__(self, model: BodyModel, kp3d: np.ndarray, scan_vertices: np.ndarray, cfg: RegistrationConfig,
+                 bones: BoneLengths | None) -> None:
         dt = torch.float32
         root, body, trans = initial_a_pose(kp3d, scan_vertices)
         self.model, self.cfg = model, cfg
@@ -214,6 +229,25 @@ class _Registration:
         self.kp_t = torch.as_tensor(np.nan_to_num(kp3d), dtype=dt)
         self.kp_w = torch.as_tensor(self.kp_ok, dtype=dt)
         self.losses: list[float] = []
+        self.bones = bones if bones is not None and cfg.bone_weight > 0 else None
+        if self.bones is not None:
+            self.bone_ids = torch.as_tensor(self.bones.joints)
+            self.bone_t = torch.as_tensor(self.bones.length_m, dtype=dt)
+            self.bone_w = torch.as_tensor(cfg.bone_weight / self.bones.sigma_m ** 2, dtype=dt)
+
+    def rest_joints(self) -> torch.Tensor:
+        """The shaped rest joints (24, 3) [m] of the current β."""
+        smpl = self.model.smpl
+        v = smpl.v_template + torch.einsum("vcl,l->vc", smpl.shapedirs, self.params["betas"].to(smpl.shapedirs.dtype))
+        return (self.model.J_regressor @ v).to(torch.float32)
+
+    def e_bones(self) -> torch.Tensor:
+        """The functional bone lengths' weighted χ² (0 in the paper's recipe)."""
+        if self.bones is None:
+            return torch.zeros(())
+        J = self.rest_joints()
+        length = (J.index_select(0, self.bone_ids[:, 0]) - J.index_select(0, self.bone_ids[:, 1])).norm(dim=1)
+        return (self.bone_w * (length - self.bone_t) ** 2).sum()
 
     def posed(self) -> tuple[torch.Tensor, torch.Tensor]:
         """The model's vertices (V, 3) and BODY_25 keypoints (25, 3) [m]."""
@@ -223,7 +257,8 @@ class _Registration:
 
     def priors(self) -> torch.Tensor:
         p, cfg = self.params, self.cfg
-        return cfg.beta_prior * (p["betas"] ** 2).sum() + cfg.pose_prior * ((p["body"] - self.body_init) ** 2).sum()
+        return (cfg.beta_prior * (p["betas"] ** 2).sum() + cfg.pose_prior * ((p["body"] - self.body_init) ** 2).sum()
+                + self.e_bones())
 
     def e_j(self, kp: torch.Tensor) -> torch.Tensor:
         return e_j(kp, self.kp_t, self.kp_w)
@@ -243,12 +278,17 @@ class _Registration:
 
 def register_shape(model: BodyModel, scan_vertices: np.ndarray, scan_normals: np.ndarray, kp3d: np.ndarray,
                    cfg: RegistrationConfig = RegistrationConfig(), seed: int = 0,
-                   log: Callable[[str], None] = lambda _: None) -> SubjectShape:
+                   log: Callable[[str], None] = lambda _: None, bones: BoneLengths | None = None,
+                   betas_init: np.ndarray | None = None) -> SubjectShape:
     """Fit β (and the A-pose) to a scan (V, 3) with normals and triangulated BODY_25 ``kp3d`` (25, 3)
-    [m], studio frame: the keypoint phase (E_J and the priors), then the surface phase (E_S, E_J and
-    the priors), as ``cfg`` sets them; ``log`` gets a line after the keypoint phase and every 50
-    steps of the surface phase."""
-    fit = _Registration(model, kp3d, scan_vertices, cfg)
+    [m], studio frame, and the functional ``bones`` where given: the keypoint phase (E_J, the bones
+    and the priors), then the surface phase (E_S, E_J, the bones and the priors), as ``cfg`` sets
+    them, from ``betas_init`` (the mean shape if None); ``log`` gets a line after the keypoint phase
+    and every 50 steps of the surface phase."""
+    fit = _Registration(model, kp3d, scan_vertices, cfg, bones)
+    if betas_init is not None:
+        with torch.no_grad():
+            fit.params["betas"].copy_(torch.as_tensor(betas_init[:10], dtype=torch.float32))
     rng = np.random.default_rng(seed)
     scan_p = scan_vertices[rng.choice(len(scan_vertices), min(cfg.n_scan_points, len(scan_vertices)), replace=False)]
     scan_tree = cKDTree(scan_vertices)

@@ -227,9 +227,38 @@ def stairs(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
     return m
 
 
+JOINT_CENTRE_MOVEMENT_S = 13.0  # the joint-centre movement's length after the preamble
+
+
+def joint_centres(t: np.ndarray, rng: np.random.Generator) -> MotionSample:
+    """The body calibration's joint-centre movement (``docs/simulator.md#the-body-calibrations-joint-centre-movement``),
+    :data:`JOINT_CENTRE_MOVEMENT_S` long, trunk upright and still: both arms sweep about the shoulder
+    (flexion ±60° at 0.4 Hz, abduction 10–80° at 0.27 Hz) while the elbows flex 20–120° (0.35 Hz)
+    and the forearms turn ±50° (0.55 Hz); the left leg sweeps about the hip (flexion 0–60° at
+    0.5 Hz, abduction −10–40° at 0.33 Hz) with the knee flexing 0–70° (0.7 Hz) for 6 s, then the
+    right leg. The two axes of a ball joint turn at incommensurate rates, so the limb sweeps a patch
+    of the sphere about the joint's centre (a circle alone, a cone's path, lies on a whole family of
+    spheres and leaves the centre free along the cone's axis)."""
+    m = _zeros(t)
+    arms = smootherstep(t / 1.0)
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        _set(m, f"{side}_shoulder", 2, sign * (-45 + 35 * np.cos(2 * np.pi * 0.27 * t)) * arms - sign * 45 * (1 - arms))
+        _set(m, f"{side}_shoulder", 0, sign * 60 * np.sin(2 * np.pi * 0.4 * t) * arms)
+        _set(m, f"{side}_elbow", 0, (20 + 50 * (1 - np.cos(2 * np.pi * 0.35 * t))) * arms)
+        _set(m, f"{side}_elbow", 2, sign * 50 * np.sin(2 * np.pi * 0.55 * t) * arms)
+    for side, sign, start in (("left", 1.0, 0.5), ("right", -1.0, 6.5)):
+        u = t - start
+        on = smootherstep(u / 0.75) * smootherstep((6.0 - u) / 0.75)
+        _set(m, f"{side}_hip", 0, -(30 + 30 * np.sin(2 * np.pi * 0.5 * u)) * on)
+        _set(m, f"{side}_hip", 2, sign * (15 + 25 * np.cos(2 * np.pi * 0.33 * u)) * on)
+        _set(m, f"{side}_knee", 0, 35 * (1 - np.cos(2 * np.pi * 0.7 * u)) * on)
+    return m
+
+
 ACTIVITIES: dict[str, Callable[[np.ndarray, np.random.Generator], MotionSample]] = {
     "walk_loop": walk_loop, "jog_circle": jog_circle, "arm_rotations": arm_rotations, "leg_raises": leg_raises,
     "jumps": jumps, "crouches": crouches, "lunges": lunges, "range_of_motion": range_of_motion, "stairs": stairs,
+    "joint_centres": joint_centres,
 }
 
 

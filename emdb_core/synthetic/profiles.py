@@ -62,6 +62,8 @@ class NoiseProfile:
     audio_noise: float = 0.02
     registration_sigma_deg: float = 0.5
     scan_noise_m: float = 0.002
+    scan_cloth_m: float = 0.004  # the scan's tight clothing: mean thickness, the registration's assumption
+    scan_cloth_spread_m: float = 0.002  # its variation with height (seams, waistband, folds): 2-6 mm
 
     def override(self, **kwargs: float) -> NoiseProfile:
         known = {f.name for f in fields(self)}
@@ -81,6 +83,6 @@ PROFILES = {
                           arkit_jitter_m=0.0, arkit_jitter_deg=0.0, depth_rel_sigma=0.0, depth_white_rel_sigma=0.0,
                           depth_hole_fraction=0.0, kp_pixel_sigma=0.0, kp_outlier_rate=0.0,
                           kp_miss_rate=0.0, second_person_rate=0.0, audio_noise=0.0, registration_sigma_deg=0.0,
-                          scan_noise_m=0.0, kp_size_sigma=0.0, kp_offset_scale=0.0, kp_offset_sigma_m=0.0,
-                          kp_swap_rate=0.0, body_surface_m=0.0, cloth_m=0.0),
+                          scan_noise_m=0.0, scan_cloth_spread_m=0.0, kp_size_sigma=0.0, kp_offset_scale=0.0,
+                          kp_offset_sigma_m=0.0, kp_swap_rate=0.0, body_surface_m=0.0, cloth_m=0.0),
 }

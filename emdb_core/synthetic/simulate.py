@@ -70,6 +70,7 @@ class SimConfig:
     calibration_fps: float = 30.0  # the 3 s body-calibration sequence
     apriltag_seconds: float = 15.0
     calibration_seconds: float = 3.0
+    calibration_movement_s: float = 0.0  # the joint-centre movement after the filmed calibration (0: none)
     studio_sequences: int = 1  # the first this many sequences of each subject are studio (MVS) sequences
     motions: list[Path] = field(default_factory=list)  # recorded motion files or folders (replace the activities)
     activities: tuple[str, ...] = ()  # procedural activities to cycle through (default: the studio and wild pools)
@@ -179,6 +180,7 @@ def simulate(cfg: SimConfig) -> Iterator[str]:
             noise,
             hardware,
             rng,
+            cfg.calibration_movement_s,
         )
         write_phone_tag_recording(base / layout.PHONE_TAG_DIR, gt / "phone_tag_truth.json", cams, cfg.apriltag_seconds,
                                   cfg.studio_fps, noise, rng)

@@ -1,5 +1,6 @@
 """Per-subject studio data: the A-pose scan with per-view keypoints (shape registration) and the 3 s
-body-calibration sequence (EM, studio SMPL registration, images of the source's tag)."""
+body-calibration sequence (EM, studio SMPL registration, images of the source's tag), optionally
+followed by the joint-centre movement in EM alone."""
 
 from __future__ import annotations
 
@@ -20,9 +21,9 @@ from emdb_core.io.studio import StudioCamera, write_mesh, write_studio_cameras
 from emdb_core.synthetic.apriltag_recordings import SOURCE_TAG_ID, TAG_SIZE_M, RigTruth, TagImageWriter
 from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.em_stream import em_log_from_world, sensor_poses
-from emdb_core.synthetic.motion import ProceduralMotion
+from emdb_core.synthetic.motion import BLEND_START_S, ProceduralMotion
 from emdb_core.synthetic.profiles import NoiseProfile
-from emdb_core.synthetic.subject import Subject, body_track
+from emdb_core.synthetic.subject import BodyTrack, Subject, body_track
 
 CALIBRATION_EM_TIME_OF_FRAME0_S = 200.0
 A_POSE_SHOULDER_RAD = 0.8
@@ -30,9 +31,9 @@ A_POSE_SHOULDER_RAD = 0.8
 
 def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: NoiseProfile,
                rng: np.random.Generator) -> None:
-    """A-pose scan in minimal, tight clothing (body + a 2-6 mm layer + noise, subdivided, feet on
-    y = 0) and the
-    OpenPose keypoints of each studio view."""
+    """A-pose scan in minimal, tight clothing (body + a layer ``scan_cloth_m`` ± ``scan_cloth_spread_m``
+    thick, varying with height, + noise, subdivided, feet on y = 0) and the OpenPose keypoints of
+    each studio view."""
     body = np.zeros((1, 69))
     body[0, 3 * 15 + 2], body[0, 3 * 16 + 2] = -A_POSE_SHOULDER_RAD, A_POSE_SHOULDER_RAD  # joints 16, 17
     out = numpy_forward(subject.model, np.zeros((1, 3)), body, np.zeros((1, 3)), subject.betas)
@@ -40,7 +41,7 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
     lift = np.array([0.0, -skin[:, 1].min(), 0.0])
     v = skin + lift
     normals = vertex_normals(v, subject.model.faces)
-    cloth = 0.004 + 0.002 * np.sin(v[:, 1] * 9)
+    cloth = noise.scan_cloth_m + noise.scan_cloth_spread_m * np.sin(v[:, 1] * 9)
     v_scan = v + normals * cloth[:, None] + rng.normal(0, noise.scan_noise_m, v.shape)
     write_mesh(folder / layout.SCAN_PLY, *trimesh.remesh.subdivide(v_scan, subject.model.faces))
     write_studio_cameras(folder / layout.CAMERAS_JSON, cams)
@@ -55,16 +56,26 @@ def write_scan(folder: Path, subject: Subject, cams: list[StudioCamera], noise: 
 
 def write_calibration(folder: Path, gt_path: Path, subject: Subject, cams: list[StudioCamera], rig: RigTruth,
                       seconds: float, fps: float, noise: NoiseProfile, hardware: EMHardware,
-                      rng: np.random.Generator) -> None:
-    """The 3 s calibration sequence in the studio: EM log (timecode-synced), the studio's SMPL
-    registration (with registration noise) and images of the source's tag."""
+                      rng: np.random.Generator, movement_s: float = 0.0) -> None:
+    """The body calibration in the studio: ``seconds`` filmed (EM, timecode-synced, the studio's SMPL
+    registration with registration noise and images of the source's tag) of arm rotations after the
+    clap; or, with ``movement_s`` > 0, of the joint-centre movement
+    (:func:`~emdb_core.synthetic.motion.joint_centres`) that goes on for ``movement_s`` after the
+    clap's preamble, recorded to its end by EM alone at the tracker's rate."""
     n = int(round(seconds * fps))
     t = np.arange(n) / fps
-    track = body_track(subject, ProceduralMotion("arm_rotations", int(rng.integers(1 << 30))), t, np.zeros(2), 0.0)
-    p_w, R_w = sensor_poses(subject, track, noise, rng, with_slip=False)
-    log = em_log_from_world(p_w, R_w, t + CALIBRATION_EM_TIME_OF_FRAME0_S, subject.sensors.names,
+    t_em = t
+    if movement_s > 0:
+        grid = np.arange(int(round((BLEND_START_S + movement_s) * noise.em_rate_hz))) / noise.em_rate_hz
+        t_em = np.unique(np.concatenate([t, grid[grid > t[-1] + 0.5 / noise.em_rate_hz]]))
+    motion = ProceduralMotion("joint_centres" if movement_s > 0 else "arm_rotations", int(rng.integers(1 << 30)))
+    track_em = body_track(subject, motion, t_em, np.zeros(2), 0.0)
+    p_w, R_w = sensor_poses(subject, track_em, noise, rng, with_slip=False)
+    log = em_log_from_world(p_w, R_w, t_em + CALIBRATION_EM_TIME_OF_FRAME0_S, subject.sensors.names,
                             noise.override(em_loss_enter=0.0), hardware, rng)
     write_em_log(folder / layout.EM_LOG, log)
+    track = BodyTrack(track_em.poses_root[:n], track_em.poses_body[:n], track_em.trans[:n])  # the filmed part
+    p_w, R_w = p_w[:n], R_w[:n]
     pose = np.concatenate([track.poses_root, track.poses_body], axis=1).reshape(n, 24, 3)
     jitter = aa_to_matrix(rng.normal(0, np.radians(noise.registration_sigma_deg), (n, 24, 3)))
     pose_reg = matrix_to_aa(jitter @ aa_to_matrix(pose)).reshape(n, 72)
