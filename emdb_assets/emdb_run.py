@@ -13,12 +13,13 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
 import dagster as dg
+import pydantic
 
 from emdb_assets.definitions import defs
 from emdb_assets.jobs import LEVELS, OBSERVATIONS, Level
-from emdb_assets.partitions import register
+from emdb_assets.partitions import register, sequence_partitions
 from emdb_assets.planning import PlannedRun, level_runs, run_config, run_tags
-from emdb_assets.resources import CaptureRoots
+from emdb_assets.resources import CaptureRoots, unknown_accepted
 from emdb_assets.setup_check import setup_problem
 from emdb_core.body.model import SMPL_DIR_ENV
 from emdb_core.help_text import plain
@@ -120,12 +121,22 @@ def main(argv: list[str] | None = None) -> None:
     unknown = [n for n in a.levels if n not in names]
     if unknown:
         ap.exit(2, f"emdb-run: unknown level {', '.join(unknown)}: use {' '.join(names)}\n")
-    roots = CaptureRoots()  # the steps' roots: EMDB_RAW_ROOT, EMDB_OUTPUT_ROOT
+    try:
+        roots = CaptureRoots()  # the steps' roots: EMDB_RAW_ROOT, EMDB_OUTPUT_ROOT; the accepted checks
+    except pydantic.ValidationError as exc:
+        ap.exit(2, f"emdb-run: {exc.errors()[0]['msg'].removeprefix('Value error, ')}\n")
     problem = setup_problem(roots.raw, roots.outputs, os.environ.get(SMPL_DIR_ENV))
     if problem:
         ap.exit(2, f"emdb-run: {problem}\n")
     with dg.DagsterInstance.get() as instance:
         register(instance, roots.raw)
+        sequences = set(instance.get_dynamic_partitions(sequence_partitions.name))
+    graph = defs.resolve_asset_graph()
+    blocking = {(key.asset_key.to_user_string(), key.name) for key in graph.asset_check_keys
+                if graph.get_check_spec(key).blocking}
+    problem = unknown_accepted(roots.accepted_checks, blocking, sequences)
+    if problem:
+        ap.exit(2, f"emdb-run: {problem}\n")
     observe_sources()
     chosen = [level for level in LEVELS if not a.levels or level.name in a.levels]
     sys.exit(1 if run_levels(chosen, a.force, a.parallel) else 0)

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Literal
 
 import dagster as dg
+import pydantic
 import torch
 
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, model_version, smpl_files
@@ -29,6 +30,38 @@ def device_pool(env: Mapping[str, str] = os.environ) -> str | None:
 DEVICE_POOL = device_pool()  # chosen when the definitions load, as the body model's device is
 
 
+def accepted_entries(accepted: str) -> list[tuple[str | None, str, str]]:
+    """The ``(sequence or None, asset, check)`` of each comma-separated ``ASSET:CHECK`` or
+    ``SEQUENCE:ASSET:CHECK`` of ``accepted`` (``EMDB_ACCEPT_CHECKS``); a malformed entry raises
+    ``ValueError`` naming it."""
+    entries = []
+    for entry in (e.strip() for e in accepted.split(",")):
+        if not entry:
+            continue
+        parts = entry.split(":")
+        if len(parts) not in (2, 3) or not all(p.strip() for p in parts):
+            raise ValueError(f"EMDB_ACCEPT_CHECKS entry {entry!r} is not ASSET:CHECK or SEQUENCE:ASSET:CHECK")
+        parts = [p.strip() for p in parts]
+        entries.append((parts[0] if len(parts) == 3 else None, parts[-2], parts[-1]))
+    return entries
+
+
+def unknown_accepted(accepted: str, checks: set[tuple[str, str]], sequences: set[str]) -> str | None:
+    """What in ``accepted`` (``EMDB_ACCEPT_CHECKS``) names no blocking check of the definitions
+    (``checks``: ``(asset, check)``) or no registered sequence, in one line; ``None`` if all do."""
+    try:
+        entries = accepted_entries(accepted)
+    except ValueError as exc:
+        return str(exc)
+    for sequence, asset, check in entries:
+        if (asset, check) not in checks:
+            known = ", ".join(sorted(f"{a}:{c}" for a, c in checks))
+            return f"EMDB_ACCEPT_CHECKS names {asset}:{check}, which is no blocking check (those are: {known})"
+        if sequence is not None and sequence not in sequences:
+            return f"EMDB_ACCEPT_CHECKS names sequence {sequence!r}, which the raw root does not hold"
+    return None
+
+
 class CaptureRoots(dg.ConfigurableResource):
     """Raw capture root (read-only to the pipeline), the output root for artefacts, the studio
     ground truth in EMDB pickle format (the simulator's, standing in for the multi-view studio;
@@ -46,10 +79,16 @@ class CaptureRoots(dg.ConfigurableResource):
     predictions_root: str = os.environ.get("EMDB_PREDICTIONS_ROOT", "data/predictions")
     accepted_checks: str = os.environ.get("EMDB_ACCEPT_CHECKS", "")
 
+    @pydantic.field_validator("accepted_checks")
+    @classmethod
+    def _entries_parse(cls, value: str) -> str:
+        accepted_entries(value)
+        return value
+
     def accepts(self, partition: str | None, asset: str, check: str) -> bool:
         """Whether check ``check`` of ``asset`` is accepted for ``partition`` (see the class)."""
-        entries = {e.strip() for e in self.accepted_checks.split(",") if e.strip()}
-        return f"{asset}:{check}" in entries or (partition is not None and f"{partition}:{asset}:{check}" in entries)
+        return any(a == asset and c == check and s in (None, partition) for s, a, c in
+                   accepted_entries(self.accepted_checks))
 
     @property
     def raw(self) -> Path:

@@ -181,8 +181,9 @@ def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_
 def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys):
     from emdb_assets import emdb_run
 
-    def refusal(raw: Path, out: Path, *argv: str) -> str:
-        monkeypatch.setattr(emdb_run, "CaptureRoots", lambda: CaptureRoots(raw_root=str(raw), output_root=str(out)))
+    def refusal(raw: Path, out: Path, *argv: str, accepted: str = "") -> str:
+        monkeypatch.setattr(emdb_run, "CaptureRoots", lambda: CaptureRoots(raw_root=str(raw), output_root=str(out),
+                                                                           accepted_checks=accepted))
         with pytest.raises(SystemExit) as exit_:
             emdb_run.main(list(argv))
         assert exit_.value.code == 2
@@ -198,6 +199,12 @@ def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys)
     assert f"raw root {tmp_path / 'nowhere'} not found" in refusal(tmp_path / "nowhere", tmp_path / "out")
     assert "its parent folder does not exist" in refusal(raw, tmp_path / "no" / "out")
     assert "unknown level stage9" in refusal(raw, tmp_path / "out", "stage9")
+    # a typo in the accepted checks would leave the check blocking while the user believes it accepted
+    assert "entry 'stage1_fit' is not ASSET:CHECK" in refusal(raw, tmp_path / "out", accepted="stage1_fit")
+    assert "names stage1_fit:within_joint_limit, which is no blocking check" in refusal(
+        raw, tmp_path / "out", accepted="subject_shape:fits_scan,stage1_fit:within_joint_limit")
+    assert "sequence 'P0_01_jgo', which the raw root does not hold" in refusal(
+        raw, tmp_path / "out", accepted="P0_01_jgo:stage1_fit:within_joint_limits")
     monkeypatch.setenv("EMDB_SMPL_DIR", str(tmp_path))  # no SMPL files there
     assert "smpl.is.tue.mpg.de" in refusal(raw, tmp_path / "out")
 
