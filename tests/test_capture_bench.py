@@ -175,6 +175,13 @@ def test_bad_motion_files_named(tmp_path):
     short, _ = _sinusoid_amass(tmp_path / "short.npz", seconds=0.5)
     with pytest.raises(InputFileError, match=r"short.npz \[poses\]: motion of 0.50 s is shorter than 1 s"):
         read_motion(short)
+    jump, _ = _sinusoid_amass(tmp_path / "jump.npz")
+    data = dict(np.load(jump))
+    data["trans"][100:] += [100.0, 0.0, 0.0]  # a root that leaps 100 m between two frames
+    np.savez(jump, **data)
+    with pytest.raises(InputFileError, match=r"jump.npz \[trans\]: the root moves 1200\d.\d m/s between frames 99 "
+                                             r"and 100, faster than any person \(12.5 m/s\)"):
+        read_motion(jump)
     other = tmp_path / "other.npz"
     np.savez(other, positions=np.zeros((10, 3)))
     with pytest.raises(InputFileError, match=r"other.npz: unknown layout"):

@@ -50,6 +50,10 @@ from emdb_core.synthetic.subject import body_track, make_subject
 
 GENDERS = ("male", "female", "neutral")
 MIN_SECONDS = 1.0
+# No person moves faster: the fastest measured sprint peaks at 12.3 m/s (Bolt's 100 m world record,
+# Berlin 2009, laser speed measurement in the IAAF's biomechanical report); a fall from a 6 m jump
+# would reach 11 m/s. A root faster than this between two frames is a broken file, not a motion.
+MAX_ROOT_SPEED_M_S = 12.5
 SMPLH_MIDDLE1 = 3  # index of left_middle1 / right_middle1 within each SMPL-H hand's 15 joints
 R_YUP_FROM_ZUP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 SUFFIXES = (".npz", ".pkl")
@@ -180,7 +184,7 @@ def _from_emdb(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray, np.ndarr
 def read_motion(path: str | Path) -> RecordedMotion:
     """One motion file in either layout, checked: raises :class:`InputFileError` naming the file and
     the field for an unknown layout, NaN/inf, wrong shapes, under :data:`MIN_SECONDS`, an unknown
-    gender."""
+    gender, a root faster than :data:`MAX_ROOT_SPEED_M_S` between two frames."""
     path = Path(path)
     if path.suffix == ".npz":
         data = load_npz(path)
@@ -200,6 +204,11 @@ def read_motion(path: str | Path) -> RecordedMotion:
     seconds = (len(poses) - 1) / fps
     if seconds < MIN_SECONDS:
         raise InputFileError(path, f"motion of {seconds:.2f} s is shorter than {MIN_SECONDS:.0f} s", field="poses")
+    speed = np.linalg.norm(np.diff(trans, axis=0), axis=1) * fps
+    if speed.max() > MAX_ROOT_SPEED_M_S:
+        k = int(speed.argmax())
+        raise InputFileError(path, f"the root moves {speed[k]:.1f} m/s between frames {k} and {k + 1}, faster than "
+                                   f"any person ({MAX_ROOT_SPEED_M_S} m/s)", field="trans")
     return RecordedMotion(poses, trans, betas, gender, fps, sanitise_name(path.stem), z_up)
 
 
