@@ -19,8 +19,9 @@ from helpers import KEYS
 from playwright.sync_api import Page, sync_playwright
 
 from emdb_core.body.model import BodyModel, numpy_forward
+from emdb_core.io.emdb_pickle import read_emdb_pickle, write_emdb_pickle
 from emdb_core.io.release_reader import load_sequence
-from emdb_core.release.viewer import BACKGROUND, FRUSTUM_DEPTH_M, skinning_error_mm, viewer_path
+from emdb_core.release.viewer import BACKGROUND, FRUSTUM_DEPTH_M, skinning_error_mm, viewer_path, write_viewer
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
@@ -103,16 +104,51 @@ def test_frame_0_shows_a_body_and_its_truth_toggles(release, opened, tmp_path):
     page.keyboard.press("f")
 
 
-@pytest.mark.parametrize(("damage", "message"), [("truncate", "cannot load pickle"), ("remove", "file not found")])
+@pytest.mark.parametrize(("damage", "message"), [("truncate", "cannot load pickle"), ("remove", "file not found"),
+                                                 ("extreme", "smpl.trans reaches 1e+308, beyond 1e+04"),
+                                                 ("out_folder", "is a folder; name the HTML file to write")])
 def test_a_bad_pickle_is_one_line(release, tmp_path, damage, message):
     folder = tmp_path / "P0" / release.name
     shutil.copytree(release, folder)
     pickle = folder / f"P0_{release.name}_data.pkl"
+    args = []
     if damage == "truncate":
         pickle.write_bytes(pickle.read_bytes()[:100])
-    else:
+    elif damage == "remove":
         pickle.unlink()
-    done = subprocess.run([REPO / ".venv" / "bin" / "emdb-view", folder], capture_output=True, text=True)
+    elif damage == "extreme":  # finite in float64, inf in the page's float32
+        record = read_emdb_pickle(pickle)
+        record["smpl"]["trans"] = np.full(record["smpl"]["trans"].shape, 1e308)
+        write_emdb_pickle(pickle, record)
+    else:
+        args, pickle = ["--out", str(tmp_path)], tmp_path
+    done = subprocess.run([REPO / ".venv" / "bin" / "emdb-view", folder, *args], capture_output=True, text=True)
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and lines[0].startswith("emdb-view: error: "), done.stderr
     assert str(pickle) in lines[0] and message in lines[0]
+
+
+def test_a_hostile_name_stays_text_and_only_the_hashed_script_runs(release, opened, tmp_path):
+    """A sequence name holding an HTML comment opener and script tags (which, inlined as they are,
+    swallowed the page's script: it loaded blank) reaches the page as text; the page's policy
+    admits its own script by hash, nothing inline besides."""
+    folder = tmp_path / "P0" / release.name
+    shutil.copytree(release, folder)
+    path = folder / f"P0_{release.name}_data.pkl"
+    record = read_emdb_pickle(path)
+    hostile = "<!--<script>window.pwned=1</script><img src=x onerror=window.pwned=2>&amp;"
+    record["name"] = hostile
+    write_emdb_pickle(path, record)
+    page_path = write_viewer(folder, BodyModel)
+    text = page_path.read_text()
+    assert text.count("<script") == 2 and "'unsafe-inline'" not in text.split("script-src")[1].split('"')[0]
+    page = opened[0].context.browser.new_page()  # the module's browser: one Playwright at a time
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(page_path.as_uri())
+    page.wait_for_function("window.viewerState && window.viewerState.ready", timeout=60_000)
+    assert page.title() == hostile and page.evaluate("window.pwned") is None and errors == []
+    injected = page.evaluate("""() => { const s = document.createElement('script');
+        s.textContent = 'window.pwned = 3'; document.body.appendChild(s); return window.pwned; }""")
+    assert injected is None  # an inline script without the hash is blocked
+    page.close()

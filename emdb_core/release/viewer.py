@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import base64
 import functools
+import hashlib
 import html
 import json
 import os
@@ -197,10 +198,21 @@ def viewer_html(viewer: Viewer, skinning_mm: tuple[float, float]) -> str:
     data = viewer.payload()
     note = (f"{data['licence']} The mesh is skinned in the page without SMPL's pose-corrective shapes: "
             f"{skinning_mm[0]:.1f} mm from the model's vertices on average, {skinning_mm[1]:.0f} mm at most.")
+    script = SCRIPT.read_text()
+    if any(marker in script.lower() for marker in ("</script", "<!--", "<script")):
+        raise ValueError(f"{SCRIPT}: the bundle holds an HTML script marker; it cannot be inlined unchanged")
+    digest = base64.b64encode(hashlib.sha256(script.encode()).digest()).decode()
     return Template(PAGE.read_text()).substitute(
         title=html.escape(data["name"]), background=BACKGROUND, hint=html.escape(HINT), note=html.escape(note),
-        payload=json.dumps(data, separators=(",", ":")).replace("</", "<\\/"),
-        script=SCRIPT.read_text().replace("</script", "<\\/script"))
+        payload=inline_json(data), script=script, script_hash=f"'sha256-{digest}'")
+
+
+def inline_json(data: Any) -> str:
+    """``data`` as JSON to inline in an HTML script element: ``<``, ``>`` and ``&`` as JSON's
+    unicode escapes, so no string in it (a sequence name holding ``<!--`` or ``</script>``) can
+    end the element or change how the browser reads it."""
+    text = json.dumps(data, separators=(",", ":"))
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
 def viewer_path(folder: Path) -> Path:
@@ -241,6 +253,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--out", type=Path, default=None, help="HTML file to write (default: beside the pickle)")
     ap.add_argument("--open", action="store_true", help="open the page in the default browser")
     a = ap.parse_args(argv)
+    if a.out is not None and (a.out.is_dir() or not a.out.parent.is_dir()):
+        why = "is a folder" if a.out.is_dir() else "its folder does not exist"
+        ap.exit(2, f"emdb-view: error: --out {a.out}: {why}; name the HTML file to write\n")
     with one_line_errors("emdb-view", FileNotFoundError):
         path = write_viewer(a.folder, lambda gender: BodyModel(gender, a.smpl_dir), a.gt, a.out)
     print(path)
