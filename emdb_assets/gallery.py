@@ -6,12 +6,12 @@ assets' metadata (copied from the files it names), so the README shows what the 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 
 import dagster as dg
 
+from emdb_assets.setup_check import dagster_home_problem
 from emdb_core.atomic import atomic_write_bytes
 from emdb_core.help_text import plain
 
@@ -61,8 +61,9 @@ def main(argv: list[str] | None = None) -> None:
                                                                           "ground truth)")
     ap.add_argument("--out", type=Path, default=Path("data/pictures"), help="output folder")
     a = ap.parse_args(argv)
-    if not os.environ.get("DAGSTER_HOME"):
-        ap.exit(2, "emdb-gallery: DAGSTER_HOME is not set; point it at the instance that materialised the pipeline\n")
+    problem = dagster_home_problem()
+    if problem:
+        ap.exit(2, f"emdb-gallery: {problem}\n")
     with dg.DagsterInstance.get() as instance:
         try:
             for path in write_gallery(instance, a.partition, a.out):

@@ -15,6 +15,10 @@ from emdb_core.io.errors import InputFileError
 
 GENDERS = ("female", "male", "neutral")
 SPLITS = ("emdb1", "emdb2")
+# The largest magnitude a release's value can have and still mean something: a capture world of
+# 10 km [m], two turns of a rotation vector [rad] (one is all it takes), 100 SD of shape, a
+# million pixels. A finite float64 beyond these (1e308) overflows float32 and every sum after it.
+MAX_M, MAX_RAD, MAX_BETA, MAX_PX = 1e4, 4 * np.pi, 100.0, 1e6
 
 
 def check_record(path: Path, d: dict[str, Any]) -> None:
@@ -31,18 +35,18 @@ def check_record(path: Path, d: dict[str, Any]) -> None:
     need(d["gender"] in GENDERS, f"gender must be one of {GENDERS}, got {d['gender']!r}")
     need(isinstance(d["name"], str) and isinstance(d["emdb1"], bool) and isinstance(d["emdb2"], bool),
          "name must be a str, emdb1/emdb2 bools")
-    arrays = {
+    arrays = {  # shape, and the dtype (bool) or the largest magnitude (floats)
         ("good_frames_mask",): ((n,), np.bool_),
-        ("camera", "intrinsics"): ((3, 3), None),
-        ("camera", "extrinsics"): ((n, 4, 4), None),
-        ("smpl", "poses_root"): ((n, 3), None),
-        ("smpl", "poses_body"): ((n, 69), None),
-        ("smpl", "trans"): ((n, 3), None),
-        ("smpl", "betas"): ((10,), None),
-        ("kp2d",): ((n, 24, 2), None),
-        ("bboxes", "bboxes"): ((n, 4), None),
+        ("camera", "intrinsics"): ((3, 3), MAX_PX),
+        ("camera", "extrinsics"): ((n, 4, 4), MAX_M),
+        ("smpl", "poses_root"): ((n, 3), MAX_RAD),
+        ("smpl", "poses_body"): ((n, 69), MAX_RAD),
+        ("smpl", "trans"): ((n, 3), MAX_M),
+        ("smpl", "betas"): ((10,), MAX_BETA),
+        ("kp2d",): ((n, 24, 2), MAX_PX),
+        ("bboxes", "bboxes"): ((n, 4), MAX_PX),
     }
-    for keys, (shape, dtype) in arrays.items():
+    for keys, (shape, kind) in arrays.items():
         a = d
         for k in keys:
             need(isinstance(a, dict) and k in a, f"missing key {'.'.join(keys)}")
@@ -50,10 +54,12 @@ def check_record(path: Path, d: dict[str, Any]) -> None:
         name = ".".join(keys)
         need(isinstance(a, np.ndarray) and a.shape == shape, f"{name} must be an array {shape}, got "
                                                              f"{getattr(a, 'shape', type(a).__name__)}")
-        if dtype is not None:
-            need(a.dtype == dtype, f"{name} must be {np.dtype(dtype)}, got {a.dtype}")
+        if not isinstance(kind, float):
+            need(a.dtype == kind, f"{name} must be {np.dtype(kind)}, got {a.dtype}")
         else:
             need(np.issubdtype(a.dtype, np.floating) and bool(np.all(np.isfinite(a))), f"{name} must be finite floats")
+            need(float(np.abs(a).max(initial=0.0)) <= kind, f"{name} reaches {float(np.abs(a).max()):.3g}, beyond "
+                                                          f"{kind:.3g}, the most it can mean")
     need(isinstance(d["camera"].get("width"), int) and isinstance(d["camera"].get("height"), int),
          "camera.width/height must be ints")
     need(isinstance(d["bboxes"].get("invalid_idxs"), np.ndarray), "bboxes.invalid_idxs must be an array")

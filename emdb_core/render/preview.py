@@ -16,11 +16,13 @@ from emdb_core.io.errors import InputFileError, one_line_errors
 from emdb_core.io.images import read_mask, write_image
 from emdb_core.io.openpose import frame_name, read_openpose_frame
 from emdb_core.io.record3d import R3DReader
+from emdb_core.io.release_reader import check_record
 
 
 def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
     """RGB | depth | mask panel (H, 3W, 3) of ``frame``; keypoints drawn, GT kp2d as circles.
-    Raises :class:`InputFileError` for a missing folder or a frame the recording does not hold."""
+    Raises :class:`InputFileError` for a missing folder, a frame the recording does not hold or a
+    ground-truth pickle that is not a release record."""
     if not seq_dir.is_dir():
         raise InputFileError(seq_dir, "sequence folder not found")
     r3d = R3DReader(seq_dir / layout.PHONE_R3D)
@@ -30,7 +32,9 @@ def preview_frame(seq_dir: Path, gt_pkl: Path | None, frame: int) -> np.ndarray:
     rgb = r3d.rgb(frame).copy()
     H, W = rgb.shape[:2]
     if gt_pkl is not None:
-        kp2d = read_emdb_pickle(gt_pkl)["kp2d"]
+        record = read_emdb_pickle(gt_pkl)
+        check_record(gt_pkl, record)  # kp2d present, (n, 24, 2), finite and within the image's range
+        kp2d = record["kp2d"]
         if frame >= len(kp2d):
             raise InputFileError(gt_pkl, f"no frame {frame}: the pickle has {len(kp2d)}", "kp2d")
         for x, y in kp2d[frame]:
