@@ -56,3 +56,38 @@ def test_a_cache_that_cannot_be_written_is_bypassed(tmp_path):
     (tmp_path / "blocked").write_text("a file where the cache's folder would be")
     cache = FingerprintCache(tmp_path / "blocked" / "cache.sqlite")
     assert cache.fingerprint(raw / "00_a") == folder_fingerprint(raw / "00_a")
+
+
+def test_looping_links_are_skipped_and_any_name_is_hashed(tmp_path):
+    """A raw folder holding links to themselves, to each other and to a folder above them, and a
+    file whose name is not UTF-8 (the file system allows any bytes): the fingerprint skips the
+    loops and hashes the odd name by its bytes; the odd file's content counts."""
+    root = _capture(tmp_path / "raw")
+    plain = folder_fingerprint(root)
+    (root / "00_a" / "self").symlink_to("self")
+    (root / "00_a" / "x1").symlink_to("x2")
+    (root / "00_a" / "x2").symlink_to("x1")
+    (root / "00_a" / "up").symlink_to("..")
+    assert folder_fingerprint(root) == plain and FingerprintCache(tmp_path / "c.sqlite").fingerprint(root) == plain
+    odd = os.fsdecode(b"take\xff.bin")
+    (root / "01_b" / odd).write_bytes(b"1")
+    first = folder_fingerprint(root)
+    (root / "01_b" / odd).write_bytes(b"2")
+    assert first != plain and folder_fingerprint(root) not in (plain, first)
+
+
+def test_a_linked_folder_is_followed_as_the_readers_follow_it(tmp_path):
+    """A method's predictions linked in from elsewhere are evaluated through the link, so a change
+    there changes the predictions folder's fingerprint, with the cache too."""
+    elsewhere = tmp_path / "disk2" / "method_a" / "P0_00_a"
+    elsewhere.mkdir(parents=True)
+    (elsewhere / "prediction.npz").write_bytes(b"1")
+    predictions = tmp_path / "predictions"
+    predictions.mkdir()
+    (predictions / "method_a").symlink_to(elsewhere.parent)
+    cache = FingerprintCache(tmp_path / "c.sqlite")
+    first = cache.fingerprint(predictions)
+    (tmp_path / "empty").mkdir()
+    assert first == folder_fingerprint(predictions) != folder_fingerprint(tmp_path / "empty")
+    (elsewhere / "prediction.npz").write_bytes(b"2")
+    assert cache.fingerprint(predictions) == folder_fingerprint(predictions) != first

@@ -32,25 +32,47 @@ def file_sha256(path: Path) -> str:
 
 
 def _files(folder: Path) -> list[tuple[tuple[str, ...], os.DirEntry]]:
-    """Every file below ``folder`` as (its relative path's parts, its entry), in the order of those
-    parts, as ``sorted(Path.rglob)`` gives them: linked files included, linked folders not entered."""
-    found, todo = [], [((), str(folder))]
+    """Every file below ``folder`` as (its relative path's parts, its entry), sorted by those parts.
+    Links are followed as the readers follow them (a method's predictions or a subject's folder
+    may be a link to another disk); a link back to a folder above it (a loop) is not entered, and
+    a link that leads nowhere (broken, or to itself) is skipped."""
+    found: list[tuple[tuple[str, ...], os.DirEntry]] = []
+    todo: list[tuple[tuple[str, ...], str, frozenset[tuple[int, int]]]] = [((), str(folder), frozenset())]
     while todo:
-        parts, where = todo.pop()
+        parts, where, above = todo.pop()
+        st = os.stat(where)
+        above = above | {(st.st_dev, st.st_ino)}
         with os.scandir(where) as entries:
             for e in entries:
-                if e.is_dir() and not e.is_symlink():
-                    todo.append(((*parts, e.name), e.path))
-                elif e.is_file():
+                kind = _kind(e)
+                if kind == "dir":
+                    target = os.stat(e.path)
+                    if (target.st_dev, target.st_ino) not in above:
+                        todo.append(((*parts, e.name), e.path, above))
+                elif kind == "file":
                     found.append(((*parts, e.name), e))
     return sorted(found, key=lambda item: item[0])
+
+
+def _kind(entry: os.DirEntry) -> str | None:
+    """"dir" or "file" for ``entry`` or what its link leads to; None for anything else, and for a
+    link that leads nowhere (broken, or ELOOP: a link to itself, two links to each other)."""
+    try:
+        return "dir" if entry.is_dir() else "file" if entry.is_file() else None
+    except OSError:
+        return None
+
+
+def _relative(parts: tuple[str, ...]) -> bytes:
+    """A relative path's bytes as the file system holds them (a name need not be UTF-8)."""
+    return os.fsencode(os.path.join(*parts))
 
 
 def folder_fingerprint(folder: Path) -> str:
     """SHA-256 over the relative paths and bytes of every file below ``folder`` (sorted)."""
     h = hashlib.sha256()
     for parts, entry in _files(folder):
-        h.update(os.path.join(*parts).encode() + b"\0")
+        h.update(_relative(parts) + b"\0")
         _update(h, Path(entry.path))
     return h.hexdigest()
 
@@ -61,7 +83,7 @@ def listing_signature(folder: Path) -> str:
     h = hashlib.sha256()
     for parts, entry in _files(folder):
         st = entry.stat()
-        h.update(f"{os.path.join(*parts)}\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ctime_ns}\0{st.st_ino}\n".encode())
+        h.update(_relative(parts) + f"\0{st.st_size}\0{st.st_mtime_ns}\0{st.st_ctime_ns}\0{st.st_ino}\n".encode())
     return h.hexdigest()
 
 
