@@ -18,7 +18,7 @@ import pydantic
 from emdb_assets.definitions import defs
 from emdb_assets.jobs import LEVELS, OBSERVATIONS, Level
 from emdb_assets.partitions import register, sequence_partitions
-from emdb_assets.planning import PlannedRun, level_runs, run_config, run_tags
+from emdb_assets.planning import Accepts, PlannedRun, level_runs, run_config, run_tags
 from emdb_assets.resources import CaptureRoots, unknown_accepted
 from emdb_assets.setup_check import setup_problem
 from emdb_core.body.model import SMPL_DIR_ENV
@@ -86,21 +86,37 @@ def observe_sources() -> None:
             raise SystemExit(f"emdb-run: observing the sources failed (run {run_id}); see scripts/ui.sh")
 
 
-def run_levels(levels: Iterable[Level], force: bool, parallel: int) -> int:
-    """Plan and execute ``levels`` in order; stops after a level with a failed run. Returns the
-    number of failed runs."""
+def run_levels(levels: Iterable[Level], force: bool, parallel: int, accepts: Accepts) -> int:
+    """Plan and execute ``levels`` in order. A partition whose run failed, or which a failed
+    blocking check holds (:class:`~emdb_assets.planning.Blocked`, not ``accepts``-ed), goes no
+    further; the others go on through the later levels, and the dataset's aggregates name what
+    they leave out. A failed run of an unpartitioned level (the rig, the reports) stops the later
+    levels, which all read it. Returns the number of failed runs and blocked partitions."""
+    stopped: set[str] = set()  # partitions that failed or are blocked, in this invocation
+    failures = 0
     for level in levels:
         with dg.DagsterInstance.get() as instance:
-            runs = level_runs(instance, defs.get_repository_def(), level, force)
+            runs, blocked = level_runs(instance, defs.get_repository_def(), level, force, accepts)
+        for b in blocked:
+            if b.partition not in stopped:
+                print(f"emdb-run: {level.name}: {b}", file=sys.stderr, flush=True)
+                stopped.add(b.partition)
+                failures += 1
+        runs = [run for run in runs if run.partition not in stopped]
         if not runs:
-            print(f"emdb-run: {level.name}: up to date", flush=True)
+            print(f"emdb-run: {level.name}: {'up to date' if not blocked else 'nothing else to run'}", flush=True)
             continue
         failed = _execute_all(runs, parallel)
+        failures += len(failed)
+        stopped |= {run.partition for run in failed}
+        if failed and level.partitions is None:
+            print(f"emdb-run: level {level.name} failed; the later levels did not run (see the runs in scripts/ui.sh)",
+                  file=sys.stderr)
+            return failures
         if failed:
             print(f"emdb-run: {len(failed)} run(s) of level {level.name} failed: {', '.join(map(str, failed))}; "
-                  "the later levels did not run (see the runs in scripts/ui.sh)", file=sys.stderr)
-            return len(failed)
-    return 0
+                  "their partitions go no further, the others go on", file=sys.stderr)
+    return failures
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -139,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
         ap.exit(2, f"emdb-run: {problem}\n")
     observe_sources()
     chosen = [level for level in LEVELS if not a.levels or level.name in a.levels]
-    sys.exit(1 if run_levels(chosen, a.force, a.parallel) else 0)
+    sys.exit(1 if run_levels(chosen, a.force, a.parallel, roots.accepts) else 0)
 
 
 if __name__ == "__main__":

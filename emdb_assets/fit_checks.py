@@ -11,12 +11,12 @@ paper's Table 1 figure of that fit as the threshold.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 
 import dagster as dg
 import numpy as np
 
-from emdb_assets.partitions import sequence_partitions
+from emdb_assets.partitions import sequence_keys, sequence_partitions
 from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import CaptureRoots
 from emdb_core.body.model import BodyModel, numpy_forward
@@ -119,11 +119,11 @@ def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
     return Check(s3 >= s2 - SILHOUETTE_TOLERANCE, {"iou_stage2": s2, "iou_stage3": s3})
 
 
-def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> list[str]:
-    """Raise :class:`dagster.Failure` when the latest materialisation of any of ``fits`` (assets
-    whose metadata carries :data:`FAILED_KEY`) for sequence ``key`` failed a blocking check; else
-    return the accepted failures ("asset:check"). Assets this instance has no record of (artefacts
-    made by another instance) are not judged: their checks ran there."""
+def blocking_failures(instance: dg.DagsterInstance, key: str, fits: list[str]) -> tuple[list[str], list[str]]:
+    """The failed blocking checks ("asset: check, check") of the latest materialisation of each
+    of ``fits`` (assets whose metadata carries :data:`FAILED_KEY`) for sequence ``key``, and the
+    accepted failures ("asset:check"). Assets this instance has no record of (artefacts made by
+    another instance) are not judged: their checks ran there."""
     problems, accepted = [], []
     for name in fits:
         records = instance.fetch_materializations(
@@ -135,8 +135,26 @@ def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> lis
         ok = metadata.get(ACCEPTED_KEY)
         if ok is not None and ok.value != "none":
             accepted += [f"{name}:{c.strip()}" for c in ok.value.split(",")]
+    return problems, accepted
+
+
+def release_gate(instance: dg.DagsterInstance, key: str, fits: list[str]) -> list[str]:
+    """Raise :class:`dagster.Failure` when any of ``fits`` for sequence ``key`` failed a blocking
+    check (:func:`blocking_failures`); else return the accepted failures ("asset:check")."""
+    problems, accepted = blocking_failures(instance, key, fits)
     if problems:
         raise dg.Failure(f"{key} is not released: its fits failed blocking checks ({'; '.join(problems)}); "
                          "see the checks in the UI and rematerialise the fits",
                          metadata={"failed": dg.MetadataValue.json(problems)})
     return accepted
+
+
+def left_out(instance: dg.DagsterInstance, present: Iterable[str], fits: list[str]) -> dict[str, str]:
+    """The registered sequences an aggregate leaves out (those not in ``present``), each with why:
+    the blocking checks its ``fits`` failed, or no materialisation (its run failed)."""
+    out = {}
+    for key in sorted(set(sequence_keys(instance)) - set(present)):
+        problems, _ = blocking_failures(instance, key, fits)
+        out[key] = (f"its fits failed blocking checks ({'; '.join(problems)})" if problems
+                    else "not materialised: its run failed or has not run (see the UI)")
+    return out

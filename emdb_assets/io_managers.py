@@ -84,9 +84,13 @@ class _ArtefactIOManager(dg.ConfigurableIOManager):
         upstream, level = context.upstream_output, _level(context)
         several = level != "dataset" and not context.has_partition_key
         typ = _value_type(context, several)
-        if several:
-            return {key: self.read(self._path(upstream, level, key), typ)
-                    for key in sorted(context.asset_partition_keys)}
+        if several:  # an aggregate of the partitions there are: one blocked or failed leaves only itself out
+            paths = {key: self._path(upstream, level, key) for key in sorted(context.asset_partition_keys)}
+            missing = [key for key, path in paths.items() if not path.exists()]
+            if missing:
+                context.log.warning(f"{upstream.asset_key.to_user_string()} is not materialised for {missing}: "
+                                    "left out")
+            return {key: self.read(path, typ) for key, path in paths.items() if key not in missing}
         key = context.asset_partition_key if level != "dataset" else None
         return self.read(self._path(upstream, level, key), typ)
 

@@ -13,7 +13,7 @@ the rest, and after switching ``EMDB_SMPL_DIR`` exactly what poses a body.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -27,6 +27,7 @@ from emdb_assets.dagster_internals import (
     TemporalContext,
 )
 from emdb_assets.executors import steps_config
+from emdb_assets.fit_checks import FAILED_KEY
 from emdb_assets.jobs import Level
 
 PLAN_TAG = "emdb/run_plan"  # tags the runs the plan launched, with who launched them
@@ -63,20 +64,79 @@ def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: Seq
     return [k for k in assets if k in todo]
 
 
-def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, level: Level, force: bool = False
-               ) -> list[PlannedRun]:
+Accepts = Callable[[str | None, str, str], bool]  # (partition, asset, check): accepted as a false alarm?
+
+
+@dataclass(frozen=True)
+class Blocked:
+    """A partition a level does not run: ``asset``'s latest materialisation failed the blocking
+    ``checks``, and nothing of the level downstream of it runs until they pass or are accepted."""
+
+    partition: str | None
+    asset: str
+    checks: tuple[str, ...]
+
+    def __str__(self) -> str:
+        where = f"{self.partition}:" if self.partition else ""
+        return (f"{self.partition or 'the dataset'} is blocked: {self.asset} failed {', '.join(self.checks)} "
+                f"(a false alarm? EMDB_ACCEPT_CHECKS={','.join(f'{where}{self.asset}:{c}' for c in self.checks)})")
+
+
+def failed_checks(instance: dg.DagsterInstance, graph: AssetGraph, partitions: dg.PartitionsDefinition | None,
+                  partition: str | None) -> dict[dg.AssetKey, tuple[str, ...]]:
+    """The assets with blocking checks whose latest materialisation for ``partition`` (for an
+    unpartitioned asset: its only one) failed some, by the :data:`FAILED_KEY` its metadata names."""
+    failed = {}
+    for key in {check.asset_key for check in graph.asset_check_keys if graph.get_check_spec(check).blocking}:
+        own = graph.get(key).partitions_def
+        if own is not None and (own != partitions or partition is None):
+            continue
+        records = instance.fetch_materializations(dg.AssetRecordsFilter(
+            asset_key=key, asset_partitions=[partition] if own is not None else None), limit=1).records
+        entry = records[0].asset_materialization.metadata.get(FAILED_KEY) if records else None
+        if entry is not None and entry.value != "none":
+            failed[key] = tuple(c.strip() for c in entry.value.split(","))
+    return failed
+
+
+def _downstream(graph: AssetGraph, roots: set[dg.AssetKey]) -> set[dg.AssetKey]:
+    seen, frontier = set(roots), list(roots)
+    while frontier:
+        for child in graph.get(frontier.pop()).child_keys:
+            if child not in seen:
+                seen.add(child)
+                frontier.append(child)
+    return seen
+
+
+def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, level: Level, force: bool = False,
+               accepts: Accepts = lambda *_: False) -> tuple[list[PlannedRun], list[Blocked]]:
     """The runs ``level`` still needs, one per partition with something to do (every partition
-    with all of the job's assets when ``force``)."""
+    with all of the job's assets when ``force``), and the partitions it leaves blocked.
+
+    A failed blocking check holds beyond the run it failed in: an asset whose latest
+    materialisation failed one that ``accepts`` does not accept, and is not itself to run again,
+    blocks what the level holds downstream of it. One whose failures are all accepted now runs
+    again, with what follows it, so its check records the acceptance that the release reads."""
     graph = repo.asset_graph
     order = {k: i for i, k in enumerate(graph.toposorted_asset_keys)}
     keys = sorted(repo.get_job(level.name).asset_layer.executable_asset_keys, key=order.__getitem__)
     partitions = [None] if level.partitions is None else instance.get_dynamic_partitions(level.partitions.name)
-    runs = []
+    runs, blocked = [], []
     for partition in partitions:
-        todo = keys if force else outdated_assets(instance, graph, keys, partition)
+        todo = set(keys if force else outdated_assets(instance, graph, keys, partition))
+        failed = failed_checks(instance, graph, level.partitions, partition)
+        name = {k: k.to_user_string() for k in failed}
+        cleared = {k for k, checks in failed.items() if all(accepts(partition, name[k], c) for c in checks)}
+        todo |= _downstream(graph, cleared & set(keys)) & set(keys)
+        blockers = sorted((k for k in failed.keys() - cleared - todo if (_downstream(graph, {k}) - {k}) & set(keys)),
+                          key=order.__getitem__)
+        for k in blockers:
+            blocked.append(Blocked(partition, name[k], failed[k]))
+            todo -= _downstream(graph, {k})
         if todo:
-            runs.append(PlannedRun(level.name, partition, tuple(k.to_user_string() for k in todo)))
-    return runs
+            runs.append(PlannedRun(level.name, partition, tuple(k.to_user_string() for k in keys if k in todo)))
+    return runs, blocked
 
 
 def run_tags(run: PlannedRun, launched_by: str) -> dict[str, str]:

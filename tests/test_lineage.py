@@ -32,9 +32,12 @@ from emdb_assets.assets.raw import (
 )
 from emdb_assets.assets.release import RELEASE_CHAIN
 from emdb_assets.assets.sync import synced_streams
+from emdb_assets.definitions import defs
 from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import pipeline_resources
+from emdb_assets.jobs import LEVELS
 from emdb_assets.partitions import register
+from emdb_assets.planning import Blocked, level_runs
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import procedural_model_path
 from emdb_core.body.model_files import load_model_dict, write_model_pkl
@@ -213,6 +216,20 @@ def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage,
     with pytest.raises(dg.Failure, match=f"{key} is not released.*stage2_fit: finite_and_bounded, near_depth_points"):
         release_gate(instance, key, RELEASE_CHAIN)
     release_gate(instance, keys[0], RELEASE_CHAIN)  # the other sequence's fits passed theirs
+    # The failure holds beyond its run: the next plan leaves what follows the fit out for this
+    # sequence alone, and says why; accepted, the fit runs again (its check then records the
+    # acceptance the release reads) with everything after it.
+    sequences = next(level for level in LEVELS if level.name == "sequences")
+    repo = defs.get_repository_def()
+    runs, blocked = level_runs(instance, repo, sequences)
+    assert blocked == [Blocked(key, "stage2_fit", ("finite_and_bounded", "near_depth_points"))]
+    assert "EMDB_ACCEPT_CHECKS=" + f"{key}:stage2_fit:finite_and_bounded,{key}:stage2_fit:near_depth_points" in str(
+        blocked[0])
+    planned = {run.partition: set(run.assets) for run in runs}
+    after = {"stage2_fit", "stage2_smoothed", "temporal_fit", "emp_fit", "sequence_evaluation"}
+    assert not planned.get(key, set()) & after
+    runs, blocked = level_runs(instance, repo, sequences, accepts=lambda p, a, c: (p, a) == (key, "stage2_fit"))
+    assert blocked == [] and after <= {a for run in runs if run.partition == key for a in run.assets}
     # the instance holds each partition's own check status, as the UI shows it
     history = instance.event_log_storage.get_asset_check_execution_history(
         dg.AssetCheckKey(stage2_fits[0].key, "finite_and_bounded"), limit=20)

@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from emdb_assets.assets.fitting.refinement import EVALUATED_FITS, FIT_NAMES
 from emdb_assets.assets.raw import body_model_files, method_predictions, raw_ground_truth, raw_phone_tag
-from emdb_assets.assets.release import RELEASED_FIT, split_members
+from emdb_assets.assets.release import RELEASED_FIT, left_out_table, split_members
 from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.data_versions import input_aware_version
 from emdb_assets.io_managers import FOLDER_KEY
@@ -120,7 +120,8 @@ def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots, body
                     sequence_evaluation: dict[str, pa.Table]) -> dg.MaterializeResult:
     """Paper Table 1: MPJPE-PA, MPJAE-PA and jitter of every stage on all studio (MVS) sequences
     with ground truth, pooled over their good frames, with the paper's figures beside. The table
-    holds the studio sequences' results."""
+    holds the studio sequences' results; ``left_out`` names the sequences without an evaluation, and
+    why."""
     results = merge([from_table(t) for k, t in sequence_evaluation.items() if location(roots, k) == "MVS"])
     ours = table1_rows(results, FIT_NAMES)
     n_seq = len(results.get(("accuracy", FIT_NAMES[0]), []))
@@ -134,7 +135,7 @@ def accuracy_report(context: dg.AssetExecutionContext, roots: CaptureRoots, body
     context.log.info("\n" + md)
     return dg.MaterializeResult(value=to_table(results), metadata={
         "report": dg.MetadataValue.md(md), "sequences": n_seq, "frames": frames, "body_model": body_model.describe(),
-        "markdown": dg.MetadataValue.path(str(out))})
+        "markdown": dg.MetadataValue.path(str(out)), "left_out": left_out_table(context, sequence_evaluation)[1]})
 
 
 class SplitEvaluationConfig(dg.Config):

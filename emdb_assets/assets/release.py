@@ -8,6 +8,7 @@ each sequence.
 """
 
 import json
+from collections.abc import Iterable
 
 import dagster as dg
 import numpy as np
@@ -16,7 +17,7 @@ import pyarrow as pa
 
 from emdb_assets.assets.fitting.refinement import PRESET_KEY, REFINEMENT, REFINEMENT_ASSETS, emp_fit
 from emdb_assets.assets.raw import body_model_files
-from emdb_assets.fit_checks import release_gate
+from emdb_assets.fit_checks import left_out, release_gate
 from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import Pictures, overlay_png, table
 from emdb_assets.partitions import sequence_keys, sequence_partitions
@@ -46,6 +47,7 @@ from emdb_core.sync.streams import SyncedStreams
 RELEASED_FIT = emp_fit.key.to_user_string()
 REFINED_FIT = REFINEMENT_ASSETS[0].key.to_user_string()  # what EMP smooths: temporal_fit or stage3_fit
 RELEASE_CHAIN = ["stage1_fit", "stage2_fit", REFINED_FIT, RELEASED_FIT]  # the fits EMP is made from
+GATED = ["subject_shape", *RELEASE_CHAIN]  # what a sequence's release waits on: no failed blocking check
 PROVENANCE_KEY = "provenance"  # release_sequence's metadata entry gathered into release.json
 # kp2d is the reprojection of the released joints themselves, stored in float32: they may differ by
 # rounding, far below half a pixel, and by nothing else
@@ -63,6 +65,16 @@ class SplitsConfig(dg.Config):
 def split_members(split: pa.Table) -> list[str]:
     """Sequence keys of a split table (its rows are the members)."""
     return [str(n) for n in split.column("name").to_pylist()]
+
+
+def left_out_table(context: dg.AssetExecutionContext, present: Iterable[str]
+                   ) -> tuple[dict[str, str], dg.TableMetadataValue]:
+    """The registered sequences an aggregate leaves out (not in ``present``) and why
+    (:func:`~emdb_assets.fit_checks.left_out`), logged as warnings, and as a table for its metadata."""
+    why = left_out(context.instance, present, GATED)
+    for name, reason in why.items():
+        context.log.warning(f"{context.op_execution_context.op.name} leaves out {name}: {reason}")
+    return why, table(pd.DataFrame(list(why.items()), columns=["sequence", "why"]))
 
 
 SPLIT_DESCRIPTIONS = {"emdb1": "EMDB1: the most challenging in-the-wild sequences by a computed difficulty score.",
@@ -86,6 +98,7 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
         features.append(sequence_features(key, location(roots, key), seq.poses_body, pose(seq, model_for).joints,
                                           r3d.T_cam_world(), synced_streams[key].keypoints_2d, r3d.meta.fps, cfg))
     rows = choose_splits(features, cfg)
+    _, unused = left_out_table(context, released_fit)
     header = ["name", "location", "difficulty", "pose_spread_rad", "occlusion", "local_speed_m_s", "root_path_m",
               "camera_path_m", "emdb1", "emdb2"]
     criteria = table(pd.DataFrame(rows, columns=header))
@@ -94,7 +107,7 @@ def emdb_splits(context: dg.AssetExecutionContext, config: SplitsConfig, roots: 
         members = [r for r in rows if r[split]]
         yield dg.Output(pa.Table.from_pylist(members, schema=schema), output_name=f"{split}_split", metadata={
             "sequences": len(members), "frames": sum(r["n_frames"] for r in members),
-            "members": ", ".join(r["name"] for r in members) or "none", "criteria": criteria})
+            "members": ", ".join(r["name"] for r in members) or "none", "criteria": criteria, "left_out": unused})
 
 
 @dg.asset(group_name="release", code_version="6", partitions_def=sequence_partitions,
@@ -109,7 +122,7 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
     one). Refused while a fit EMP is made from failed a blocking check
     (:func:`~emdb_assets.fit_checks.release_gate`)."""
     key = context.partition_key
-    accepted = release_gate(context.instance, key, ["subject_shape", *RELEASE_CHAIN])
+    accepted = release_gate(context.instance, key, GATED)
     subject, sequence = split_sequence_key(key)
     p = sequence_paths(roots, key)
     seq = released_fit
@@ -171,7 +184,7 @@ def release_provenance(context: dg.AssetExecutionContext, keys: list[str]) -> li
     return out
 
 
-@dg.asset(group_name="release", code_version="3", deps=[release_sequence, body_model_files],
+@dg.asset(group_name="release", code_version="4", deps=[release_sequence, body_model_files],
           check_specs=[dg.AssetCheckSpec("kp2d_match_reprojected_joints", asset="emdb_release", blocking=True),
                        dg.AssetCheckSpec("public_tools_layout", asset="emdb_release", blocking=True,
                                          description="folder names, files and float32 arrays as the public "
@@ -181,7 +194,8 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
     """The whole release read back as the public EMDB evaluation code reads it (``*/*/*_data.pkl``,
     split flags from the pickles), checked against ``docs/formats.md`` and against what the public
     tools assume (:func:`emdb_core.release.compatibility.layout_problems`); ``release/index.json`` lists it
-    and ``release/release.json`` says what made each sequence (:func:`release_provenance`)."""
+    and ``release/release.json`` says what made each sequence (:func:`release_provenance`) and which
+    registered sequences are left out, and why (a failed blocking check, a failed run)."""
     model_for = body_model.loader()
     expected = set(sequence_keys(context.instance))
     index, worst = [], 0.0
@@ -196,19 +210,17 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
         index.append({"name": name, "n_frames": data["n_frames"], "good_frames": int(data["good_frames_mask"].sum()),
                       "emdb1": data["emdb1"], "emdb2": data["emdb2"], "gender": data["gender"],
                       "kp2d_max_error_px": err, "sha256": file_sha256(pkl)})
-    missing = expected - {r["name"] for r in index}
-    if missing:
-        raise InputFileError(
-            roots.release, f"release folders missing for {sorted(missing)}: materialise release_sequence"
-        )
+    if not index:
+        raise InputFileError(roots.release, "no sequence is released: materialise release_sequence")
+    unreleased, unreleased_table = left_out_table(context, [r["name"] for r in index])
     atomic_write_json(roots.release / "index.json", index)
-    atomic_write_json(
-        roots.release / "release.json", {"sequences": release_provenance(context, [r["name"] for r in index])}
-    )
+    atomic_write_json(roots.release / "release.json", {
+        "sequences": release_provenance(context, [r["name"] for r in index]), "left_out": unreleased})
     splits = {s: [r for r in index if r[s]] for s in SPLITS}
     problems = layout_problems(roots.release)
     return dg.MaterializeResult(
         metadata={"sequences": len(index), "frames": sum(r["n_frames"] for r in index),
+                  "left_out": unreleased_table,
                   **{f"{s}_sequences": len(v) for s, v in splits.items()},
                   **{f"{s}_frames": sum(r["n_frames"] for r in v) for s, v in splits.items()},
                   "index": table(pd.DataFrame(index)),
