@@ -46,6 +46,17 @@ class PlannedRun:
         return f"{self.job}{' ' + self.partition if self.partition else ''}"
 
 
+def _downstream(graph: AssetGraph, roots: set[dg.AssetKey]) -> set[dg.AssetKey]:
+    """``roots`` and every asset downstream of one of them."""
+    seen, frontier = set(roots), list(roots)
+    while frontier:
+        for child in graph.get(frontier.pop()).child_keys:
+            if child not in seen:
+                seen.add(child)
+                frontier.append(child)
+    return seen
+
+
 def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: Sequence[dg.AssetKey],
                     partition: str | None) -> list[dg.AssetKey]:
     """The keys of ``assets`` missing or stale for ``partition``, with every key of ``assets``
@@ -53,14 +64,8 @@ def outdated_assets(instance: dg.DagsterInstance, graph: AssetGraph, assets: Seq
     view = AssetGraphView(temporal_context=TemporalContext(effective_dt=datetime.now(UTC), last_event_id=None),
                           instance=instance, asset_graph=graph)
     resolver = CachingStaleStatusResolver(instance=instance, asset_graph=graph, loading_context=view)
-    keys = set(assets)
-    todo = {k for k in keys if resolver.get_status(k, partition) in (StaleStatus.MISSING, StaleStatus.STALE)}
-    frontier = list(todo)
-    while frontier:
-        for child in graph.get(frontier.pop()).child_keys:
-            if child in keys and child not in todo:
-                todo.add(child)
-                frontier.append(child)
+    todo = _downstream(graph, {k for k in assets
+                               if resolver.get_status(k, partition) in (StaleStatus.MISSING, StaleStatus.STALE)})
     return [k for k in assets if k in todo]
 
 
@@ -75,9 +80,10 @@ class Blocked:
     partition: str | None
     asset: str
     checks: tuple[str, ...]
+    asset_partition: str | None  # the asset's own (None: unpartitioned, as the rig's), which an override names
 
     def __str__(self) -> str:
-        where = f"{self.partition}:" if self.partition else ""
+        where = f"{self.asset_partition}:" if self.asset_partition else ""
         return (f"{self.partition or 'the dataset'} is blocked: {self.asset} failed {', '.join(self.checks)} "
                 f"(a false alarm? EMDB_ACCEPT_CHECKS={','.join(f'{where}{self.asset}:{c}' for c in self.checks)})")
 
@@ -99,16 +105,6 @@ def failed_checks(instance: dg.DagsterInstance, graph: AssetGraph, partitions: d
     return failed
 
 
-def _downstream(graph: AssetGraph, roots: set[dg.AssetKey]) -> set[dg.AssetKey]:
-    seen, frontier = set(roots), list(roots)
-    while frontier:
-        for child in graph.get(frontier.pop()).child_keys:
-            if child not in seen:
-                seen.add(child)
-                frontier.append(child)
-    return seen
-
-
 def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, level: Level, force: bool = False,
                accepts: Accepts = lambda *_: False) -> tuple[list[PlannedRun], list[Blocked]]:
     """The runs ``level`` still needs, one per partition with something to do (every partition
@@ -127,12 +123,13 @@ def level_runs(instance: dg.DagsterInstance, repo: dg.RepositoryDefinition, leve
         todo = set(keys if force else outdated_assets(instance, graph, keys, partition))
         failed = failed_checks(instance, graph, level.partitions, partition)
         name = {k: k.to_user_string() for k in failed}
-        cleared = {k for k, checks in failed.items() if all(accepts(partition, name[k], c) for c in checks)}
+        own = {k: partition if graph.get(k).partitions_def is not None else None for k in failed}
+        cleared = {k for k, checks in failed.items() if all(accepts(own[k], name[k], c) for c in checks)}
         todo |= _downstream(graph, cleared & set(keys)) & set(keys)
         blockers = sorted((k for k in failed.keys() - cleared - todo if (_downstream(graph, {k}) - {k}) & set(keys)),
                           key=order.__getitem__)
         for k in blockers:
-            blocked.append(Blocked(partition, name[k], failed[k]))
+            blocked.append(Blocked(partition, name[k], failed[k], own[k]))
             todo -= _downstream(graph, {k})
         if todo:
             runs.append(PlannedRun(level.name, partition, tuple(k.to_user_string() for k in keys if k in todo)))

@@ -222,7 +222,7 @@ def test_a_diverged_fit_fails_its_checks_blocks_its_run_and_the_release(lineage,
     sequences = next(level for level in LEVELS if level.name == "sequences")
     repo = defs.get_repository_def()
     runs, blocked = level_runs(instance, repo, sequences)
-    assert blocked == [Blocked(key, "stage2_fit", ("finite_and_bounded", "near_depth_points"))]
+    assert blocked == [Blocked(key, "stage2_fit", ("finite_and_bounded", "near_depth_points"), key)]
     assert "EMDB_ACCEPT_CHECKS=" + f"{key}:stage2_fit:finite_and_bounded,{key}:stage2_fit:near_depth_points" in str(
         blocked[0])
     planned = {run.partition: set(run.assets) for run in runs}
