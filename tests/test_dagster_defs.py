@@ -244,3 +244,22 @@ def test_config_fields_with_fixed_values_are_checked_by_the_launchpad():
     assert dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "paper"}}}})
     with pytest.raises(dg.DagsterInvalidConfigError, match="not in enum type"):
         dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "quick"}}}})
+
+
+def test_a_missing_raw_folder_is_that_partitions_to_report(tmp_path):
+    """A registered sequence whose raw folder is gone is observed as "missing"; the other sequences
+    are observed as ever (one missing folder failed every observation)."""
+    from emdb_assets.assets.raw import MISSING, raw_sequence
+    from emdb_assets.partitions import sequence_partitions
+
+    raw = tmp_path / "raw"
+    (raw / "P0" / "00_here").mkdir(parents=True)
+    (raw / "P0" / "00_here" / "em.parquet").write_bytes(b"1")
+    instance = dg.DagsterInstance.ephemeral()
+    instance.add_dynamic_partitions(sequence_partitions.name, ["P0_00_here", "P0_01_gone"])
+    roots = CaptureRoots(raw_root=str(raw), output_root=str(tmp_path / "out"))
+    result = observe([raw_sequence], instance=instance, resources={"roots": roots})
+    assert result.success
+    versions = {e.partition: e.event_specific_data.asset_observation.tags["dagster/data_version"]
+                for e in result.get_asset_observation_events()}
+    assert versions["P0_01_gone"] == MISSING and versions["P0_00_here"] == roots.fingerprint(raw / "P0" / "00_here")

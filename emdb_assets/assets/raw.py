@@ -10,6 +10,9 @@ With the automation sensor on, each is observed every quarter hour
 (:data:`~emdb_assets.automation.OBSERVED`); ``emdb-run`` observes them before it plans; the
 methods' predictions, by the nightly schedule."""
 
+from collections.abc import Callable
+from pathlib import Path
+
 import dagster as dg
 
 from emdb_assets.automation import OBSERVED
@@ -22,10 +25,23 @@ from emdb_core.ingest.layout import check_subject, split_sequence_key
 SUBJECT_FOLDERS = (layout.STUDIO_DIR, layout.CALIBRATION_DIR)
 
 
-def subject_fingerprint(roots: CaptureRoots, subject: str) -> str:
+MISSING = "missing"  # the data version of a registered partition whose raw folder is gone
+
+
+def observed(roots: CaptureRoots, folder: Path, log: Callable[[str], None] = lambda _: None) -> str:
+    """``folder``'s fingerprint, or :data:`MISSING` (said to ``log``) when it is not there: one
+    partition's missing folder is that partition's to report, not every observation's failure."""
+    if folder.is_dir():
+        return roots.fingerprint(folder)
+    log(f"{folder} is missing: its partitions are observed as '{MISSING}'")
+    return MISSING
+
+
+def subject_fingerprint(roots: CaptureRoots, subject: str, log: Callable[[str], None] = lambda _: None) -> str:
     """Content hash of a subject's studio scan, body-calibration recording and ``subject.json``."""
-    parts = [roots.fingerprint(roots.raw / subject / f)[:32] for f in SUBJECT_FOLDERS]
-    return "-".join(parts + [file_sha256(roots.raw / subject / layout.SUBJECT_JSON)[:16]])
+    parts = [observed(roots, roots.raw / subject / f, log)[:32] for f in SUBJECT_FOLDERS]
+    info = roots.raw / subject / layout.SUBJECT_JSON
+    return "-".join(parts + [file_sha256(info)[:16] if info.is_file() else MISSING])
 
 
 def predictions_version(roots: CaptureRoots) -> str:
@@ -65,7 +81,7 @@ def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> d
     for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
         subject, _ = split_sequence_key(key)
         if subject not in by_subject:
-            by_subject[subject] = subject_fingerprint(roots, subject)
+            by_subject[subject] = subject_fingerprint(roots, subject, context.log.warning)
         versions[key] = by_subject[subject]
     return dg.DataVersionsByPartition(versions)
 
@@ -74,7 +90,8 @@ def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> d
                             partitions_def=subject_partitions)
 def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
-    return dg.DataVersionsByPartition({s: roots.fingerprint(roots.raw / check_subject(s) / layout.PHONE_TAG_DIR)
+    return dg.DataVersionsByPartition({s: observed(roots, roots.raw / check_subject(s) / layout.PHONE_TAG_DIR,
+                                                   context.log.warning)
                                        for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
 
 
@@ -85,7 +102,7 @@ def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.Data
     versions = {}
     for key in context.instance.get_dynamic_partitions(sequence_partitions.name):
         subject, sequence = split_sequence_key(key)
-        versions[key] = roots.fingerprint(roots.raw / subject / sequence)
+        versions[key] = observed(roots, roots.raw / subject / sequence, context.log.warning)
     return dg.DataVersionsByPartition(versions)
 
 
