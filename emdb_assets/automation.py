@@ -14,8 +14,12 @@ import dagster as dg
 AC = dg.AutomationCondition
 
 # A code version that changed since the sensor's previous tick stales every partition of the asset:
-# requested like an updated input, once its own inputs exist and no run of it is in flight.
-FOLLOWS_INPUTS = AC.eager() | (AC.code_version_changed() & ~AC.any_deps_missing() & ~AC.in_progress())
+# requested like an updated input, once its own inputs exist and no run of it is in flight. Never
+# after an input whose latest blocking check failed: a fit re-materialised from the UI that fails
+# its check stops there, as it does inside a run. An accepted failure (a warning) holds here too;
+# emdb-run takes it through (docs/orchestration.md).
+FOLLOWS_INPUTS = ((AC.eager() | (AC.code_version_changed() & ~AC.any_deps_missing() & ~AC.in_progress()))
+                  & AC.all_deps_blocking_checks_passed())
 
 OBSERVATION_CRON = "*/15 * * * *"
 OBSERVED = AC.cron_tick_passed(OBSERVATION_CRON) & ~AC.in_progress()

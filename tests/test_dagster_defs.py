@@ -141,11 +141,13 @@ def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
                                                                           "emdb2_split"}
 
 
-def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_path):
+def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_path, monkeypatch):
     """A fresh instance with the capture's partitions: the first tick requests nothing (no cron tick
     has passed, nothing is observed); a quarter hour later, the observation of every raw source;
-    once they are observed, what reads only them and what follows in the same run."""
-    from emdb_assets.assets import ASSETS
+    once they are observed, what reads only them and what follows in the same run; nothing after
+    an input whose blocking check failed."""
+    from emdb_assets.assets import ASSETS, calibration
+    from emdb_assets.assets.calibration import em_source_offsets, subject_shape
     from emdb_assets.automation import OBSERVED
     from emdb_assets.partitions import register, subject_partitions
 
@@ -172,10 +174,22 @@ def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_
         subject_level = [a for a in sources if a.partitions_def == subject_partitions]
         for group in (subject_level, [a for a in sources if a not in subject_level]):  # one partitioning per run
             assert observe(group, instance=instance, resources=resources).success
-        _, requested = tick(17, observation.cursor)
+        followed, requested = tick(17, observation.cursor)
         rig = {("em_source_offsets", None)}  # unpartitioned: its own run, before the sequences' calibration
         per_sequence = {(name, k) for name in ("subject_shape", "synced_streams") for k in keys}
         assert requested == rig | per_sequence
+        # a shape whose blocking check fails (re-materialised from the UI, say) stops there: what
+        # follows is requested for the other sequence only
+        assert dg.materialize(ASSETS, selection=[em_source_offsets], resources=resources, instance=instance).success
+        real = calibration.scan_fit_check
+        monkeypatch.setattr(calibration, "scan_fit_check", lambda shape: (False, real(shape)[1]))
+        assert not dg.materialize(ASSETS, selection=[subject_shape], partition_key=keys[1], resources=resources,
+                                  instance=instance, raise_on_error=False).success
+        monkeypatch.undo()
+        assert dg.materialize(ASSETS, selection=[subject_shape], partition_key=keys[0], resources=resources,
+                              instance=instance).success
+        _, requested = tick(18, followed.cursor)
+        assert ("skin_to_sensor_offsets", keys[0]) in requested and ("skin_to_sensor_offsets", keys[1]) not in requested
 
 
 def test_emdb_run_refuses_a_bad_setup_in_one_line(tmp_path, monkeypatch, capsys):

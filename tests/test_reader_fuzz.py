@@ -84,7 +84,8 @@ def samples(sim) -> Path:
     with open(folder / "hybrik.pkl", "wb") as fh:
         pickle.dump({"pred_theta_mats": random_rotation(rng, np.pi, 24).reshape(1, 24 * 9),
                      "pred_shape": rng.normal(0, 1, (1, 10)), "transl": np.array([[0.1, 0.2, 4.0]])}, fh)
-    np.savez(folder / "motion.npz", poses=rng.normal(0, 0.3, (240, 156)), trans=rng.normal(0, 0.1, (240, 3)),
+    np.savez(folder / "motion.npz", poses=rng.normal(0, 0.3, (240, 156)),
+             trans=np.cumsum(rng.normal(0, 0.002, (240, 3)), axis=0),  # a walk: about 0.2 m/s
              betas=rng.normal(0, 1, 16), gender=np.asarray("female"), mocap_framerate=np.asarray(60.0))
     import pyarrow as pa
     write_table(folder / "artefact.parquet", pa.table({"metric": ["mpjpe"] * 5, "value": np.arange(5.0)}))
