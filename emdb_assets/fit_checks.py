@@ -119,22 +119,32 @@ def silhouette_check(iou_stage2: np.ndarray, iou_stage3: np.ndarray) -> Check:
     return Check(s3 >= s2 - SILHOUETTE_TOLERANCE, {"iou_stage2": s2, "iou_stage3": s3})
 
 
+def recorded_checks(instance: dg.DagsterInstance, asset: dg.AssetKey, partition: str | None
+                    ) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The failed blocking checks and the accepted failures that the latest materialisation of
+    ``asset`` for ``partition`` (``None``: unpartitioned) names in its metadata (:data:`FAILED_KEY`,
+    :data:`ACCEPTED_KEY`); none for an asset this instance has no record of."""
+    records = instance.fetch_materializations(dg.AssetRecordsFilter(
+        asset_key=asset, asset_partitions=[partition] if partition is not None else None), limit=1).records
+    metadata = records[0].asset_materialization.metadata if records else {}
+
+    def named(key: str) -> tuple[str, ...]:
+        entry = metadata.get(key)
+        return () if entry is None or entry.value == "none" else tuple(c.strip() for c in entry.value.split(","))
+    return named(FAILED_KEY), named(ACCEPTED_KEY)
+
+
 def blocking_failures(instance: dg.DagsterInstance, key: str, fits: list[str]) -> tuple[list[str], list[str]]:
     """The failed blocking checks ("asset: check, check") of the latest materialisation of each
-    of ``fits`` (assets whose metadata carries :data:`FAILED_KEY`) for sequence ``key``, and the
-    accepted failures ("asset:check"). Assets this instance has no record of (artefacts made by
-    another instance) are not judged: their checks ran there."""
+    of ``fits`` for sequence ``key`` (:func:`recorded_checks`), and the accepted failures
+    ("asset:check"). Assets this instance has no record of (artefacts made by another instance)
+    are not judged: their checks ran there."""
     problems, accepted = [], []
     for name in fits:
-        records = instance.fetch_materializations(
-            dg.AssetRecordsFilter(asset_key=dg.AssetKey(name), asset_partitions=[key]), limit=1).records
-        metadata = records[0].asset_materialization.metadata if records else {}
-        entry = metadata.get(FAILED_KEY)
-        if entry is not None and entry.value != "none":
-            problems.append(f"{name}: {entry.value}")
-        ok = metadata.get(ACCEPTED_KEY)
-        if ok is not None and ok.value != "none":
-            accepted += [f"{name}:{c.strip()}" for c in ok.value.split(",")]
+        failed, ok = recorded_checks(instance, dg.AssetKey(name), key)
+        if failed:
+            problems.append(f"{name}: {', '.join(failed)}")
+        accepted += [f"{name}:{c}" for c in ok]
     return problems, accepted
 
 

@@ -27,7 +27,7 @@ from emdb_assets.dagster_internals import (
     TemporalContext,
 )
 from emdb_assets.executors import steps_config
-from emdb_assets.fit_checks import FAILED_KEY
+from emdb_assets.fit_checks import recorded_checks
 from emdb_assets.jobs import Level
 
 PLAN_TAG = "emdb/run_plan"  # tags the runs the plan launched, with who launched them
@@ -91,17 +91,15 @@ class Blocked:
 def failed_checks(instance: dg.DagsterInstance, graph: AssetGraph, partitions: dg.PartitionsDefinition | None,
                   partition: str | None) -> dict[dg.AssetKey, tuple[str, ...]]:
     """The assets with blocking checks whose latest materialisation for ``partition`` (for an
-    unpartitioned asset: its only one) failed some, by the :data:`FAILED_KEY` its metadata names."""
+    unpartitioned asset: its only one) failed some (:func:`~emdb_assets.fit_checks.recorded_checks`)."""
     failed = {}
     for key in {check.asset_key for check in graph.asset_check_keys if graph.get_check_spec(check).blocking}:
         own = graph.get(key).partitions_def
         if own is not None and (own != partitions or partition is None):
             continue
-        records = instance.fetch_materializations(dg.AssetRecordsFilter(
-            asset_key=key, asset_partitions=[partition] if own is not None else None), limit=1).records
-        entry = records[0].asset_materialization.metadata.get(FAILED_KEY) if records else None
-        if entry is not None and entry.value != "none":
-            failed[key] = tuple(c.strip() for c in entry.value.split(","))
+        checks = recorded_checks(instance, key, partition if own is not None else None)[0]
+        if checks:
+            failed[key] = checks
     return failed
 
 

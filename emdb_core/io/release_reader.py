@@ -58,8 +58,8 @@ def check_record(path: Path, d: dict[str, Any]) -> None:
             need(a.dtype == kind, f"{name} must be {np.dtype(kind)}, got {a.dtype}")
         else:
             need(np.issubdtype(a.dtype, np.floating) and bool(np.all(np.isfinite(a))), f"{name} must be finite floats")
-            need(float(np.abs(a).max(initial=0.0)) <= kind, f"{name} reaches {float(np.abs(a).max()):.3g}, beyond "
-                                                          f"{kind:.3g}, the most it can mean")
+            largest = float(np.abs(a).max(initial=0.0))
+            need(largest <= kind, f"{name} reaches {largest:.3g}, beyond {kind:.3g}, the most it can mean")
     need(isinstance(d["camera"].get("width"), int) and isinstance(d["camera"].get("height"), int),
          "camera.width/height must be ints")
     need(isinstance(d["bboxes"].get("invalid_idxs"), np.ndarray), "bboxes.invalid_idxs must be an array")
