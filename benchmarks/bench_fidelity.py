@@ -33,7 +33,7 @@ from support.runs import recorded_capture
 from emdb_assets.assets.calibration import em_source_offsets, skin_to_sensor_offsets, subject_shape
 from emdb_assets.assets.evaluation import accuracy_report, sequence_evaluation
 from emdb_assets.assets.fitting.refinement import FIT_NAMES, REFINEMENT_ASSETS
-from emdb_assets.assets.fitting.stages import FIT_ASSETS
+from emdb_assets.assets.fitting.stages import stage1_asset, stage2_asset, stage2_smoothed
 from emdb_assets.assets.sync import synced_streams
 from emdb_assets.io_managers import FOLDER_KEY, artefact_path, pipeline_resources
 from emdb_assets.partitions import register
@@ -97,12 +97,11 @@ def run(data: Path, args: argparse.Namespace, stopped: list[str]) -> dict[str, d
     _, sequences = register(instance, cfg.out)
     resources = pipeline_resources(CaptureRoots(raw_root=str(cfg.out), output_root=str(data / "out"),
                                                 ground_truth_root=str(cfg.gt_out)), BodyModelResource(torch_threads=2))
-    stages = [a for a in FIT_ASSETS if not (args.no_ablations and a.key.path[-1] in ABLATION_FITS)]
+    variants = ["full", *([] if args.no_ablations else ["no_rec", "no_prior"])]
+    stages = [stage1_asset(args.stage1_mode), *(stage2_asset(v, args.stage2_mode) for v in variants), stage2_smoothed]
     fits = [*stages, *REFINEMENT_ASSETS]
     assets = [em_source_offsets, subject_shape, skin_to_sensor_offsets, synced_streams, *fits,
               sequence_evaluation, accuracy_report]
-    modes = {a.key.path[-1]: args.stage1_mode if a is FIT_ASSETS[0] else args.stage2_mode
-             for a in stages if a.key.path[-1] != "stage2_smoothed"}
 
     def todo(chosen: list[dg.AssetsDefinition], key: str | None) -> list[dg.AssetsDefinition]:
         """``chosen``, less (with --reuse) those whose artefact is on disk already."""
@@ -117,10 +116,8 @@ def run(data: Path, args: argparse.Namespace, stopped: list[str]) -> dict[str, d
     for key in sequences:
         t0 = time.time()
         chosen = todo([subject_shape, skin_to_sensor_offsets, synced_streams, *fits], key)
-        config = {"ops": {a.key.path[-1]: {"config": {"mode": modes[a.key.path[-1]]}}
-                          for a in chosen if a.key.path[-1] in modes}}
         result = dg.materialize(assets, selection=[*chosen, sequence_evaluation], partition_key=key,
-                                 resources=resources, instance=instance, run_config=config, raise_on_error=False)
+                                 resources=resources, instance=instance, raise_on_error=False)
         if not result.success:
             stopped += [f"{key}: {line}" for line in stopped_by(result)] or [f"{key}: a step failed"]
             assert dg.materialize(assets, selection=[sequence_evaluation], partition_key=key, resources=resources,

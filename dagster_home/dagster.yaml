@@ -16,3 +16,17 @@ concurrency:
   # time on the one GPU; raise it with more GPUs (`dagster instance concurrency set gpu N`)
   pools:
     default_limit: 1
+# A run whose worker died (SIGKILL, the out-of-memory killer, a reboot) would stay "Started" for ever,
+# holding its pool slots and its assets from automation. The daemon's run monitoring asks the launcher
+# (emdb_assets/run_launcher.py: Dagster's default launcher, which also checks the worker's pid) every
+# 15 s, marks a dead run failed, and frees what it held in the pools 15 s later: a killed run is
+# failed and its slot free within about 30-45 s (benchmarks/results/automation_daemon.md).
+run_launcher:
+  module: emdb_assets.run_launcher
+  class: MonitoredRunLauncher
+run_monitoring:
+  enabled: true
+  poll_interval_seconds: 15
+  start_timeout_seconds: 300
+  max_resume_run_attempts: 0
+  free_slots_after_run_end_seconds: 15

@@ -1,9 +1,10 @@
 """Declarative automation: the one way the daemon keeps the pipeline up to date.
 
-With the automation sensor on (``emdb_automation``, Automation in the UI), the raw sources and the
-body model are observed every quarter hour (:data:`OBSERVED`: the fingerprint cache makes an
-observation of an EMDB-sized raw root cost seconds, ``benchmarks/results/raw_observation.md``),
-and calibration, sync, the fits, their evaluation and the accuracy report follow their inputs
+The raw sources and the body model are observed every quarter hour by the observation schedules
+(:mod:`emdb_assets.schedules`: one run per job, whatever the number of partitions; the fingerprint
+cache makes an observation of an EMDB-sized raw root cost seconds,
+``benchmarks/results/raw_observation.md``). With the automation sensor on (``emdb_automation``,
+Automation in the UI), calibration, sync, the fits, their evaluation and the accuracy report follow their inputs
 (:data:`FOLLOWS_INPUTS`): new partitions (``raw_data_sensor`` registers them), changed raw files or
 body model (a new data version) and changed code (a new code version) are materialised, as
 ``emdb-run`` would. The release, the splits and the split evaluations are published by hand, with
@@ -20,6 +21,3 @@ AC = dg.AutomationCondition
 # emdb-run takes it through (docs/orchestration.md).
 FOLLOWS_INPUTS = ((AC.eager() | (AC.code_version_changed() & ~AC.any_deps_missing() & ~AC.in_progress()))
                   & AC.all_deps_blocking_checks_passed())
-
-OBSERVATION_CRON = "*/15 * * * *"
-OBSERVED = AC.cron_tick_passed(OBSERVATION_CRON) & ~AC.in_progress()

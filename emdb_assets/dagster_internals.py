@@ -14,6 +14,8 @@ starts here: check each name below against the new version's source, then set th
   ``RetryMode``, ``DagsterEvent``, ``EngineEventData``: the step-delegating executor interface
   the Dask executor implements (:mod:`emdb_assets.dask_steps`), as Dagster's own k8s and Docker
   executors do.
+- ``GRPC_INFO_TAG``, ``CheckRunHealthResult``, ``WorkerStatus``: the run tag naming a run's code
+  server and the answer a run launcher gives run monitoring (:mod:`emdb_assets.run_launcher`).
 """
 
 from __future__ import annotations
@@ -30,9 +32,12 @@ from dagster._core.executor.step_delegating import (
     StepHandler,
     StepHandlerContext,
 )
+from dagster._core.launcher.base import CheckRunHealthResult, WorkerStatus
+from dagster._core.storage.tags import GRPC_INFO_TAG
 
 CHECKED_AGAINST = "1.13.27"
 
-__all__ = ["DATA_VERSION_TAG", "AssetGraph", "AssetGraphView", "CachingStaleStatusResolver", "CheckStepHealthResult",
-           "DagsterEvent", "EngineEventData", "RetryMode", "StaleStatus", "StepDelegatingExecutor", "StepHandler",
-           "StepHandlerContext", "TemporalContext"]
+__all__ = ["DATA_VERSION_TAG", "GRPC_INFO_TAG", "AssetGraph", "AssetGraphView", "CachingStaleStatusResolver",
+           "CheckRunHealthResult", "CheckStepHealthResult", "DagsterEvent", "EngineEventData", "RetryMode",
+           "StaleStatus", "StepDelegatingExecutor", "StepHandler", "StepHandlerContext", "TemporalContext",
+           "WorkerStatus"]

@@ -24,8 +24,8 @@ def raw_data_sensor(context: dg.SensorEvaluationContext, roots: CaptureRoots) ->
 
 
 automation_sensor = dg.AutomationConditionSensorDefinition(
-    "emdb_automation", target=dg.AssetSelection.all(include_sources=True), minimum_interval_seconds=60,
+    "emdb_automation", target=dg.AssetSelection.all(), minimum_interval_seconds=60,
     run_tags={PLAN_TAG: "emdb_automation"}, default_status=dg.DefaultSensorStatus.STOPPED,
-    description="Declarative automation (emdb_assets/automation.py): observes the raw sources every quarter hour "
-                "and materialises what follows from new partitions, changed inputs and changed code, as emdb-run "
-                "would. Stopped by default: switch it on under Automation.")
+    description="Declarative automation (emdb_assets/automation.py): materialises what follows from new "
+                "partitions, changed inputs (the observation schedules see raw changes every quarter hour) and "
+                "changed code, as emdb-run would. Stopped by default: switch it on under Automation.")

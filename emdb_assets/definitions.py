@@ -17,14 +17,14 @@ from emdb_assets.dagster_sensors import automation_sensor, raw_data_sensor
 from emdb_assets.executors import pipeline_executor
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.jobs import JOBS
-from emdb_assets.schedules import nightly_reevaluation
+from emdb_assets.schedules import SCHEDULES
 
 threadpool_limits(int(os.environ.get("EMDB_BLAS_THREADS", "1")))
 
 defs = dg.Definitions(
     assets=ASSETS,
     sensors=[raw_data_sensor, automation_sensor],
-    schedules=[nightly_reevaluation],
+    schedules=SCHEDULES,
     jobs=JOBS,
     resources=pipeline_resources(),
     executor=pipeline_executor(),

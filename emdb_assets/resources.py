@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -12,6 +12,7 @@ import dagster as dg
 import pydantic
 import torch
 
+from emdb_assets.settings import SETTINGS, Settings
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, model_version, smpl_files
 from emdb_core.fitting.stage3.config import Stage3Config, preset
 from emdb_core.ingest.fingerprint import FingerprintCache
@@ -19,15 +20,15 @@ from emdb_core.ingest.fingerprint import FingerprintCache
 GPU_POOL = "gpu"
 
 
-def device_pool(env: Mapping[str, str] = os.environ) -> str | None:
+def device_pool(settings: Settings) -> str | None:
     """The Dagster pool of the steps that compute on the body model's device (the fits, stage 3's
     chunks): :data:`GPU_POOL` when ``EMDB_DEVICE`` is ``cuda``, whose limit in the instance
     (``dagster_home/dagster.yaml``: 1) keeps two of them off one GPU whichever run, executor or
     Dask worker they are in; none on the CPU, where the run queue and the executor share the cores."""
-    return GPU_POOL if env.get("EMDB_DEVICE", "cpu").startswith("cuda") else None
+    return GPU_POOL if settings.gpu else None
 
 
-DEVICE_POOL = device_pool()  # chosen when the definitions load, as the body model's device is
+DEVICE_POOL = device_pool(SETTINGS)  # chosen when the definitions load, as the body model's device is
 
 
 def accepted_entries(accepted: str) -> list[tuple[str | None, str, str]]:
@@ -126,12 +127,13 @@ class CaptureRoots(dg.ConfigurableResource):
 
 class BodyModelResource(dg.ConfigurableResource):
     """Body model: real SMPL files from ``smpl_dir`` (or env ``EMDB_SMPL_DIR``), else the embedded
-    procedural model. ``device`` is ``cpu`` or ``cuda``. ``torch_threads`` CPU threads per step
+    procedural model. ``device`` is ``cpu`` or ``cuda`` (default: ``EMDB_DEVICE``, a setting in
+    the versions of what it changes, :mod:`emdb_assets.settings`). ``torch_threads`` CPU threads per step
     (default 1: the multiprocess executor runs steps side by side, and two multi-threaded steps on
     the same cores slow each other down many times over; 0 leaves torch's default)."""
 
     smpl_dir: str = os.environ.get(SMPL_DIR_ENV, "")
-    device: str = os.environ.get("EMDB_DEVICE", "cpu")
+    device: str = SETTINGS.device
     torch_threads: int = int(os.environ.get("EMDB_TORCH_THREADS", "1"))
 
     def setup_for_execution(self, context: dg.InitResourceContext) -> None:
@@ -161,12 +163,13 @@ class BodyModelResource(dg.ConfigurableResource):
 
 class Stage3Resource(dg.ConfigurableResource):
     """Stage 3 settings: ``preset`` ("cpu" or "full"; empty: "full" on a GPU, "cpu" on the CPU)
-    and overrides of its ``epochs`` and ``chunk_frames`` (0: the preset's). Environment:
-    ``EMDB_STAGE3_PRESET``, ``EMDB_STAGE3_EPOCHS``, ``EMDB_STAGE3_CHUNK_FRAMES``."""
+    and overrides of its ``epochs`` and ``chunk_frames`` (0: the preset's). Defaults: the settings
+    ``EMDB_STAGE3_PRESET``, ``EMDB_STAGE3_EPOCHS``, ``EMDB_STAGE3_CHUNK_FRAMES``, in stage 3's
+    code version (:mod:`emdb_assets.settings`)."""
 
-    preset: Literal["", "cpu", "full"] = os.environ.get("EMDB_STAGE3_PRESET", "")  # type: ignore[assignment]
-    epochs: int = int(os.environ.get("EMDB_STAGE3_EPOCHS", "0"))
-    chunk_frames: int = int(os.environ.get("EMDB_STAGE3_CHUNK_FRAMES", "0"))
+    preset: Literal["", "cpu", "full"] = SETTINGS.stage3_preset  # type: ignore[assignment]
+    epochs: int = SETTINGS.stage3_epochs
+    chunk_frames: int = SETTINGS.stage3_chunk_frames
 
     def preset_name(self, device: str) -> str:
         """The preset used on ``device`` ("cpu" or "cuda")."""

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from dagster._core.definitions.observe import observe
 
-from emdb_assets.assets.fitting.refinement import chosen_refinement
 from emdb_assets.assets.ingest import demo_frame_preview, raw_capture_inventory
 from emdb_assets.assets.raw import method_predictions, predictions_version
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.resources import CaptureRoots
+from emdb_assets.settings import read_settings
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.predictions import prediction_path, write_prediction
 
@@ -48,10 +48,14 @@ def test_code_location_levels_versions_and_schedule():
     assert level["phone_pose_accuracy"] == subject_partitions
 
 
-def test_the_nightly_schedule_runs_only_when_new_predictions_arrived(tmp_path):
-    """Ticks: new predictions before any release (skipped, says why); after the release (a run that
-    observes and scores them); the same folder again once observed (skipped); a method added (a new run)."""
+def test_the_nightly_schedule_runs_until_the_new_predictions_are_scored(tmp_path):
+    """Ticks: new predictions before any release (skipped, says why); after the release (a run);
+    while that run is in flight (skipped); after it failed (a run again: a failed scoring is
+    retried); once both split evaluations scored that folder (skipped, even if another observation
+    of the folder came between); a method added (a new run)."""
     from emdb_assets.definitions import defs
+    from emdb_assets.jobs import SPLIT_EVALUATIONS
+    from emdb_assets.schedules import PREDICTIONS_TAG
 
     job = defs.resolve_job_def("nightly_reevaluation")
     assert {k.to_user_string() for k in job.asset_layer.selected_asset_keys} == {
@@ -67,28 +71,98 @@ def test_the_nightly_schedule_runs_only_when_new_predictions_arrived(tmp_path):
             with dg.build_schedule_context(instance=instance, resources={"roots": roots}) as context:
                 return schedule.evaluate_tick(context)
 
+        def launched(request: dg.RunRequest, status: dg.DagsterRunStatus) -> None:
+            run = instance.create_run_for_job(job, tags=request.tags, status=status)
+            assert instance.get_run_by_id(run.run_id).tags[PREDICTIONS_TAG] == predictions_version(roots)[:16]
+
         assert "no release to score them on yet" in tick().skip_message
         instance.report_runless_asset_event(dg.AssetMaterialization("emdb_release"))
-        first = tick()
-        assert [r.run_key for r in first.run_requests] == [f"predictions-{predictions_version(roots)}"]
-        # the run's first step: the observation, which the next tick compares with
+        first = tick().run_requests
+        assert len(first) == 1
+        launched(first[0], dg.DagsterRunStatus.STARTED)
+        assert tick().skip_message.endswith("are being scored")
+        for run in instance.get_runs():
+            instance.report_run_failed(run)
+        assert len(tick().run_requests) == 1  # the failed scoring is tried again
         assert observe([method_predictions], instance=instance, resources={"roots": roots}).success
-        assert tick().skip_message.startswith("no new predictions under")
+        assert len(tick().run_requests) == 1  # observed is not scored
+        for name in SPLIT_EVALUATIONS:
+            instance.report_runless_asset_event(dg.AssetMaterialization(
+                name, metadata={"predictions": predictions_version(roots)}))
+        assert tick().skip_message.endswith("are scored already")
         write_prediction(prediction_path(roots.predictions, "other", "P1", "00_walk"), seq)
         again = tick().run_requests
-        assert len(again) == 1 and again[0].run_key not in {r.run_key for r in first.run_requests}
+        assert len(again) == 1 and again[0].tags != first[0].tags
+
+
+def test_the_observation_schedules_observe_every_partition_in_one_run_each(sim, tmp_path):
+    """Each quarter hour, one run per observation job (two in all, whatever the partitions); a
+    tick while the previous run is in flight requests none; the run observes every partition."""
+    from emdb_assets.definitions import defs
+    from emdb_assets.partitions import register
+
+    roots = CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path / "out"))
+    schedules = [s for s in defs.schedules if s.name != "nightly_reevaluation"]
+    assert sorted(s.job_name for s in schedules) == ["observe_sources", "observe_subject_sources"]
+    with dg.instance_for_test() as instance:
+        _, keys = register(instance, sim.out)
+        for schedule in schedules:
+            assert schedule.cron_schedule == "*/15 * * * *"
+            with dg.build_schedule_context(instance=instance) as context:
+                requests = schedule.evaluate_tick(context).run_requests
+            assert len(requests) == 1 and requests[0].partition_key is None
+            job = defs.resolve_job_def(schedule.job_name)
+            instance.create_run_for_job(job, status=dg.DagsterRunStatus.STARTED)
+            with dg.build_schedule_context(instance=instance) as context:
+                assert "still in flight" in schedule.evaluate_tick(context).skip_message
+        assert defs.resolve_job_def("observe_sources").execute_in_process(
+            instance=instance, resources=pipeline_resources(roots)).success
+        records = instance.fetch_observations(dg.AssetKey("raw_sequence"), limit=100).records
+        assert sorted(r.partition_key for r in records) == sorted(keys) and len({r.run_id for r in records}) == 1
 
 
 @pytest.mark.parametrize(("env", "chosen"), [({}, "temporal"), ({"EMDB_DEVICE": "cuda"}, "stage3"),
                                              ({"EMDB_REFINEMENT": "stage3"}, "stage3"),
                                              ({"EMDB_DEVICE": "cuda", "EMDB_REFINEMENT": "temporal"}, "temporal")])
 def test_the_refinement_follows_the_device_unless_set(env, chosen):
-    assert chosen_refinement(env) == chosen
+    assert read_settings(env).refinement == chosen
 
 
-def test_an_unknown_refinement_is_refused_in_one_line():
-    with pytest.raises(ValueError, match=r"^EMDB_REFINEMENT='stage4': expected one of \['stage3', 'temporal'\]$"):
-        chosen_refinement({"EMDB_REFINEMENT": "stage4"})
+@pytest.mark.parametrize(("env", "message"), [
+    ({"EMDB_REFINEMENT": "stage4"}, r"^EMDB_REFINEMENT='stage4': expected one of \['stage3', 'temporal'\]$"),
+    ({"EMDB_FIT_MODE": "quick"}, r"^EMDB_FIT_MODE='quick': expected one of \['fast', 'paper'\]$"),
+    ({"EMDB_DEVICE": "gpu"}, r"^EMDB_DEVICE='gpu': expected 'cpu', 'cuda' or 'cuda:N'$"),
+    ({"EMDB_STAGE3_EPOCHS": "-3"}, r"^EMDB_STAGE3_EPOCHS='-3': expected a whole number")])
+def test_a_bad_setting_is_refused_in_one_line_naming_it(env, message):
+    with pytest.raises(ValueError, match=message):
+        read_settings(env)
+
+
+_VERSIONS = ("from emdb_assets.definitions import defs; g = defs.resolve_asset_graph(); import json; "
+             "print(json.dumps({k.to_user_string(): g.get(k).code_version for k in g.get_all_asset_keys() "
+             "if g.get(k).is_materializable}))")
+
+
+def _code_versions(env: dict[str, str]) -> dict[str, str]:
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("EMDB_FIT", "EMDB_DEVICE", "EMDB_REFINE",
+                                                                       "EMDB_STAGE3"))}
+    out = subprocess.run([sys.executable, "-c", _VERSIONS], env={**clean, **env}, capture_output=True, text=True,
+                         check=True).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+@pytest.mark.parametrize(("before", "after", "changed"), [
+    ({}, {"EMDB_FIT_MODE": "paper"}, {"stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior"}),
+    ({}, {"EMDB_DEVICE": "cuda", "EMDB_REFINEMENT": "temporal"},
+     {"subject_shape", "stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior", "temporal_fit"}),
+    ({"EMDB_REFINEMENT": "stage3"}, {"EMDB_REFINEMENT": "stage3", "EMDB_STAGE3_EPOCHS": "50"}, {"stage3_fit"}),
+    ({"EMDB_REFINEMENT": "stage3"}, {"EMDB_REFINEMENT": "stage3", "EMDB_STAGE3_PRESET": "full"}, {"stage3_fit"})])
+def test_a_setting_that_changes_outputs_changes_exactly_their_code_versions(before, after, changed):
+    """So a switch shows as "code version changed" in the UI and stale to emdb-run, for exactly the
+    assets it changes (what follows them is stale upstream); the rest stays up to date."""
+    old, new = _code_versions(before), _code_versions(after)
+    assert old.keys() == new.keys()
+    assert {name for name in old if old[name] != new[name]} == changed
 
 
 _WIRING = ("from emdb_assets.definitions import defs; import dagster as dg; g = defs.resolve_asset_graph(); "
@@ -141,17 +215,16 @@ def test_the_level_jobs_cover_the_graph_once_in_dependency_order():
                                                                           "emdb2_split"}
 
 
-def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_path, monkeypatch):
-    """A fresh instance with the capture's partitions: the first tick requests nothing (no cron tick
-    has passed, nothing is observed); a quarter hour later, the observation of every raw source;
-    once they are observed, what reads only them and what follows in the same run; nothing after
-    an input whose blocking check failed."""
+def test_automation_follows_the_observed_sources(sim, tmp_path, monkeypatch):
+    """A fresh instance with the capture's partitions: the automation requests no observation (the
+    schedules observe) and nothing before the sources are observed; once they are, what reads only
+    them and what follows in the same run; nothing after an input whose blocking check failed."""
     from emdb_assets.assets import ASSETS, calibration
     from emdb_assets.assets.calibration import em_source_offsets, subject_shape
-    from emdb_assets.automation import OBSERVED
     from emdb_assets.partitions import register, subject_partitions
 
-    sources = [a for a in ASSETS if isinstance(a, dg.SourceAsset) and a.automation_condition == OBSERVED]
+    sources = [a for a in ASSETS if isinstance(a, dg.SourceAsset)]
+    assert all(a.automation_condition is None for a in sources)
     resources = pipeline_resources(CaptureRoots(raw_root=str(sim.out), output_root=str(tmp_path / "out"),
                                                 ground_truth_root=str(sim.gt_out)))
     defs = dg.Definitions(assets=ASSETS, resources=resources)
@@ -166,18 +239,15 @@ def test_automation_observes_the_sources_on_its_cron_then_follows_them(sim, tmp_
                             for p in (result.get_requested_partitions(k) if result.get_num_requested(k) else ())}
 
         first, requested = tick(0)
-        assert requested == set()
         observation, requested = tick(16, first.cursor)
-        assert {name for name, _ in requested} == {a.key.to_user_string() for a in sources} and "method_predictions" \
-            not in {name for name, _ in requested}
-        assert {p for name, p in requested if name == "raw_sequence"} == set(keys)
+        assert requested == set()
         subject_level = [a for a in sources if a.partitions_def == subject_partitions]
         for group in (subject_level, [a for a in sources if a not in subject_level]):  # one partitioning per run
             assert observe(group, instance=instance, resources=resources).success
         followed, requested = tick(17, observation.cursor)
-        rig = {("em_source_offsets", None)}  # unpartitioned: its own run, before the sequences' calibration
+        rig = {(name, None) for name in ("em_source_offsets", "raw_capture_inventory", "demo_frame_preview")}
         per_sequence = {(name, k) for name in ("subject_shape", "synced_streams") for k in keys}
-        assert requested == rig | per_sequence
+        assert requested == rig | per_sequence | {("phone_pose_accuracy", "P0")}
         # a shape whose blocking check fails (re-materialised from the UI, say) stops there: what
         # follows is requested for the other sequence only
         assert dg.materialize(ASSETS, selection=[em_source_offsets], resources=resources, instance=instance).success
@@ -240,24 +310,23 @@ def test_dg_and_the_workspace_name_one_code_location():
 
 
 def test_config_fields_with_fixed_values_are_checked_by_the_launchpad():
-    """The launchpad validates a fit's mode, the split evaluation's reference and the stage 3
-    preset against their values (Literal types), as ``dg.validate_run_config`` does."""
+    """The launchpad validates the split evaluation's reference and the stage 3 preset against
+    their values (Literal types), as ``dg.validate_run_config`` does; the settings name the same
+    values."""
     from typing import get_args
 
     from emdb_assets.assets.evaluation import SplitEvaluationConfig
-    from emdb_assets.assets.fitting.stages import FitConfig
     from emdb_assets.definitions import defs
     from emdb_assets.resources import Stage3Resource
-    from emdb_core.fitting.stage1 import MODES
+    from emdb_assets.settings import STAGE3_PRESETS
     from emdb_core.fitting.stage3.config import PRESETS
 
-    assert set(get_args(FitConfig.model_fields["mode"].annotation)) == set(MODES)
-    assert set(get_args(Stage3Resource.model_fields["preset"].annotation)) == {"", *PRESETS}
+    assert set(get_args(Stage3Resource.model_fields["preset"].annotation)) == {"", *PRESETS} == {"", *STAGE3_PRESETS}
     assert set(get_args(SplitEvaluationConfig.model_fields["reference"].annotation)) == {"release", "ground_truth"}
-    job = defs.resolve_job_def("sequences")
-    assert dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "paper"}}}})
+    job = defs.resolve_job_def("dataset")
+    assert dg.validate_run_config(job, {"ops": {"baseline_evaluation": {"config": {"reference": "ground_truth"}}}})
     with pytest.raises(dg.DagsterInvalidConfigError, match="not in enum type"):
-        dg.validate_run_config(job, {"ops": {"stage1_fit": {"config": {"mode": "quick"}}}})
+        dg.validate_run_config(job, {"ops": {"baseline_evaluation": {"config": {"reference": "studio"}}}})
 
 
 def test_a_missing_raw_folder_is_that_partitions_to_report(tmp_path):

@@ -37,7 +37,7 @@ from emdb_assets.fit_checks import release_gate
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.jobs import LEVELS
 from emdb_assets.partitions import register
-from emdb_assets.planning import Blocked, level_runs
+from emdb_assets.planning import Blocked, level_runs, outdated_assets
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.body.model import procedural_model_path
 from emdb_core.body.model_files import load_model_dict, write_model_pkl
@@ -152,6 +152,23 @@ def test_a_code_version_change_stales_the_asset_and_everything_downstream(lineag
     assert waves[0] == {("stage2_smoothed", k) for k in keys}
     assert rerun == ({(n, k) for n in ("stage2_smoothed", "sequence_evaluation") for k in keys}
                      | {("accuracy_report", None)})
+
+
+def test_a_fit_mode_switch_stales_the_fits_and_what_follows_them(lineage):
+    """``EMDB_FIT_MODE`` is in the fits' code versions: the definitions with the paper's solvers
+    make stages 1 and 2 stale to the UI's resolver, and emdb-run's plan of a sequence everything
+    after them; the calibration and the sync stay up to date."""
+    _, instance, resources, assets, keys = lineage
+    _rerun_until_fresh(instance, resources, assets, keys)  # the code-version test above left its bump behind
+    paper = {"stage1_fit": stages.stage1_asset("paper"),
+             **{_name(a): stages.stage2_asset(v, "paper") for a, v in zip(stage2_fits, ("full", "no_rec", "no_prior"))}}
+    switched = [paper.get(_name(a), a) for a in assets]
+    fits = list(paper)
+    assert _stale(instance, switched, keys) == {(n, k) for n in fits for k in keys}
+    graph = dg.Definitions(assets=switched, resources=resources).resolve_asset_graph()
+    planned = [k.to_user_string() for k in outdated_assets(instance, graph, [a.key for a in PER_SEQUENCE], keys[0])]
+    assert planned == [_name(a) for a in PER_SEQUENCE if a not in (subject_shape, skin_to_sensor_offsets,
+                                                                  synced_streams)]
 
 
 def test_switching_the_body_model_stales_exactly_what_poses_a_body(lineage, tmp_path):

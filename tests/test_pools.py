@@ -19,6 +19,7 @@ from distributed import Client, Nanny, Scheduler, SpecCluster
 
 from emdb_assets.dask_steps import DASK_GPU, dask_steps_executor
 from emdb_assets.resources import GPU_POOL, device_pool
+from emdb_assets.settings import read_settings
 
 REPO = Path(__file__).resolve().parents[1]
 FITS = ["stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior"]
@@ -50,7 +51,7 @@ print(json.dumps(pools))
 
 @pytest.mark.parametrize("refinement", sorted(REFINEMENT_STEPS))
 def test_the_device_steps_go_to_the_gpu_pool_on_cuda_only(refinement):
-    assert device_pool({"EMDB_DEVICE": "cuda"}) == GPU_POOL and device_pool({}) is None
+    assert device_pool(read_settings({"EMDB_DEVICE": "cuda"})) == GPU_POOL and device_pool(read_settings({})) is None
     on_gpu = _pools({"EMDB_DEVICE": "cuda", "EMDB_REFINEMENT": refinement})
     assert sorted(name for name, pool in on_gpu.items() if pool == GPU_POOL) == sorted(
         [*FITS, REFINEMENT_STEPS[refinement]])

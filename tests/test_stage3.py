@@ -144,7 +144,7 @@ def test_presets_and_bad_settings():
     assert preset("full").lr == 5e-4 and preset("full").milestones == (200, 500)
     assert (preset("full").lambda_rgb, preset("full").lambda_eik, preset("full").lambda_reg) == (1.0, 0.1, 10.0)
     assert Stage3Resource().config("cpu").max_width == preset("cpu").max_width
-    assert Stage3Resource().config("cuda").epochs == preset("full").epochs
+    assert Stage3Resource(preset="").config("cuda").epochs == preset("full").epochs  # empty: by the device
     with pytest.raises(ValueError, match="unknown stage 3 preset"):
         preset("huge")
     with pytest.raises(ValueError, match="unknown stage 3 settings"):

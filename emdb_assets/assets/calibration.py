@@ -24,6 +24,7 @@ from emdb_assets.io_managers import FOLDER_KEY
 from emdb_assets.metadata import table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
+from emdb_assets.settings import SETTINGS
 from emdb_core.calibration.body_calibration import calibrate_skin_offsets
 from emdb_core.calibration.rig import calibrate_rig
 from emdb_core.calibration.shape import SubjectShape, register_shape, scan_fit_check, triangulate_keypoints
@@ -61,7 +62,7 @@ def em_source_offsets(context: dg.AssetExecutionContext, roots: CaptureRoots):
             "median_position_residual_mm": 1000 * offsets.pos_median_m, "observations": offsets.n_obs})])
 
 
-SHAPE_VERSION = "4"
+SHAPE_VERSION = SETTINGS.versioned("4", "device")  # an optimisation: another device ends it elsewhere
 # Residual bounds of the EM calibrations (docs/checks.md): 3 SD of the EM sensors' own error (the paper:
 # 1 cm and 2-3°), which the Apriltag tracking (millimetres) does not add to; enough observations for the
 # medians to mean something.

@@ -13,7 +13,13 @@ import pandas as pd
 import pyarrow as pa
 
 from emdb_assets.assets.fitting.refinement import EVALUATED_FITS, FIT_NAMES
-from emdb_assets.assets.raw import body_model_files, method_predictions, raw_ground_truth, raw_phone_tag
+from emdb_assets.assets.raw import (
+    body_model_files,
+    method_predictions,
+    predictions_version,
+    raw_ground_truth,
+    raw_phone_tag,
+)
 from emdb_assets.assets.release import RELEASED_FIT, left_out_table, split_members
 from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.data_versions import input_aware_version
@@ -165,6 +171,7 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
             seq, R3DReader(sequence_paths(roots, key)["raw"] / layout.PHONE_R3D).T_cam_world(), model_for
         )
 
+    scored = predictions_version(roots)  # before reading it: a method dropped in meanwhile is new tomorrow
     sources = {fit: partial(our_fit, fit) for fit in ours} | folder_sources(roots.predictions)
     folders = [ref_root.joinpath(*split_sequence_key(key)) for key in members]
     results, skipped = evaluate_split(split, folders, sources, model_for)
@@ -177,7 +184,8 @@ def _split_evaluation(context: dg.AssetExecutionContext, roots: CaptureRoots, bo
     context.log.info("\n" + md)
     return dg.MaterializeResult(value=to_table(results), metadata={
         "report": dg.MetadataValue.md(md), "reference": config.reference, "methods": sorted({m for _, m in results}),
-        "skipped": len(skipped), "body_model": body_model.describe(), "markdown": dg.MetadataValue.path(str(report))})
+        "skipped": len(skipped), "body_model": body_model.describe(), "markdown": dg.MetadataValue.path(str(report)),
+        "predictions": scored})  # what the nightly schedule compares the folder with
 
 
 @dg.asset(group_name="evaluation", code_version="2",
@@ -202,7 +210,8 @@ def global_evaluation(context: dg.AssetExecutionContext, config: SplitEvaluation
     return _split_evaluation(context, roots, body_model, config, "emdb2", split_members(emdb2_split))
 
 
-@dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_phone_tag])
+@dg.asset(group_name="evaluation", code_version="1", partitions_def=subject_partitions, deps=[raw_phone_tag],
+          automation_condition=FOLLOWS_INPUTS)
 def phone_pose_accuracy(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """ARKit's phone poses against an Apriltag on the phone tracked by the studio cameras, after
     solving the ARKit-to-studio transform and the phone-to-tag offset (paper: 1.8 ± 0.9 cm,

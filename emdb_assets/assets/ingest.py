@@ -6,6 +6,8 @@ import json
 import dagster as dg
 import pandas as pd
 
+from emdb_assets.assets.raw import raw_sequence
+from emdb_assets.automation import FOLLOWS_INPUTS
 from emdb_assets.metadata import THUMBNAIL, table, thumbnail
 from emdb_assets.resources import CaptureRoots
 from emdb_core.atomic import atomic_write_json
@@ -16,7 +18,7 @@ from emdb_core.render.preview import preview_frame
 INVENTORY_FILE = "raw_capture_inventory.json"
 
 
-@dg.asset(group_name="ingest", code_version="1")
+@dg.asset(group_name="ingest", code_version="1", deps=[raw_sequence], automation_condition=FOLLOWS_INPUTS)
 def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """Every sequence of the raw root, each file opened and validated by its reader."""
     rows = inventory(roots.raw)
@@ -30,7 +32,7 @@ def raw_capture_inventory(context: dg.AssetExecutionContext, roots: CaptureRoots
     })
 
 
-@dg.asset(group_name="ingest", deps=[raw_capture_inventory], code_version="1")
+@dg.asset(group_name="ingest", deps=[raw_capture_inventory], code_version="1", automation_condition=FOLLOWS_INPUTS)
 def demo_frame_preview(context: dg.AssetExecutionContext, roots: CaptureRoots) -> dg.MaterializeResult:
     """RGB (with OpenPose keypoints) | depth | mask of frame 60 of the first sequence, as PNG."""
     rows = json.loads((roots.outputs / INVENTORY_FILE).read_text())

@@ -6,16 +6,15 @@ switching the body model (``EMDB_SMPL_DIR``) exactly the assets that pose a body
 of a subject carries that subject's fingerprint, so the subject-level calibration feeds exactly
 the subject's own sequences.
 
-With the automation sensor on, each is observed every quarter hour
-(:data:`~emdb_assets.automation.OBSERVED`); ``emdb-run`` observes them before it plans; the
-methods' predictions, by the nightly schedule."""
+The observation schedules observe them every quarter hour, all partitions in one run per job
+(:mod:`emdb_assets.schedules`); ``emdb-run`` observes them before it plans; the methods'
+predictions, by the nightly schedule."""
 
 from collections.abc import Callable
 from pathlib import Path
 
 import dagster as dg
 
-from emdb_assets.automation import OBSERVED
 from emdb_assets.partitions import sequence_partitions, subject_partitions
 from emdb_assets.resources import BodyModelResource, CaptureRoots
 from emdb_core.ingest import layout
@@ -58,7 +57,7 @@ def method_predictions(roots: CaptureRoots) -> dg.DataVersion:
     return dg.DataVersion(predictions_version(roots))
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED)
+@dg.observable_source_asset(group_name="raw")
 def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
     """The body model's files: real SMPL from ``EMDB_SMPL_DIR``, else the embedded procedural model.
     Version: the SMPL files' content hash (the generator version for the procedural model); a bad
@@ -66,13 +65,13 @@ def body_model_files(body_model: BodyModelResource) -> dg.DataVersion:
     return dg.DataVersion(body_model.version())
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED)
+@dg.observable_source_asset(group_name="raw")
 def raw_rig_recording(roots: CaptureRoots) -> dg.DataVersion:
     """The rig's Apriltag recording (images, EM log, cameras)."""
     return dg.DataVersion(roots.fingerprint(roots.raw / layout.RIG_DIR / layout.APRILTAG_RECORDING_DIR))
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED,
+@dg.observable_source_asset(group_name="raw",
                             partitions_def=sequence_partitions)
 def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """The studio scan and body-calibration recording of each sequence's subject."""
@@ -86,7 +85,7 @@ def raw_subject_studio(context: dg.OpExecutionContext, roots: CaptureRoots) -> d
     return dg.DataVersionsByPartition(versions)
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED,
+@dg.observable_source_asset(group_name="raw",
                             partitions_def=subject_partitions)
 def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each subject's phone-with-Apriltag recording (studio images, ARKit poses)."""
@@ -95,7 +94,7 @@ def raw_phone_tag(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.Dat
                                        for s in context.instance.get_dynamic_partitions(subject_partitions.name)})
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED,
+@dg.observable_source_asset(group_name="raw",
                             partitions_def=sequence_partitions)
 def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each sequence's EM log, phone recording, audio, keypoints and masks."""
@@ -106,7 +105,7 @@ def raw_sequence(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.Data
     return dg.DataVersionsByPartition(versions)
 
 
-@dg.observable_source_asset(group_name="raw", automation_condition=OBSERVED,
+@dg.observable_source_asset(group_name="raw",
                             partitions_def=sequence_partitions)
 def raw_ground_truth(context: dg.OpExecutionContext, roots: CaptureRoots) -> dg.DataVersionsByPartition:
     """Each sequence's studio ground truth (EMDB pickle), "none" where the sequence has none."""

@@ -13,9 +13,6 @@ materialises (``EMDB_REFINEMENT``: ``temporal`` or ``stage3``; unset: ``stage3``
 lower, ``docs/refinement.md``). :data:`EVALUATED_FITS` lists every fit, in the order of Table 1.
 """
 
-import os
-from collections.abc import Mapping
-
 import dagster as dg
 import numpy as np
 import pandas as pd
@@ -42,6 +39,7 @@ from emdb_assets.metadata import Pictures, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import sequence_paths
 from emdb_assets.resources import DEVICE_POOL, BodyModelResource, CaptureRoots, Stage3Resource
+from emdb_assets.settings import REFINEMENTS, SETTINGS
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.calibration.shape import SubjectShape
 from emdb_core.calibration.skin_offsets import SkinOffsets
@@ -54,7 +52,7 @@ from emdb_core.render.plots import line_plot_png
 from emdb_core.sensors.body_sensors import BodySensors
 from emdb_core.sync.streams import SyncedStreams
 
-REFINEMENTS = {"temporal": "temporal_fit", "stage3": "stage3_fit"}  # EMDB_REFINEMENT -> the asset EMP smooths
+REFINED = {name: f"{name}_fit" for name in REFINEMENTS}  # EMDB_REFINEMENT -> the asset EMP smooths
 
 IOU_KINDS = ("iou_stage2", "iou_mesh", "iou_render")
 PRESET_KEY = "preset"  # stage3_fit's metadata entry naming the preset that made it
@@ -130,7 +128,8 @@ def stage3_merge(context: dg.OpExecutionContext, roots: CaptureRoots, stage3: St
     yield from check_results
 
 
-@dg.graph_asset(group_name="fitting", code_version="3", partitions_def=sequence_partitions,
+@dg.graph_asset(group_name="fitting", partitions_def=sequence_partitions,
+                code_version=SETTINGS.versioned("3", "device", "stage3_preset", "stage3_epochs", "stage3_chunk_frames"),
                 automation_condition=FOLLOWS_INPUTS,
                 check_specs=CHECKS)
 def stage3_fit(stage2_fit):
@@ -142,7 +141,8 @@ def stage3_fit(stage2_fit):
     return {"result": merged.result, **{name: getattr(merged, name) for name in CHECK_OUTS}}
 
 
-@dg.asset(group_name="fitting", code_version="1", partitions_def=sequence_partitions, deps=[body_model_files],
+@dg.asset(group_name="fitting", code_version=SETTINGS.versioned("1", "device"), partitions_def=sequence_partitions,
+          deps=[body_model_files],
           automation_condition=FOLLOWS_INPUTS, pool=DEVICE_POOL,
           check_specs=fit_check_specs("temporal_fit", world=True))
 def temporal_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots,
@@ -162,18 +162,9 @@ def temporal_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: Ca
         (inputs.points_world, inputs.n_points))
 
 
-def chosen_refinement(environ: Mapping[str, str] = os.environ) -> str:
-    """The refinement EMP is made from, by ``EMDB_REFINEMENT`` and ``EMDB_DEVICE`` (see the module)."""
-    gpu = environ.get("EMDB_DEVICE", "cpu").startswith("cuda")
-    chosen = environ.get("EMDB_REFINEMENT") or ("stage3" if gpu else "temporal")
-    if chosen not in REFINEMENTS:
-        raise ValueError(f"EMDB_REFINEMENT={chosen!r}: expected one of {sorted(REFINEMENTS)}")
-    return chosen
-
-
 def emp_asset(refinement: str) -> dg.AssetsDefinition:
-    """``emp_fit`` made from the ``refinement`` of :data:`REFINEMENTS`."""
-    source = REFINEMENTS[refinement]
+    """``emp_fit`` made from the ``refinement`` of :data:`REFINED`."""
+    source = REFINED[refinement]
 
     @dg.asset(name="emp_fit", group_name="fitting", code_version=f"3-{refinement}", partitions_def=sequence_partitions,
               automation_condition=FOLLOWS_INPUTS, check_specs=fit_check_specs("emp_fit", world=True),
@@ -186,7 +177,7 @@ def emp_asset(refinement: str) -> dg.AssetsDefinition:
     return _emp
 
 
-REFINEMENT = chosen_refinement()
+REFINEMENT = SETTINGS.refinement
 emp_fit = emp_asset(REFINEMENT)
 REFINEMENT_ASSETS = [temporal_fit if REFINEMENT == "temporal" else stage3_fit, emp_fit]  # in the definitions
 EVALUATED_FITS = [*FIT_ASSETS, *REFINEMENT_ASSETS]  # the evaluation's lineage

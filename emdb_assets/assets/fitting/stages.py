@@ -5,7 +5,7 @@ manager; the synced streams, the subject's shape and skin-to-sensor offsets and 
 inputs.
 """
 
-from typing import Literal
+from dataclasses import replace
 
 import dagster as dg
 import numpy as np
@@ -19,6 +19,7 @@ from emdb_assets.metadata import Pictures, overlay_png, table
 from emdb_assets.partitions import sequence_partitions
 from emdb_assets.paths import location, sequence_paths
 from emdb_assets.resources import DEVICE_POOL, BodyModelResource, CaptureRoots
+from emdb_assets.settings import SETTINGS
 from emdb_core.body.model import BodyModel
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.calibration.shape import SubjectShape
@@ -34,11 +35,11 @@ from emdb_core.sync.streams import SyncedStreams
 
 
 class FitConfig(dg.Config):
-    """Solver mode ("fast" or "paper"), the depth points kept per frame, and whether stage 2's
-    ablations are fitted on every sequence or (default) only on the studio (MVS) sequences, the
-    only ones whose accuracy Table 1 reports."""
+    """The depth points kept per frame, and whether stage 2's ablations are fitted on every
+    sequence or (default) only on the studio (MVS) sequences, the only ones whose accuracy Table 1
+    reports. The solver mode is a setting (``EMDB_FIT_MODE``, :mod:`emdb_assets.settings`), in the
+    fits' code versions."""
 
-    mode: Literal["fast", "paper"] = "fast"
     max_points: int = DEPTH_POINTS
     ablations_outside_studio: bool = False
 
@@ -104,29 +105,40 @@ def fit_pictures(roots: CaptureRoots, key: str, fit: SmplSequence, model: BodyMo
                                             fit.trans, fit.betas))
 
 
-@dg.asset(group_name="fitting", code_version="4", partitions_def=sequence_partitions, deps=[body_model_files],
-          automation_condition=FOLLOWS_INPUTS, pool=DEVICE_POOL, check_specs=fit_check_specs("stage1_fit", world=False))
-def stage1_fit(context: dg.AssetExecutionContext, config: FitConfig, roots: CaptureRoots, body_model: BodyModelResource,
-               synced_streams: SyncedStreams, subject_shape: SubjectShape,
-               skin_to_sensor_offsets: SkinOffsets):
-    """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
-    raw = sequence_paths(roots, context.partition_key)["raw"]
-    inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, max_points=0)  # no depth
-    context.log.info(f"stage 1 ({config.mode}) on {inputs.n_frames} frames")
-    model = body_model.load(inputs.gender)
-    fit = fit_stage1(BodySensors(model), inputs, Stage1Config(mode=config.mode), context.log.info)
-    return checked_fit(context, roots, fit, "stage1", model, {
-        **fit_metadata(fit, "stage 1", Pictures.of_context(roots.outputs, context)), "mode": config.mode})
+def fit_version(code_version: str, mode: str) -> str:
+    """The code version of a stage fitted in solver ``mode`` on the configured device."""
+    return replace(SETTINGS, fit_mode=mode).versioned(code_version, "fit_mode", "device")
 
 
-def stage2_asset(variant: str) -> dg.AssetsDefinition:
-    """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`."""
+def stage1_asset(mode: str = SETTINGS.fit_mode) -> dg.AssetsDefinition:
+    """The stage 1 asset with the solver ``mode`` (the definitions': ``EMDB_FIT_MODE``)."""
+
+    @dg.asset(name="stage1_fit", group_name="fitting", code_version=fit_version("4", mode),
+              partitions_def=sequence_partitions, deps=[body_model_files], automation_condition=FOLLOWS_INPUTS,
+              pool=DEVICE_POOL, check_specs=fit_check_specs("stage1_fit", world=False))
+    def _stage1(context: dg.AssetExecutionContext, roots: CaptureRoots, body_model: BodyModelResource,
+                synced_streams: SyncedStreams, subject_shape: SubjectShape, skin_to_sensor_offsets: SkinOffsets):
+        """Ω^S1: SMPL fitted to the EM measurements in EM-local space (E_rec + E_bp, all frames)."""
+        raw = sequence_paths(roots, context.partition_key)["raw"]
+        inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, max_points=0)  # no depth
+        context.log.info(f"stage 1 ({mode}) on {inputs.n_frames} frames")
+        model = body_model.load(inputs.gender)
+        fit = fit_stage1(BodySensors(model), inputs, Stage1Config(mode=mode), context.log.info)
+        return checked_fit(context, roots, fit, "stage1", model, {
+            **fit_metadata(fit, "stage 1", Pictures.of_context(roots.outputs, context)), "mode": mode})
+
+    return _stage1
+
+
+def stage2_asset(variant: str, mode: str = SETTINGS.fit_mode) -> dg.AssetsDefinition:
+    """The stage 2 asset of one variant of :data:`emdb_core.fitting.stage2.ABLATIONS`, with the
+    solver ``mode`` (the definitions': ``EMDB_FIT_MODE``)."""
     name = "stage2_fit" if variant == "full" else f"stage2_fit_{variant}"
 
     @dg.asset(
         name=name,
         group_name="fitting",
-        code_version="5" if variant == "full" else "6",
+        code_version=fit_version("5" if variant == "full" else "6", mode),
         partitions_def=sequence_partitions,
         deps=[body_model_files],
         automation_condition=FOLLOWS_INPUTS,
@@ -144,18 +156,19 @@ def stage2_asset(variant: str) -> dg.AssetsDefinition:
                               f"{key} was recorded at '{location(roots, key)}' (config ablations_outside_studio)")
         raw = sequence_paths(roots, key)["raw"]
         inputs = sequence_inputs(raw, synced_streams, subject_shape, skin_to_sensor_offsets, config.max_points)
-        cfg = ablation(Stage2Config(mode=config.mode), variant)
-        context.log.info(f"stage 2 {variant} ({config.mode}) on {inputs.n_frames} frames")
+        cfg = ablation(Stage2Config(mode=mode), variant)
+        context.log.info(f"stage 2 {variant} ({mode}) on {inputs.n_frames} frames")
         model = body_model.load(inputs.gender)
         fit = fit_stage2(BodySensors(model), inputs, stage1_fit, cfg, context.log.info)
         context.log.info(f"stage 2 {variant} done in {fit.stats['seconds']:.1f} s")
         return checked_fit(context, roots, fit, "stage2", model, {
-            **fit_metadata(fit, name, Pictures.of_context(roots.outputs, context)), "mode": config.mode},
+            **fit_metadata(fit, name, Pictures.of_context(roots.outputs, context)), "mode": mode},
                            (inputs.points_world, inputs.n_points))
 
     return _stage2
 
 
+stage1_fit = stage1_asset()
 stage2_fits = [stage2_asset(v) for v in ("full", "no_rec", "no_prior")]
 
 

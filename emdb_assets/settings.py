@@ -1,0 +1,92 @@
+"""The settings that change what the pipeline computes, read from the environment once, when the
+definitions load, and written into the code version of each asset they change.
+
+A switch of any of them therefore shows in Dagster as it should: the assets it changes are
+"code version changed" in the UI and stale to ``emdb-run`` (and what follows them, stale upstream),
+and nothing else. Settings given as run or resource configuration at launch would be invisible to
+Dagster's versions, so these are not.
+
+====================== ======================= ==================================================
+variable               values (default)        changes
+====================== ======================= ==================================================
+``EMDB_FIT_MODE``      ``fast``, ``paper``     stages 1 and 2: the solver recipe (the paper's
+                       (``fast``)              L-BFGS schedule, or the faster one with the same
+                                               objective, ``docs/method.md``)
+``EMDB_DEVICE``        ``cpu``, ``cuda[:N]``   every optimisation on the body model (the shape's
+                       (``cpu``)               registration, the fits, the refinements): another
+                                               device ends the solver elsewhere
+``EMDB_REFINEMENT``    ``temporal``,           what EMP is made from (unset: ``stage3`` on a
+                       ``stage3``              GPU, else ``temporal``)
+``EMDB_STAGE3_PRESET`` ``cpu``, ``full``       stage 3's preset (unset: ``full`` on a GPU, else
+                                               ``cpu``)
+``EMDB_STAGE3_EPOCHS`` an integer (0: the      stage 3's epochs per chunk
+                       preset's)
+``EMDB_STAGE3_CHUNK_   an integer (0: the      stage 3's chunk length in frames
+FRAMES``               preset's)
+====================== ======================= ==================================================
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+
+from emdb_core.fitting.stage1 import MODES
+
+REFINEMENTS = ("stage3", "temporal")
+STAGE3_PRESETS = ("cpu", "full")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """What the environment chose (see the module); each field's name is its version entry."""
+
+    fit_mode: str = "fast"
+    device: str = "cpu"
+    refinement: str = "temporal"
+    stage3_preset: str = "cpu"
+    stage3_epochs: int = 0
+    stage3_chunk_frames: int = 0
+
+    @property
+    def gpu(self) -> bool:
+        return self.device.startswith("cuda")
+
+    def versioned(self, code_version: str, *fields: str) -> str:
+        """``code_version`` with the values of ``fields`` that change the asset: "4+fit_mode=paper,device=cpu"."""
+        values = asdict(self)
+        return code_version + "+" + ",".join(f"{f}={values[f]}" for f in fields)
+
+
+def _choice(env: Mapping[str, str], name: str, allowed: tuple[str, ...], default: str) -> str:
+    value = env.get(name) or default
+    if value not in allowed:
+        raise ValueError(f"{name}={value!r}: expected one of {list(allowed)}")
+    return value
+
+
+def _count(env: Mapping[str, str], name: str) -> int:
+    value = env.get(name) or "0"
+    if not value.isdigit():
+        raise ValueError(f"{name}={value!r}: expected a whole number of 0 or more (0: the preset's)")
+    return int(value)
+
+
+def read_settings(env: Mapping[str, str] = os.environ) -> Settings:
+    """The settings of ``env``; a value outside its range raises ``ValueError`` naming the variable."""
+    device = env.get("EMDB_DEVICE") or "cpu"
+    if device != "cpu" and not (device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit())):
+        raise ValueError(f"EMDB_DEVICE={device!r}: expected 'cpu', 'cuda' or 'cuda:N'")
+    gpu = device.startswith("cuda")
+    return Settings(
+        fit_mode=_choice(env, "EMDB_FIT_MODE", MODES, "fast"),
+        device=device,
+        refinement=_choice(env, "EMDB_REFINEMENT", REFINEMENTS, "stage3" if gpu else "temporal"),
+        stage3_preset=_choice(env, "EMDB_STAGE3_PRESET", STAGE3_PRESETS, "full" if gpu else "cpu"),
+        stage3_epochs=_count(env, "EMDB_STAGE3_EPOCHS"),
+        stage3_chunk_frames=_count(env, "EMDB_STAGE3_CHUNK_FRAMES"),
+    )
+
+
+SETTINGS = read_settings()

@@ -1,0 +1,67 @@
+"""Run monitoring on the project's instance: the run launcher says a run is dead exactly when its
+worker process is gone (``emdb_assets/run_launcher.py``)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import dagster as dg
+import psutil
+
+from emdb_assets.dagster_internals import WorkerStatus
+from emdb_assets.run_launcher import MonitoredRunLauncher, worker_health
+
+REPO = Path(__file__).resolve().parents[1]
+
+_SLOW_JOB = '''
+import time, dagster as dg
+
+@dg.asset
+def slow():
+    time.sleep(120)
+
+def job():
+    graph = dg.Definitions(assets=[slow]).resolve_asset_graph()
+    return dg.define_asset_job("slow_job", [slow]).resolve(asset_graph=graph)
+
+if __name__ == "__main__":
+    with dg.DagsterInstance.get() as instance:
+        dg.execute_job(dg.reconstructable(job), instance)
+'''
+
+
+def test_a_killed_run_worker_is_reported_dead_and_a_live_one_running(tmp_path):
+    (tmp_path / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
+    (tmp_path / "slow_job.py").write_text(_SLOW_JOB)
+    env = {**os.environ, "DAGSTER_HOME": str(tmp_path)}
+    worker = subprocess.Popen([sys.executable, "slow_job.py"], cwd=tmp_path, env=env)
+    try:
+        with dg.DagsterInstance.from_config(str(tmp_path)) as instance:
+            launcher = instance.run_launcher
+            assert isinstance(launcher, MonitoredRunLauncher) and launcher.supports_check_run_worker_health
+            assert instance.run_monitoring_enabled
+            deadline = time.monotonic() + 60
+            while not (runs := instance.get_runs()) or runs[0].status != dg.DagsterRunStatus.STARTED:
+                assert time.monotonic() < deadline, "the run did not start"
+                time.sleep(0.2)
+            assert launcher.check_run_worker_health(runs[0]).status == WorkerStatus.RUNNING
+            worker.send_signal(signal.SIGKILL)
+            worker.wait(10)
+            run = instance.get_run_by_id(runs[0].run_id)
+            assert run.status == dg.DagsterRunStatus.STARTED  # nobody told the instance
+            health = launcher.check_run_worker_health(run)
+            assert health.status == WorkerStatus.FAILED and f"pid {worker.pid}" in health.msg
+    finally:
+        if worker.poll() is None:
+            worker.kill()
+
+
+def test_a_reused_pid_is_not_the_run_worker():
+    me = psutil.Process()
+    assert worker_health(me.pid, me.create_time() + 5).status == WorkerStatus.RUNNING
+    assert worker_health(me.pid, me.create_time() - 5).status == WorkerStatus.FAILED  # started after the run
