@@ -30,3 +30,9 @@ run_monitoring:
   start_timeout_seconds: 300
   max_resume_run_attempts: 0
   free_slots_after_run_end_seconds: 15
+# A run whose worker died is retried once (a re-run resumes where the killed one stopped); a run
+# that failed in an asset or a blocking check is not: the same inputs would fail the same way.
+run_retries:
+  enabled: true
+  max_retries: 1
+  retry_on_asset_or_op_failure: false

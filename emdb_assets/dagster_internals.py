@@ -16,6 +16,8 @@ starts here: check each name below against the new version's source, then set th
   executors do.
 - ``GRPC_INFO_TAG``, ``CheckRunHealthResult``, ``WorkerStatus``: the run tag naming a run's code
   server and the answer a run launcher gives run monitoring (:mod:`emdb_assets.run_launcher`).
+- ``is_valid_cron_string``: whether a schedule would take a cron string, to refuse a bad
+  ``EMDB_OBSERVATION_CRON`` in one line (:mod:`emdb_assets.settings`).
 """
 
 from __future__ import annotations
@@ -34,10 +36,11 @@ from dagster._core.executor.step_delegating import (
 )
 from dagster._core.launcher.base import CheckRunHealthResult, WorkerStatus
 from dagster._core.storage.tags import GRPC_INFO_TAG
+from dagster._utils.schedules import is_valid_cron_string
 
 CHECKED_AGAINST = "1.13.27"
 
 __all__ = ["DATA_VERSION_TAG", "GRPC_INFO_TAG", "AssetGraph", "AssetGraphView", "CachingStaleStatusResolver",
            "CheckRunHealthResult", "CheckStepHealthResult", "DagsterEvent", "EngineEventData", "RetryMode",
            "StaleStatus", "StepDelegatingExecutor", "StepHandler", "StepHandlerContext", "TemporalContext",
-           "WorkerStatus"]
+           "WorkerStatus", "is_valid_cron_string"]

@@ -1,11 +1,12 @@
 """Schedules: the raw sources observed every quarter hour, and at night the EMDB1/EMDB2 evaluations
 of the external methods' predictions when there are new ones.
 
-Observation (:func:`observation_schedule`): one run of each observation job per tick, each run
-observing every partition (an observation run per partition would be ~90 runs a tick at EMDB's
-size, against a run queue of two). On by default, as ``raw_data_sensor`` is: it only reads the raw
-root (the fingerprint cache makes a tick cost seconds), and it keeps the UI's stale status and the
-automation sensor up to date with the raw files.
+Observation (:func:`observation_schedule`, every quarter hour or ``EMDB_OBSERVATION_CRON``):
+one run of each observation job per tick, each run observing every partition (an observation run
+per partition would be ~90 runs a tick at EMDB's size, against a run queue of two). On by default,
+as ``raw_data_sensor`` is: it only reads the raw root (the fingerprint cache makes a tick cost
+seconds), and it keeps the UI's stale status and the automation sensor up to date with the raw
+files.
 
 Re-evaluation: everything else follows its inputs by itself (the run plan, eager automation); what
 changes without the pipeline noticing is the predictions folder, where people drop their methods'
@@ -22,9 +23,9 @@ import dagster as dg
 from emdb_assets.assets.raw import predictions_version
 from emdb_assets.jobs import OBSERVATIONS, SPLIT_EVALUATIONS, nightly_reevaluation_job
 from emdb_assets.resources import CaptureRoots
+from emdb_assets.settings import SETTINGS
 
 RELEASE = dg.AssetKey("emdb_release")  # what the split evaluations score the predictions against
-OBSERVATION_CRON = "*/15 * * * *"
 PREDICTIONS_TAG = "emdb/predictions"
 IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
              dg.DagsterRunStatus.STARTED]
@@ -39,9 +40,9 @@ def observation_schedule(job: dg.UnresolvedAssetJobDefinition) -> dg.ScheduleDef
     """Every quarter hour, one run of the observation ``job``; a tick while the last one still
     runs (a slow raw root) is skipped rather than queued behind it."""
 
-    @dg.schedule(name=f"{job.name}_schedule", job=job, cron_schedule=OBSERVATION_CRON, execution_timezone="UTC",
-                 default_status=dg.DefaultScheduleStatus.RUNNING,
-                 description=f"{job.description} Every quarter hour: one run, every partition.")
+    @dg.schedule(name=f"{job.name}_schedule", job=job, cron_schedule=SETTINGS.observation_cron,
+                 execution_timezone="UTC", default_status=dg.DefaultScheduleStatus.RUNNING,
+                 description=f"{job.description} On EMDB_OBSERVATION_CRON: one run, every partition.")
     def _observe(context: dg.ScheduleEvaluationContext) -> dg.RunRequest | dg.SkipReason:
         if in_flight(context.instance, job.name):
             return dg.SkipReason(f"the previous {job.name} run is still in flight")

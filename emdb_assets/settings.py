@@ -24,6 +24,10 @@ variable               values (default)        changes
 ``EMDB_STAGE3_CHUNK_   an integer (0: the      stage 3's chunk length in frames
 FRAMES``               preset's)
 ====================== ======================= ==================================================
+
+One more is read here, which changes when, not what: ``EMDB_OBSERVATION_CRON`` (default
+``*/15 * * * *``), how often the observation schedules look at the raw root
+(:mod:`emdb_assets.schedules`).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
+from emdb_assets.dagster_internals import is_valid_cron_string
 from emdb_core.fitting.stage1 import MODES
 
 REFINEMENTS = ("stage3", "temporal")
@@ -40,7 +45,7 @@ STAGE3_PRESETS = ("cpu", "full")
 
 @dataclass(frozen=True)
 class Settings:
-    """What the environment chose (see the module); each field's name is its version entry."""
+    """What the environment chose (see the module); a field's name is its entry in the versions."""
 
     fit_mode: str = "fast"
     device: str = "cpu"
@@ -48,6 +53,7 @@ class Settings:
     stage3_preset: str = "cpu"
     stage3_epochs: int = 0
     stage3_chunk_frames: int = 0
+    observation_cron: str = "*/15 * * * *"
 
     @property
     def gpu(self) -> bool:
@@ -73,6 +79,13 @@ def _count(env: Mapping[str, str], name: str) -> int:
     return int(value)
 
 
+def _cron(env: Mapping[str, str], name: str, default: str) -> str:
+    value = env.get(name) or default
+    if not is_valid_cron_string(value):
+        raise ValueError(f"{name}={value!r}: expected a cron schedule such as {default!r}")
+    return value
+
+
 def read_settings(env: Mapping[str, str] = os.environ) -> Settings:
     """The settings of ``env``; a value outside its range raises ``ValueError`` naming the variable."""
     device = env.get("EMDB_DEVICE") or "cpu"
@@ -86,6 +99,7 @@ def read_settings(env: Mapping[str, str] = os.environ) -> Settings:
         stage3_preset=_choice(env, "EMDB_STAGE3_PRESET", STAGE3_PRESETS, "full" if gpu else "cpu"),
         stage3_epochs=_count(env, "EMDB_STAGE3_EPOCHS"),
         stage3_chunk_frames=_count(env, "EMDB_STAGE3_CHUNK_FRAMES"),
+        observation_cron=_cron(env, "EMDB_OBSERVATION_CRON", Settings.observation_cron),
     )
 
 

@@ -1,8 +1,9 @@
-"""A capture with one blocked subject through ``emdb-run`` (sqlite, the command as a user runs
-it): the other subject's sequence is released in the same run; a rerun without an override holds
-the blocked one back again, saying why, and runs nothing of it; accepted (``EMDB_ACCEPT_CHECKS``),
-a rerun without ``--force`` registers the shape again, runs its chain and releases it, with the
-acceptance in the shape's metadata and ``release.json``."""
+"""A capture of recorded motion (AMASS-layout files, ``emdb-simulate --motion``) with one blocked
+subject through ``emdb-run`` (sqlite, the command as a user runs it): the other subject's
+sequence is released in the same run; a rerun without an override holds the blocked one back
+again, saying why, and runs nothing of it; accepted (``EMDB_ACCEPT_CHECKS``), a rerun without
+``--force`` registers the shape again, runs its chain and releases it, with the acceptance in the
+shape's metadata and ``release.json``."""
 
 from __future__ import annotations
 
@@ -15,7 +16,9 @@ import pytest
 from helpers import missing_assets, run_sim
 from test_distributed import REPO, VENV, cli_env
 
+from emdb_assets.fit_checks import ACCEPTED_KEY
 from emdb_core.io.studio import read_mesh, write_mesh
+from emdb_core.synthetic.recorded_motion import write_example_amass
 
 
 def _emdb_run(env: dict[str, str]) -> subprocess.CompletedProcess:
@@ -24,7 +27,10 @@ def _emdb_run(env: dict[str, str]) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow
 def test_one_blocked_subject_holds_back_only_itself_until_accepted(tmp_path):
-    sim = run_sim(tmp_path, subjects=2, sequences=1, seconds=2.0)
+    people = [("walk_loop", "female", 0.5), ("arm_rotations", "male", -0.5)]
+    motions = [write_example_amass(tmp_path / "motions" / f"example_{activity}.npz", activity, 2.0, gender,
+                                   betas=np.full(10, b), seed=i) for i, (activity, gender, b) in enumerate(people)]
+    sim = run_sim(tmp_path, motions=motions)
     blocked, good = sorted(f"{s.name}_{q.name}" for s in sim.out.glob("P*") for q in s.iterdir()
                            if q.is_dir() and q.name[:2].isdigit())
     # a false alarm: the studio missed the first subject's arms (the scan ends 20 cm either side of
@@ -62,3 +68,7 @@ def test_one_blocked_subject_holds_back_only_itself_until_accepted(tmp_path):
     assert sorted(s["name"] for s in made["sequences"]) == sorted([blocked, good]) and made["left_out"] == {}
     entry = next(s for s in made["sequences"] if s["name"] == blocked)
     assert "subject_shape:fits_scan" in json.dumps(entry)
+    with dg.DagsterInstance.from_config(str(home)) as instance:  # and in the shape's own metadata
+        shape = instance.fetch_materializations(dg.AssetRecordsFilter(
+            asset_key=dg.AssetKey("subject_shape"), asset_partitions=[blocked]), limit=1).records[0]
+    assert "fits_scan" in str(shape.asset_materialization.metadata[ACCEPTED_KEY].value)

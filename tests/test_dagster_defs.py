@@ -132,7 +132,8 @@ def test_the_refinement_follows_the_device_unless_set(env, chosen):
     ({"EMDB_REFINEMENT": "stage4"}, r"^EMDB_REFINEMENT='stage4': expected one of \['stage3', 'temporal'\]$"),
     ({"EMDB_FIT_MODE": "quick"}, r"^EMDB_FIT_MODE='quick': expected one of \['fast', 'paper'\]$"),
     ({"EMDB_DEVICE": "gpu"}, r"^EMDB_DEVICE='gpu': expected 'cpu', 'cuda' or 'cuda:N'$"),
-    ({"EMDB_STAGE3_EPOCHS": "-3"}, r"^EMDB_STAGE3_EPOCHS='-3': expected a whole number")])
+    ({"EMDB_STAGE3_EPOCHS": "-3"}, r"^EMDB_STAGE3_EPOCHS='-3': expected a whole number"),
+    ({"EMDB_OBSERVATION_CRON": "every 5 min"}, r"^EMDB_OBSERVATION_CRON='every 5 min': expected a cron schedule")])
 def test_a_bad_setting_is_refused_in_one_line_naming_it(env, message):
     with pytest.raises(ValueError, match=message):
         read_settings(env)

@@ -45,6 +45,10 @@ def test_a_killed_run_worker_is_reported_dead_and_a_live_one_running(tmp_path):
             launcher = instance.run_launcher
             assert isinstance(launcher, MonitoredRunLauncher) and launcher.supports_check_run_worker_health
             assert instance.run_monitoring_enabled
+            assert instance.run_monitoring_settings["free_slots_after_run_end_seconds"] > 0
+            # a dead worker's run is retried once; one that failed in an asset or a check is not
+            assert instance.run_retries_enabled and instance.run_retries_max_retries == 1
+            assert not instance.run_retries_retry_on_asset_or_op_failure
             deadline = time.monotonic() + 60
             while not (runs := instance.get_runs()) or runs[0].status != dg.DagsterRunStatus.STARTED:
                 assert time.monotonic() < deadline, "the run did not start"

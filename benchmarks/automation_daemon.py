@@ -1,0 +1,251 @@
+"""The automation on a running daemon: ``dagster-daemon`` with the project's instance settings
+(``dagster_home/dagster.yaml``) and code location, on a simulated capture of ``--subjects`` ×
+``--sequences`` short sequences that ``emdb-run`` has brought up to date first.
+
+With the observation schedules on a one-minute cron (``EMDB_OBSERVATION_CRON``; a quarter hour
+by default) and ``emdb_automation`` switched on, it measures:
+
+1. **quiet ticks**: the runs launched per observation tick while nothing changes (the
+   observation runs, at most one per job; no materialisation);
+2. **a raw change of one sequence** (a file added to its folder): what the automation
+   materialises until it is quiet again (that sequence's chain, and the dataset-level
+   aggregates that read every sequence);
+3. **a check that fails**: the studio missed one subject's arms (its scan cut 20 cm either side of
+   the midline), so its re-registered shape fails ``fits_scan``; nothing after the shape follows;
+4. **a killed run**: a run of the ``sequences`` job launched as the UI launches it (queued,
+   started by the daemon), its worker SIGKILLed while it holds a slot of the ``gpu`` pool (claimed
+   for it as its GPU step would; the CPU machine's steps are in no pool); the time until the run
+   is marked failed, until the slot is free, and until the run is retried (once: its worker
+   died, no asset failed).
+
+Writes ``benchmarks/results/automation_daemon.md``.
+
+    .venv/bin/python benchmarks/automation_daemon.py [--subjects 2] [--sequences 10] [--seconds 2]
+        [--ticks 4] [--work DIR] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import time
+import uuid
+from collections import Counter
+from datetime import UTC, datetime
+from pathlib import Path
+
+import dagster as dg
+import numpy as np
+import pandas as pd
+from support.results import REPO, write_results
+from support.runs import EMDB_RUN, fresh_run_env, scratch
+
+from emdb_assets.planning import PLAN_TAG
+from emdb_assets.resources import GPU_POOL
+from emdb_assets.run_launcher import worker_pid
+from emdb_core.io.studio import read_mesh, write_mesh
+from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
+
+BIN = REPO / ".venv" / "bin"
+SCHEDULE_TAG, SENSOR_TAG = "dagster/schedule_name", "dagster/sensor_name"
+SETTLED_S = 150  # quiet for longer than two automation ticks and one observation tick: nothing more follows
+IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
+             dg.DagsterRunStatus.STARTED]
+
+
+def kind(run: dg.DagsterRun) -> str:
+    """Who launched ``run``: an observation schedule, the automation, or something else."""
+    if SCHEDULE_TAG in run.tags:
+        return "observation"
+    if run.tags.get(PLAN_TAG) == "emdb_automation":
+        return "automation"
+    return run.tags.get(SENSOR_TAG, "other")
+
+
+def runs_since(instance: dg.DagsterInstance, t0: float) -> list[dg.DagsterRun]:
+    since = dg.RunsFilter(created_after=datetime.fromtimestamp(t0, UTC))
+    return [r.dagster_run for r in instance.get_run_records(since)]
+
+
+def materialised_since(instance: dg.DagsterInstance, t0: float) -> Counter:
+    """(asset, partition) -> materialisations after ``t0`` (epoch s)."""
+    events = instance.get_event_records(dg.EventRecordsFilter(event_type=dg.DagsterEventType.ASSET_MATERIALIZATION,
+                                                              after_timestamp=t0), limit=100_000)
+    return Counter((e.asset_key.to_user_string(), e.partition_key) for e in events)
+
+
+def settle(instance: dg.DagsterInstance, t0: float, timeout_s: float) -> float:
+    """Wait until no run is in flight and none was created for :data:`SETTLED_S`; the time (s after
+    ``t0``) the last run ended."""
+    deadline = time.time() + timeout_s
+    while time.time() < deadline:
+        runs = runs_since(instance, t0)
+        busy = any(r.status in IN_FLIGHT for r in runs)
+        last = max([instance.get_run_record_by_id(r.run_id).end_time or time.time() for r in runs], default=t0)
+        if not busy and time.time() - last > SETTLED_S:
+            return last - t0
+        time.sleep(5)
+    raise SystemExit(f"automation_daemon: not settled after {timeout_s:.0f} s")
+
+
+def cut_the_arms(scan_path: Path) -> None:
+    """The scan with everything farther than 20 cm from the body's midline removed."""
+    scan = read_mesh(scan_path)
+    v, faces = np.asarray(scan.vertices), np.asarray(scan.faces)
+    kept = np.abs(v[:, 0] - np.median(v[:, 0])) < 0.2
+    faces = faces[kept[faces].all(axis=1)]
+    write_mesh(scan_path, v[kept], (np.cumsum(kept) - 1)[faces])
+
+
+def chain_summary(made: Counter) -> str:
+    """``asset (partitions)`` of what was materialised, partitions named by sequence."""
+    by_asset: dict[str, list[str]] = {}
+    for (asset, partition), _ in sorted(made.items(), key=lambda kv: (kv[0][0], kv[0][1] or "")):
+        by_asset.setdefault(asset, []).append(partition or "-")
+    return "; ".join(f"{a} ({', '.join(p)})" for a, p in by_asset.items())
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--subjects", type=int, default=2)
+    ap.add_argument("--sequences", type=int, default=10, help="per subject")
+    ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--ticks", type=int, default=4, help="quiet observation ticks to count")
+    ap.add_argument("--work", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "automation_daemon.md")
+    a = ap.parse_args()
+    with scratch(a.work, "automation-") as work:
+        cfg = SimConfig(out=work / "raw", gt_out=work / "ground_truth", subjects=a.subjects, sequences=a.sequences,
+                        seconds=a.seconds, **SMALL_CAPTURE)
+        for _ in simulate(cfg):
+            pass
+        env = fresh_run_env(cfg, work / "home", work / "out", work / "predictions",
+                            {"EMDB_OBSERVATION_CRON": "* * * * *"})
+        t = time.time()
+        done = subprocess.run([EMDB_RUN, "rig", "subjects", "sequences", "reports"], cwd=REPO, env=env,
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"emdb-run failed:\n{done.stderr[-3000:]}")
+        up_to_date_s = time.time() - t
+        print(f"emdb-run: up to date in {up_to_date_s:.0f} s", flush=True)
+        daemon = subprocess.Popen([BIN / "dagster-daemon", "run", "-w", str(REPO / "workspace.yaml")], cwd=REPO,
+                                  env=env, stdout=open(work / "daemon.log", "w"), stderr=subprocess.STDOUT)
+        rows = []
+        try:
+            subprocess.run([BIN / "dagster", "sensor", "start", "emdb_automation", "-w", str(REPO / "workspace.yaml")],
+                           cwd=REPO, env=env, check=True, capture_output=True)
+            with dg.DagsterInstance.from_config(str(work / "home")) as instance:
+                sequences = sorted(instance.get_dynamic_partitions("sequence"))
+                rows += quiet_ticks(instance, a.ticks)
+                rows.append(raw_change(instance, cfg, sequences))
+                rows.append(failing_check(instance, cfg, sequences))
+                rows.append(killed_run(instance, env, sequences))
+        finally:
+            daemon.send_signal(signal.SIGINT)
+            try:
+                daemon.wait(60)
+            except subprocess.TimeoutExpired:
+                daemon.kill()
+        table = pd.DataFrame(rows, columns=["what", "measured"]).to_markdown(index=False)
+        write_results(a.out, f"""# The automation on a running daemon
+
+`dagster-daemon run` on the project's instance settings and code location; a simulated capture of
+{a.subjects} subjects × {a.sequences} sequences ({len(sequences)} sequence partitions, {a.seconds:g} s each),
+brought up to date by `emdb-run rig subjects sequences reports` first ({up_to_date_s:.0f} s).
+The observation schedules on a one-minute cron (`EMDB_OBSERVATION_CRON="* * * * *"`, a quarter hour
+by default), `emdb_automation` on, run queue of two (`max_concurrent_runs: 2`). Run monitoring
+polls every 15 s and frees a dead run's slots 15 s after it ended.
+
+{table}
+""")
+        print(table)
+
+
+def quiet_ticks(instance: dg.DagsterInstance, ticks: int) -> list[tuple[str, str]]:
+    """Runs per observation tick while nothing changes."""
+    t0 = time.time()
+    while True:
+        runs = runs_since(instance, t0)
+        observed = {r.tags.get("dagster/scheduled_execution_time") for r in runs if kind(r) == "observation"}
+        if len(observed) > ticks and not any(r.status in IN_FLIGHT for r in runs):
+            break
+        time.sleep(5)
+    runs = runs_since(instance, t0)
+    per_tick = Counter(r.tags.get("dagster/scheduled_execution_time") for r in runs if kind(r) == "observation")
+    complete = sorted(per_tick)[:ticks]
+    made = materialised_since(instance, t0)
+    return [(f"quiet: observation runs per tick ({ticks} ticks)", ", ".join(str(per_tick[k]) for k in complete)),
+            ("quiet: other runs, materialisations", f"{sum(kind(r) != 'observation' for r in runs)} runs, "
+                                                    f"{sum(made.values())} materialisations")]
+
+
+def raw_change(instance: dg.DagsterInstance, cfg: SimConfig, sequences: list[str]) -> tuple[str, str]:
+    """A file added to one sequence's raw folder: what follows."""
+    changed = sequences[-1]
+    subject, sequence = changed.split("_", 1)
+    t0 = time.time()
+    (cfg.out / subject / sequence / "operator_notes.txt").write_text("re-exported from the phone\n")
+    took = settle(instance, t0, 1800)
+    made = materialised_since(instance, t0)
+    others = sorted({p for _, p in made if p not in (changed, None)})
+    return (f"raw change of {changed}: materialised until quiet ({took:.0f} s)",
+            f"{chain_summary(made)}; other sequences' partitions: {others or 'none'}")
+
+
+def failing_check(instance: dg.DagsterInstance, cfg: SimConfig, sequences: list[str]) -> tuple[str, str]:
+    """One subject's scan without arms: its shapes fail fits_scan, and nothing after them follows."""
+    subject = sequences[0].split("_")[0]
+    t0 = time.time()
+    cut_the_arms(cfg.out / subject / "studio" / "scan.ply")
+    took = settle(instance, t0, 1800)
+    made = materialised_since(instance, t0)
+    failed = [e for e in instance.get_event_records(dg.EventRecordsFilter(
+        event_type=dg.DagsterEventType.ASSET_CHECK_EVALUATION, after_timestamp=t0), limit=10_000)
+        if not e.event_log_entry.dagster_event.event_specific_data.passed]
+    after_shape = sorted({a for a, p in made if p and p.startswith(subject) and a != "subject_shape"})
+    return (f"{subject}'s scan without arms: materialised until quiet ({took:.0f} s)",
+            f"{chain_summary(made)}; failed checks: {len(failed)}; "
+            f"after the shape, of {subject}: {after_shape or 'nothing'}")
+
+
+def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequences: list[str]) -> tuple[str, str]:
+    """A queued run of the sequences job, SIGKILLed once started: time to failed, and to its slot freed."""
+    instance.event_log_storage.set_concurrency_slots(GPU_POOL, 1)
+    run_id = str(uuid.uuid4())
+    subprocess.run([BIN / "dagster", "job", "launch", "-j", "sequences", "-w", str(REPO / "workspace.yaml"),
+                    "--run-id", run_id, "--tags", json.dumps({"dagster/partition": sequences[0]})],
+                   cwd=REPO, env=env, check=True, capture_output=True)
+    deadline = time.time() + 600
+    while (said := worker_pid(instance, run_id)) is None:
+        if time.time() > deadline:
+            raise SystemExit("automation_daemon: the launched run never started")
+        time.sleep(0.5)
+    claimed = instance.event_log_storage.claim_concurrency_slot(GPU_POOL, run_id, "stage1_fit")
+    assert claimed.is_claimed, claimed
+    os.kill(said[0], signal.SIGKILL)
+    killed = time.time()
+    failed_after = freed_after = None
+    while freed_after is None and time.time() < killed + 600:
+        run = instance.get_run_by_id(run_id)
+        if failed_after is None and run.status == dg.DagsterRunStatus.FAILURE:
+            failed_after = time.time() - killed
+        if failed_after is not None and not instance.event_log_storage.get_concurrency_info(GPU_POOL).claimed_slots:
+            freed_after = time.time() - killed
+        time.sleep(0.5)
+    if freed_after is None:
+        return "a started run SIGKILLed", f"slot not freed within 600 s (marked failed after {failed_after})"
+    retried = None
+    while retried is None and time.time() < killed + 300:
+        children = instance.get_runs(dg.RunsFilter(tags={"dagster/parent_run_id": run_id}))
+        retried = time.time() - killed if children else None
+        time.sleep(1)
+    return ("a started run SIGKILLed (its worker, holding the gpu slot)",
+            f"marked failed after {failed_after:.0f} s, slot free after {freed_after:.0f} s, "
+            + (f"retried after {retried:.0f} s" if retried is not None else "not retried within 300 s"))
+
+
+if __name__ == "__main__":
+    main()
