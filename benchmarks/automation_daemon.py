@@ -51,7 +51,8 @@ from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
 BIN = REPO / ".venv" / "bin"
 SCHEDULE_TAG, SENSOR_TAG = "dagster/schedule_name", "dagster/sensor_name"
-SETTLED_S = 150  # quiet for longer than two automation ticks and one observation tick: nothing more follows
+TICK_TAG = ".dagster/scheduled_execution_time"  # a scheduled run's tick
+SETTLED_S = 180  # no automation run for longer than an observation tick and two automation ticks: settled
 IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
              dg.DagsterRunStatus.STARTED]
 
@@ -78,11 +79,11 @@ def materialised_since(instance: dg.DagsterInstance, t0: float) -> Counter:
 
 
 def settle(instance: dg.DagsterInstance, t0: float, timeout_s: float) -> float:
-    """Wait until no run is in flight and none was created for :data:`SETTLED_S`; the time (s after
-    ``t0``) the last run ended."""
+    """Wait until no run but the observations is in flight and none ended for :data:`SETTLED_S`;
+    the time (s after ``t0``) the last one ended."""
     deadline = time.time() + timeout_s
     while time.time() < deadline:
-        runs = runs_since(instance, t0)
+        runs = [r for r in runs_since(instance, t0) if kind(r) != "observation"]
         busy = any(r.status in IN_FLIGHT for r in runs)
         last = max([instance.get_run_record_by_id(r.run_id).end_time or time.time() for r in runs], default=t0)
         if not busy and time.time() - last > SETTLED_S:
@@ -169,12 +170,12 @@ def quiet_ticks(instance: dg.DagsterInstance, ticks: int) -> list[tuple[str, str
     t0 = time.time()
     while True:
         runs = runs_since(instance, t0)
-        observed = {r.tags.get("dagster/scheduled_execution_time") for r in runs if kind(r) == "observation"}
+        observed = {r.tags.get(TICK_TAG) for r in runs if kind(r) == "observation"}
         if len(observed) > ticks and not any(r.status in IN_FLIGHT for r in runs):
             break
         time.sleep(5)
     runs = runs_since(instance, t0)
-    per_tick = Counter(r.tags.get("dagster/scheduled_execution_time") for r in runs if kind(r) == "observation")
+    per_tick = Counter(r.tags.get(TICK_TAG) for r in runs if kind(r) == "observation")
     complete = sorted(per_tick)[:ticks]
     made = materialised_since(instance, t0)
     return [(f"quiet: observation runs per tick ({ticks} ticks)", ", ".join(str(per_tick[k]) for k in complete)),
@@ -216,7 +217,7 @@ def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequences: lis
     instance.event_log_storage.set_concurrency_slots(GPU_POOL, 1)
     run_id = str(uuid.uuid4())
     subprocess.run([BIN / "dagster", "job", "launch", "-j", "sequences", "-w", str(REPO / "workspace.yaml"),
-                    "--run-id", run_id, "--tags", json.dumps({"dagster/partition": sequences[0]})],
+                    "--run-id", run_id, "--tags", json.dumps({"dagster/partition": sequences[-1]})],
                    cwd=REPO, env=env, check=True, capture_output=True)
     deadline = time.time() + 600
     while (said := worker_pid(instance, run_id)) is None:

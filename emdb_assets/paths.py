@@ -11,6 +11,7 @@ from emdb_core.body.sequence import SmplSequence
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.ingest.layout import split_sequence_key
 from emdb_core.io.artefacts import read_arrays, read_artefact
+from emdb_core.io.emdb_pickle import release_pickle
 
 
 def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
@@ -18,7 +19,7 @@ def sequence_paths(roots: CaptureRoots, key: str) -> dict[str, Path]:
     ground-truth pickle and its release folder."""
     subject, sequence = split_sequence_key(key)
     return {"raw": roots.raw / subject / sequence,
-            "ground_truth": roots.ground_truth / subject / sequence / f"{subject}_{sequence}_data.pkl",
+            "ground_truth": release_pickle(roots.ground_truth / subject / sequence),
             "release": roots.release / subject / sequence}
 
 

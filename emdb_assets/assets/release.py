@@ -31,6 +31,7 @@ from emdb_core.ingest import layout
 from emdb_core.ingest.fingerprint import file_sha256
 from emdb_core.ingest.inventory import sequence_meta
 from emdb_core.ingest.layout import sequence_key, split_sequence_key
+from emdb_core.io.emdb_pickle import EMDB_FPS, release_pickle
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.record3d import R3DReader
 from emdb_core.io.release_reader import SPLITS, load_sequence, sequence_roots
@@ -154,7 +155,7 @@ def release_sequence(context: dg.AssetExecutionContext, roots: CaptureRoots, bod
         PROVENANCE_KEY: dg.MetadataValue.json(provenance),
         "path": dg.MetadataValue.path(str(folder)), "viewer": dg.MetadataValue.path(str(viewer)),
         "frames": record["n_frames"], "good_frames": int(good.sum()),
-        **flags, "pickle_sha256": file_sha256(folder / f"{key}_data.pkl"),
+        **flags, "pickle_sha256": file_sha256(release_pickle(folder)),
         **Pictures.of_context(roots.outputs, context)(
             "middle_frame", *overlay_png(p["raw"], model, seq.poses_root, seq.poses_body, seq.trans, seq.betas, mid))})
 
@@ -206,7 +207,7 @@ def emdb_release(context: dg.AssetExecutionContext, roots: CaptureRoots,
             continue
         err = kp2d_reprojection_px(data, model_for)
         worst = max(worst, err)
-        pkl = folder / f"{name}_data.pkl"
+        pkl = release_pickle(folder)
         index.append({"name": name, "n_frames": data["n_frames"], "good_frames": int(data["good_frames_mask"].sum()),
                       "emdb1": data["emdb1"], "emdb2": data["emdb2"], "gender": data["gender"],
                       "kp2d_max_error_px": err, "sha256": file_sha256(pkl)})
@@ -241,7 +242,7 @@ def dataset_statistics(context: dg.AssetExecutionContext, roots: CaptureRoots) -
         subject, sequence = split_sequence_key(r["name"])
         meta = sequence_meta(roots.raw / subject / sequence)
         infos.append(SequenceInfo(subject, sequence, meta["location"], meta["activity"], r["n_frames"],
-                                  float(meta.get("fps", 30.0)), r["gender"]))
+                                  float(meta.get("fps", EMDB_FPS)), r["gender"]))
     stats = release_statistics(infos)
     md = statistics_markdown(infos, stats)
     atomic_write_json(roots.reports / "dataset_statistics.json", stats)

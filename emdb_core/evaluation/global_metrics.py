@@ -12,6 +12,7 @@ import numpy as np
 
 from emdb_core.evaluation.metrics import acceleration_m_s2
 from emdb_core.geometry.alignment import apply_similarity, umeyama
+from emdb_core.io.emdb_pickle import EMDB_FPS
 
 GLAMR_WINDOW_FRAMES = 300  # 10 s at 30 fps
 CHUNK_FRAMES = 100
@@ -26,7 +27,7 @@ def _starts(n: int, size: int) -> range:
 
 
 def glamr_window_errors(pred_joints: np.ndarray, gt_joints: np.ndarray, pred_verts: np.ndarray, gt_verts: np.ndarray,
-                        fps: float = 30.0, window: int = GLAMR_WINDOW_FRAMES) -> dict[str, np.ndarray]:
+                        fps: float = EMDB_FPS, window: int = GLAMR_WINDOW_FRAMES) -> dict[str, np.ndarray]:
     """GLAMR protocol: windows of ``window`` frames, each prediction rigidly aligned (no scale) to the
     truth on the joints of the window's first frame. Per frame: ``g_mpjpe_mm`` (T,), ``g_mve_mm`` (T,);
     ``g_accel_m_s2`` (T - 2 per window,): mean joint acceleration difference inside each window."""

@@ -12,6 +12,7 @@ import numpy as np
 
 from emdb_core.geometry.alignment import apply_similarity, umeyama
 from emdb_core.geometry.rotations import geodesic_deg
+from emdb_core.io.emdb_pickle import EMDB_FPS
 
 MPJAE_JOINTS = (0, 1, 2, 4, 5, 16, 17, 18, 19)  # pelvis, hips, knees, shoulders, elbows
 JITTER_ZEROED_JOINTS = (0, 7, 8, 10, 11, 20, 21, 22, 23)
@@ -53,13 +54,13 @@ def mve_pa_mm(
     return 1000 * np.linalg.norm(apply_similarity(s, R, t, pred_verts) - gt_verts, axis=-1).mean(-1)
 
 
-def acceleration_m_s2(x: np.ndarray, fps: float = 30.0) -> np.ndarray:
+def acceleration_m_s2(x: np.ndarray, fps: float = EMDB_FPS) -> np.ndarray:
     """Second difference × fps² of positions (T, ..., 3) [m] -> (T-2, ..., 3) [m/s²]; entry k is
     centred on frame k+1."""
     return (x[2:] - 2 * x[1:-1] + x[:-2]) * fps ** 2
 
 
-def accel_error_m_s2(pred_joints: np.ndarray, gt_joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
+def accel_error_m_s2(pred_joints: np.ndarray, gt_joints: np.ndarray, fps: float = EMDB_FPS) -> np.ndarray:
     """Per-frame mean over joints of ||a_pred - a_gt|| of the pelvis-aligned joints (T-2,) [m/s²]."""
     p, g = pelvis_align(pred_joints, pred_joints), pelvis_align(gt_joints, gt_joints)
     return np.linalg.norm(acceleration_m_s2(p, fps) - acceleration_m_s2(g, fps), axis=-1).mean(-1)
@@ -80,7 +81,7 @@ def mpjae_pa_deg(
     return mpjae_deg(pred_rot, gt_rot, procrustes(pred_joints, gt_joints)[1])
 
 
-def jitter_per_frame(joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
+def jitter_per_frame(joints: np.ndarray, fps: float = EMDB_FPS) -> np.ndarray:
     """Third-difference magnitude × fps³ averaged over the joints, /10, for each window of four
     frames (T-3,) [10 m/s³], with :data:`JITTER_ZEROED_JOINTS` set to zero (kept in the mean), of
     the positions (T, J, 3) as given."""
@@ -90,13 +91,13 @@ def jitter_per_frame(joints: np.ndarray, fps: float = 30.0) -> np.ndarray:
     return np.linalg.norm(jerk, axis=-1).mean(-1) * fps ** 3 / 10.0
 
 
-def jitter(joints: np.ndarray, fps: float = 30.0) -> float:
+def jitter(joints: np.ndarray, fps: float = EMDB_FPS) -> float:
     """Mean of :func:`jitter_per_frame` [10 m/s³], of the positions as given: world joints with
     the translation, as WHAM, TRAM and GVHMR score EMDB2."""
     return float(jitter_per_frame(joints, fps).mean())
 
 
-def jitter_no_trans(joints: np.ndarray, fps: float = 30.0) -> float:
+def jitter_no_trans(joints: np.ndarray, fps: float = EMDB_FPS) -> float:
     """:func:`jitter` with the SMPL translation zeroed, as the public EMDB evaluation engine scores
     (``ignore_smpl_trans=True``): root orientation and body pose only. SMPL puts the pelvis at
     J_0(β) + trans, so with β fixed over the sequence this is the jitter of the pelvis-relative

@@ -18,6 +18,7 @@ import numpy as np
 from emdb_core.body.sequence import Posed
 from emdb_core.evaluation import global_metrics as G
 from emdb_core.evaluation import metrics as M
+from emdb_core.io.emdb_pickle import EMDB_FPS
 
 
 @dataclass
@@ -32,7 +33,7 @@ class SequenceMetrics:
 JITTERS = (("jitter_trans", M.jitter), ("jitter_no_trans", M.jitter_no_trans))
 
 
-def jitters(pred: Posed, gt: Posed, fps: float = 30.0) -> dict[str, float]:
+def jitters(pred: Posed, gt: Posed, fps: float = EMDB_FPS) -> dict[str, float]:
     """Both jitter conventions of the prediction and of the truth (``…_gt``) [10 m/s³]: with the
     translation (``jitter_trans``) and without (``jitter_no_trans``, the EMDB evaluation engine's)."""
     out = {}
@@ -41,7 +42,7 @@ def jitters(pred: Posed, gt: Posed, fps: float = 30.0) -> dict[str, float]:
     return out
 
 
-def accuracy_metrics(name: str, pred: Posed, gt: Posed, fps: float = 30.0) -> SequenceMetrics:
+def accuracy_metrics(name: str, pred: Posed, gt: Posed, fps: float = EMDB_FPS) -> SequenceMetrics:
     """Paper Table 1 metrics of one sequence (frames already restricted to the good ones), and the
     root trajectory error after one rigid alignment of the whole trajectory (the paper's 5.1 cm of
     EMP against the studio, section "Global Trajectory Accuracy")."""
@@ -52,7 +53,7 @@ def accuracy_metrics(name: str, pred: Posed, gt: Posed, fps: float = 30.0) -> Se
     }, jitters(pred, gt, fps))
 
 
-def camera_relative_metrics(name: str, pred_cam: Posed, gt_cam: Posed, fps: float = 30.0) -> SequenceMetrics:
+def camera_relative_metrics(name: str, pred_cam: Posed, gt_cam: Posed, fps: float = EMDB_FPS) -> SequenceMetrics:
     """Paper Table 3 metrics of one sequence, both sides in camera coordinates."""
     p, g = pred_cam, gt_cam
     return SequenceMetrics(name, {
@@ -66,7 +67,7 @@ def camera_relative_metrics(name: str, pred_cam: Posed, gt_cam: Posed, fps: floa
     }, jitters(p, g, fps))
 
 
-def global_metrics(name: str, pred: Posed, gt: Posed, fps: float = 30.0) -> SequenceMetrics:
+def global_metrics(name: str, pred: Posed, gt: Posed, fps: float = EMDB_FPS) -> SequenceMetrics:
     """EMDB2 metrics of one sequence: the GLAMR windows and the 100-frame-chunk protocol, RTE, foot
     sliding, the rigidly aligned root-trajectory error and, where the truth returns to its start,
     the prediction's loop-closure drift."""

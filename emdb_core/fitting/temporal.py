@@ -44,6 +44,7 @@ from emdb_core.fitting.evaluator import N_PARAMS, FrameEnergy
 from emdb_core.fitting.inputs import SequenceInputs
 from emdb_core.fitting.stage2 import Stage2Config, Stage2Problem, evaluate_stage2
 from emdb_core.fitting.stage3.chunks import chunk_ranges, merge_chunks
+from emdb_core.io.emdb_pickle import EMDB_FPS
 from emdb_core.sensors.body_sensors import BodySensors
 
 EMP_JITTER = (3.5, 1.0)  # the paper's Table 1, EMP's jitter [10 m/s³], mean and SD
@@ -62,7 +63,7 @@ class TemporalConfig:
     window: int = 240
     overlap: int = 30
     batch: int = 128
-    fps: float = 30.0
+    fps: float = EMDB_FPS
 
     def __post_init__(self) -> None:
         if self.motion_jitter <= 0 or self.step <= 0 or self.fps <= 0:

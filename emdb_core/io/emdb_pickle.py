@@ -168,6 +168,20 @@ class RestrictedUnpickler(pickle.Unpickler):
         return resolve_arrays(super().load())
 
 
+EMDB_FPS = 30.0  # EMDB's frame rate (the phone's), which the release's pickles do not state
+RELEASE_PICKLES = "*/*/*_data.pkl"  # a release root's pickles: SUBJECT/SEQUENCE/SUBJECT_SEQUENCE_data.pkl
+
+
+def pickle_name(name: str) -> str:
+    """The file name of the release pickle of sequence ``name`` (``{subject}_{sequence}``)."""
+    return f"{name}_data.pkl"
+
+
+def release_pickle(folder: Path) -> Path:
+    """The release pickle of the sequence folder ``ROOT/{subject}/{sequence}``."""
+    return folder / pickle_name(f"{folder.parent.name}_{folder.name}")
+
+
 def write_emdb_pickle(path: str | os.PathLike, data: dict[str, Any]) -> None:
     atomic_write(path, lambda fh: pickle.dump(data, fh, protocol=4))
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.emdb_pickle import RELEASE_PICKLES, read_emdb_pickle, release_pickle
 from emdb_core.io.errors import InputFileError
 
 GENDERS = ("female", "male", "neutral")
@@ -70,7 +70,7 @@ def sequence_roots(root: Path, split: str | None = None) -> list[Path]:
     if split is not None and split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
     roots = []
-    for pkl in sorted(root.glob("*/*/*_data.pkl")):
+    for pkl in sorted(root.glob(RELEASE_PICKLES)):
         if any(part.startswith(".") for part in pkl.relative_to(root).parts):
             continue  # as glob.glob, which the public code uses: hidden folders (in-flight writes) are not sequences
         if split is None or load_sequence(pkl.parent)[split]:
@@ -80,7 +80,7 @@ def sequence_roots(root: Path, split: str | None = None) -> list[Path]:
 
 def load_sequence(sequence_root: Path) -> dict[str, Any]:
     """The checked record ``{subject}_{sequence}_data.pkl`` of a sequence folder."""
-    path = sequence_root / f"{sequence_root.parent.name}_{sequence_root.name}_data.pkl"
+    path = release_pickle(sequence_root)
     data = read_emdb_pickle(path)
     check_record(path, data)
     return data

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from emdb_core.ingest.layout import NamingError, check_sequence, check_subject, sequence_key
-from emdb_core.io.emdb_pickle import F32
+from emdb_core.io.emdb_pickle import F32, pickle_name
 from emdb_core.io.errors import InputFileError
 from emdb_core.io.release_reader import load_sequence
 
@@ -53,7 +53,7 @@ def layout_problems(root: Path) -> list[str]:
                 problems.append(f"{entry}: not a sequence folder ({exc})")
                 continue
             name = sequence_key(subject.name, entry.name)
-            missing = [p for p in (f"{name}_data.pkl", f"{name}_video.mp4", "images") if not (entry / p).exists()]
+            missing = [p for p in (pickle_name(name), f"{name}_video.mp4", "images") if not (entry / p).exists()]
             if missing:
                 problems.append(f"{entry}: missing {', '.join(missing)}")
                 continue
@@ -64,7 +64,7 @@ def layout_problems(root: Path) -> list[str]:
                 continue
             wide = [k for k, a in float_arrays(record).items() if a.dtype != F32]
             if wide:
-                problems.append(f"{entry / f'{name}_data.pkl'}: not float32: {', '.join(wide)}")
+                problems.append(f"{entry / pickle_name(name)}: not float32: {', '.join(wide)}")
             if record["name"] != name:
                 problems.append(f"{entry}: record name {record['name']!r}, folder says {name!r}")
     return problems

@@ -18,7 +18,7 @@ from emdb_core.body.model import BodyModel, numpy_forward
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.geometry.camera import project
 from emdb_core.ingest.layout import sequence_key
-from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
+from emdb_core.io.emdb_pickle import emdb_record, pickle_name, write_emdb_pickle
 from emdb_core.io.record3d import R3DReader
 from emdb_core.render.overlay import overlay_body, write_side_by_side_video
 
@@ -70,7 +70,7 @@ def export_sequence(root: Path, subject: str, sequence: str, record: dict[str, A
     with atomic_directory(folder, root / STAGING) as tmp:
         for i in range(n):
             atomic_write_bytes(tmp / "images" / f"{i:05d}.jpg", r3d.rgb_jpeg(i))
-        write_emdb_pickle(tmp / f"{name}_data.pkl", record)
+        write_emdb_pickle(tmp / pickle_name(name), record)
 
         def frames() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             for k, pair in enumerate(_frames(record, r3d, model)):

@@ -39,6 +39,7 @@ from emdb_core.atomic import atomic_write_bytes
 from emdb_core.body.model import SMPL_DIR_ENV, BodyModel, numpy_forward
 from emdb_core.evaluation.metrics import jitter_per_frame, mpjpe_pa_mm
 from emdb_core.help_text import plain
+from emdb_core.io.emdb_pickle import EMDB_FPS
 from emdb_core.io.errors import InputFileError, one_line_errors
 from emdb_core.io.images import encode_image, read_image
 from emdb_core.io.release_reader import load_sequence
@@ -51,7 +52,6 @@ IMAGE_PX = 240  # longest side of the embedded RGB frames: a side panel, a few k
 IMAGE_QUALITY = 70
 FLOOR_PERCENTILE = 5  # of the per-frame lowest vertex height: the floor, robust to the frames of a jump
 BATCH = 256  # frames posed at a time
-RELEASE_FPS = 30.0  # EMDB's frame rate: the release's pickles do not carry one
 BACKGROUND = "#20232a"
 FRUSTUM_DEPTH_M = 0.3  # how far the drawn frustum reaches in front of the phone
 COLOURS = {"fit": "#d9a066", "truth": "#6fa8dc"}
@@ -167,7 +167,7 @@ class Viewer:
         pelvis = joints["fit"][:, 0]
         good = d["good_frames_mask"]
         # the jitter of the frames i-2 .. i+1 at frame i
-        jitter = jitter_per_frame(joints["fit"] - joints["fit"][:, :1], RELEASE_FPS)
+        jitter = jitter_per_frame(joints["fit"] - joints["fit"][:, :1], EMDB_FPS)
         plots = [{"label": "jitter without the translation", "unit": "10 m/s³", "colour": "#e06666",
                   "values": _b64(_per_frame(jitter, n, 2), "f4")}]
         if self.truth:
@@ -177,7 +177,7 @@ class Viewer:
         centre = np.median(pelvis[:, [0, 2]], axis=0)
         extent = np.ptp(pelvis[:, [0, 2]], axis=0).max() if n > 1 else 0.0
         licence = (SMPL_LOCAL_ONLY.format(file=model.path.name) if model.source == "smpl" else FREE_TO_SHARE)
-        return {"name": d["name"], "n_frames": n, "fps": RELEASE_FPS, "good": _b64(good, "u1"),
+        return {"name": d["name"], "n_frames": n, "fps": EMDB_FPS, "good": _b64(good, "u1"),
                 "background": BACKGROUND, "models": models, "bodies": bodies, "root_path": _b64(pelvis, "f4"),
                 "floor": {"y": float(np.percentile(lowest["fit"], FLOOR_PERCENTILE)), "centre": centre.tolist(),
                           "size": int(np.ceil(extent + 4))},

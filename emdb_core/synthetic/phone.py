@@ -14,6 +14,7 @@ import numpy as np
 
 from emdb_core.geometry.camera import project, rigid
 from emdb_core.geometry.rotations import aa_to_matrix, look_at
+from emdb_core.io.emdb_pickle import EMDB_FPS
 from emdb_core.io.openpose import write_openpose_frame
 from emdb_core.synthetic.processes import bursts, smooth_in_time
 from emdb_core.synthetic.profiles import NoiseProfile
@@ -151,7 +152,7 @@ class DetectorErrors:
     def draw(cls, t: np.ndarray, noise: NoiseProfile, rng: np.random.Generator) -> DetectorErrors:
         """The errors at frame times ``t`` (T,) [s]."""
         n = len(t)
-        fps = 1.0 / float(np.median(np.diff(t))) if n > 1 else 30.0
+        fps = 1.0 / float(np.median(np.diff(t))) if n > 1 else EMDB_FPS
         run = noise.kp_failure_s * fps
         white = np.sqrt(noise.kp_white_share) * noise.kp_size_sigma
         slow = np.sqrt(1.0 - noise.kp_white_share) * noise.kp_size_sigma

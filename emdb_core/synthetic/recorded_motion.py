@@ -33,7 +33,7 @@ from emdb_core.body.sequence import rest_pelvis
 from emdb_core.geometry.camera import reroot
 from emdb_core.geometry.rotations import aa_to_matrix
 from emdb_core.io.artefacts import load_npz
-from emdb_core.io.emdb_pickle import read_emdb_pickle
+from emdb_core.io.emdb_pickle import EMDB_FPS, read_emdb_pickle
 from emdb_core.io.errors import InputFileError, checked_array
 from emdb_core.synthetic.motion import (
     ACTIVITIES,
@@ -178,7 +178,7 @@ def _from_emdb(path: Path, data: dict) -> tuple[np.ndarray, np.ndarray, np.ndarr
     if "gender" not in data:
         raise InputFileError(path, "missing", field="gender")
     poses = np.concatenate([root[:, None], body.reshape(-1, 23, 3)], axis=1)
-    return poses, trans, _betas(path, smpl), _gender(path, data["gender"]), 30.0
+    return poses, trans, _betas(path, smpl), _gender(path, data["gender"]), EMDB_FPS
 
 
 def read_motion(path: str | Path) -> RecordedMotion:

@@ -13,7 +13,7 @@ from emdb_core.geometry.camera import cv_to_gl_pose, intrinsics, invert_rigid, p
 from emdb_core.ingest import layout
 from emdb_core.io.audio import write_wav
 from emdb_core.io.em_log import write_em_log
-from emdb_core.io.emdb_pickle import emdb_record, write_emdb_pickle
+from emdb_core.io.emdb_pickle import emdb_record, pickle_name, write_emdb_pickle
 from emdb_core.io.images import write_image
 from emdb_core.io.record3d import R3DMeta, R3DWriter
 from emdb_core.render.scene import Environment, body_colours, render_view
@@ -84,7 +84,7 @@ def write_sequence(seq: Path, gt: Path, subject: Subject, name: str, motion: Mot
     atomic_write_json(seq / layout.META_JSON, {"subject": subject.name, "sequence": name, "activity": activity,
                                           "location": location, "fps": fps, "n_frames": n})
     kp2d = project(K, np.einsum("nij,nkj->nki", T_cam_world[:, :3, :3], body["joints"]) + T_cam_world[:, None, :3, 3])
-    write_emdb_pickle(gt / f"{subject.name}_{name}_data.pkl", emdb_record(
+    write_emdb_pickle(gt / pickle_name(f"{subject.name}_{name}"), emdb_record(
         f"{subject.name}_{name}", subject.gender, track.poses_root, track.poses_body, track.trans, subject.betas,
         K, T_cam_world, width, height, kp2d, good, bboxes))
     atomic_write_json(gt / "truth.json", {

@@ -32,6 +32,7 @@ from emdb_core.atomic import atomic_write_json
 from emdb_core.body.model import BodyModel
 from emdb_core.ingest import layout
 from emdb_core.ingest.layout import sequence_folder
+from emdb_core.io.emdb_pickle import EMDB_FPS
 from emdb_core.synthetic.apriltag_recordings import studio_cameras, write_phone_tag_recording, write_rig_recording
 from emdb_core.synthetic.em_errors import EMHardware
 from emdb_core.synthetic.motion import BLEND_START_S, ProceduralMotion
@@ -60,7 +61,7 @@ class SimConfig:
     sequence_seconds: tuple[float, ...] = ()  # lengths [s] of the sequences in order, cycled (replaces seconds)
     width: int = 320
     height: int = 240
-    fps: float = 30.0
+    fps: float = EMDB_FPS
     seed: int = 0
     profile: str = "paper"
     studio_cameras: int = 8
