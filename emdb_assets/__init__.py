@@ -4,7 +4,7 @@ and sensors over :mod:`emdb_core`.
 Dagster marks three features the pipeline relies on as beta or preview: observable source assets
 (the raw data's versions), partitioned asset checks (a check's status per sequence) and sources in
 an asset selection (the automation sensor observes them). The Dagster version is pinned
-(``pyproject.toml``; ``tests/test_dagster_internals.py`` fails on any other), so their warnings
+(``pyproject.toml``; ``tests/unit/test_dagster_internals.py`` fails on any other), so their warnings
 are silenced here instead of printed by every command and step."""
 
 import warnings

@@ -2,7 +2,7 @@
 
 Dagster exports no public equivalent of these; each is used as its own docstring in Dagster's
 source describes, checked against Dagster :data:`CHECKED_AGAINST` (the version ``pyproject.toml``
-pins). ``tests/test_dagster_internals.py`` fails on any other installed version, so an upgrade
+pins). ``tests/unit/test_dagster_internals.py`` fails on any other installed version, so an upgrade
 starts here: check each name below against the new version's source, then set the version.
 
 - ``DATA_VERSION_TAG``: the tag under which a materialisation or observation records its data

@@ -1,6 +1,16 @@
 """Shared fixtures (the helpers the modules share are in ``helpers.py``): one small simulated
 capture (paper noise) and its calibration, sync and fits, then the refinement and EMP, the
-evaluations and the release, each materialised once for the whole session."""
+evaluations and the release, each materialised once for the whole session.
+
+The tests are in tiers, a folder each, by what they need; each test is marked with its folder's
+tier (``pytest -m unit``):
+
+- ``unit/``: no simulated capture (analytic cases, small arrays, files written by the test);
+  ``bash scripts/test.sh quick`` runs these;
+- ``pipeline/``: a simulated capture (the shared one below, or their own) through the core or the
+  assets;
+- ``system/``: processes beside the test: ``emdb-run`` end to end, the web UI, PostgreSQL, a Dask
+  cluster, the benchmarks' smoke runs."""
 
 from __future__ import annotations
 
@@ -30,6 +40,20 @@ from emdb_core.synthetic.simulate import SimConfig
 
 # a benchmark script imports its helpers as ``support``, from its own folder (on the path when it runs)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+TIERS = ("unit", "pipeline", "system")
+CAPTURE_FIXTURES = {"sim", "fitted", "pipeline"}  # what the unit tier must not ask for
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark each test with its folder's tier; a unit test that asks for the shared capture is an error."""
+    root = Path(__file__).resolve().parent
+    for item in items:
+        tier = item.path.resolve().relative_to(root).parts[0]
+        if tier not in TIERS:
+            raise pytest.UsageError(f"{item.nodeid}: a test module belongs in one of tests/{{{','.join(TIERS)}}}/")
+        if tier == "unit" and CAPTURE_FIXTURES & set(item.fixturenames):
+            raise pytest.UsageError(f"{item.nodeid}: asks for the simulated capture; it belongs in tests/pipeline/")
+        item.add_marker(getattr(pytest.mark, tier))
 
 
 @pytest.fixture(scope="session")

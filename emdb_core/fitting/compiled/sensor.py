@@ -6,7 +6,7 @@ vertices -> anchor frames -> calibrated offsets -> E_rec, plus E_bp), with the r
 written out by hand and both in float64. Torch's version costs about 300 small tensor operations
 per evaluation, so at stage 1's sizes it is bound by their overhead; here one frame's forward and
 backward is one loop body, and frames run in parallel (``numba.prange``) on the threads torch is
-given. ``tests/test_fitting_terms.py`` holds it equal to the torch version, value and gradient.
+given. ``tests/unit/test_fitting_terms.py`` holds it equal to the torch version, value and gradient.
 
 Parameters x (B, 75) = [root axis-angle (3) | body (69) [rad] | trans (3) [m]], EM-local frame.
 """

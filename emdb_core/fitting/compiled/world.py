@@ -8,7 +8,7 @@ its selected triangle: the plane inside it, else the nearest edge), λ_rec E*_re
 the current body pose, which is what the torch version's move of the anchors into stage 1's root
 computes; it reuses stage 1's kernel (:func:`~.sensor.rec_frame`) and gives no gradient to the
 root. The reverse pass is written out by hand, everything is float64, and frames run in parallel;
-``tests/test_fitting_terms.py`` holds it equal to torch autograd.
+``tests/unit/test_fitting_terms.py`` holds it equal to torch autograd.
 
 Parameters x (B, 75) = [root axis-angle (3) | body (69) [rad] | trans (3) [m]], world frame.
 """

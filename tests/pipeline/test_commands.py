@@ -15,7 +15,7 @@ import numpy as np
 from emdb_core.help_text import plain
 from emdb_core.io.emdb_pickle import read_emdb_pickle, write_emdb_pickle
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 COMMANDS = sorted(tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"])
 MARKUP = re.compile(r"``|:[a-z]+:`")
 

@@ -23,7 +23,7 @@ from emdb_core.io.emdb_pickle import read_emdb_pickle, write_emdb_pickle
 from emdb_core.io.release_reader import load_sequence
 from emdb_core.release.viewer import BACKGROUND, FRUSTUM_DEPTH_M, skinning_error_mm, viewer_path, write_viewer
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 # Debian's Chromium in a closed network (no sandbox as root, no background connections), drawing
 # WebGL in software: headless Chromium has no GPU here

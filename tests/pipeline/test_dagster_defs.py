@@ -18,7 +18,7 @@ from emdb_assets.settings import read_settings
 from emdb_core.body.sequence import SmplSequence
 from emdb_core.evaluation.predictions import prediction_path, write_prediction
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_raw_assets_materialise_on_simulated_root(sim, tmp_path):
@@ -302,7 +302,7 @@ def test_dg_and_the_workspace_name_one_code_location():
     import yaml
     from dagster_dg_core.context import DgContext
 
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[2]
     workspace = yaml.safe_load((repo / "workspace.yaml").read_text())["load_from"][0]["python_module"]
     dg_context = DgContext.for_project_environment(repo, {})
     project = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["dg"]["project"]

@@ -16,7 +16,7 @@ import psutil
 from emdb_assets.dagster_internals import WorkerStatus
 from emdb_assets.run_launcher import MonitoredRunLauncher, worker_health
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 _SLOW_JOB = '''
 import time, dagster as dg

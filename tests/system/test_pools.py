@@ -21,7 +21,7 @@ from emdb_assets.dask_steps import DASK_GPU, dask_steps_executor
 from emdb_assets.resources import GPU_POOL, device_pool
 from emdb_assets.settings import read_settings
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 FITS = ["stage1_fit", "stage2_fit", "stage2_fit_no_rec", "stage2_fit_no_prior"]
 REFINEMENT_STEPS = {"stage3": "stage3_fit.stage3_chunk", "temporal": "temporal_fit"}
 SECONDS = 4.0  # each stand-in step's work: long beside a step process's start, so free steps overlap
@@ -109,7 +109,8 @@ def test_on_dask_gpu_steps_run_only_on_the_worker_that_declares_the_gpu(tmp_path
     shutil.copy(REPO / "dagster_home" / "dagster.yaml", home)
     monkeypatch.setenv("EMDB_POOL_TEST_DIR", str(tmp_path))
     # the step processes import this module by name, as pytest did: from the tests folder
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(REPO / "tests"), os.environ.get("PYTHONPATH")])))
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(filter(None, [str(Path(__file__).parent),
+                                                                  os.environ.get("PYTHONPATH")])))
     workers = {"cpu": {"cls": Nanny, "options": {"nthreads": 1}},
                "gpu": {"cls": Nanny, "options": {"nthreads": 1, "resources": {DASK_GPU: 1}}}}
     scheduler = {"cls": Scheduler, "options": {"host": "127.0.0.1", "dashboard_address": None}}

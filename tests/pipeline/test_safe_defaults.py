@@ -1,6 +1,6 @@
 """Safe defaults: the pickles the project reads (EMDB release records, SMPL model files) cannot run
 code; nothing connects beyond loopback at run time (no downloads); services the project starts
-bind to loopback (the web UI: tests/test_web_ui.py; the Dask cluster: here)."""
+bind to loopback (the web UI: tests/system/test_web_ui.py; the Dask cluster: here)."""
 
 from __future__ import annotations
 

@@ -23,7 +23,7 @@ from postgres_server import postgres_server
 
 from emdb_core.io.artefacts import read_arrays
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 VENV = REPO / ".venv" / "bin"
 OBSERVATIONS = ("observe_sources", "observe_subject_sources")  # in the run's own process: hashing files
 KEY = "P0_00_arm_rotations"

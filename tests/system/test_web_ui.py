@@ -25,7 +25,7 @@ from emdb_assets.assets.ingest import raw_capture_inventory
 from emdb_assets.io_managers import pipeline_resources
 from emdb_assets.resources import CaptureRoots
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 # Debian's Chromium in a closed network: no sandbox as root, no background connections.
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",

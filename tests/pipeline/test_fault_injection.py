@@ -23,7 +23,7 @@ from emdb_assets.resources import CaptureRoots
 from emdb_core.io import artefacts
 from emdb_core.io.artefacts import read_arrays, write_arrays
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 OLD = {"x": np.arange(1000.0)}
 NEW = {"x": np.arange(2_000_000.0)}
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from helpers import table_rows
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 BENCHMARKS = REPO / "benchmarks"
 
 # script -> its smoke-size arguments ({data}: the work folder, {out}: the table it must write) and
