@@ -13,10 +13,12 @@ by default) and ``emdb_automation`` switched on, it measures:
 3. **a check that fails**: the studio missed one subject's arms (its scan cut 20 cm either side of
    the midline), so its re-registered shape fails ``fits_scan``; nothing after the shape follows;
 4. **a killed run**: a run of the ``sequences`` job launched as the UI launches it (queued,
-   started by the daemon), its worker SIGKILLed while it holds a slot of the ``gpu`` pool (claimed
-   for it as its GPU step would; the CPU machine's steps are in no pool); the time until the run
-   is marked failed, until the slot is free, and until the run is retried (once: its worker
-   died, no asset failed).
+   started by the daemon), SIGKILLed while it holds a slot of the ``gpu`` pool (claimed for it as
+   its GPU step would; the CPU machine's steps are in no pool): its worker alone (its parent, the
+   code server, reports it), then its worker with the code server (a crash of the UI's process, or
+   the out-of-memory killer taking both: only run monitoring can tell); the time until the run is
+   marked failed and by whom, until the slot is free, and until the run is retried (once: its
+   worker died, no asset failed).
 
 Writes ``benchmarks/results/automation_daemon.md``.
 
@@ -28,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import time
@@ -40,6 +41,7 @@ from pathlib import Path
 import dagster as dg
 import numpy as np
 import pandas as pd
+import psutil
 from support.results import REPO, write_results
 from support.runs import EMDB_RUN, fresh_run_env, scratch
 
@@ -143,7 +145,8 @@ def main() -> None:
                 rows += quiet_ticks(instance, a.ticks)
                 rows.append(raw_change(instance, cfg, sequences))
                 rows.append(failing_check(instance, cfg, sequences))
-                rows.append(killed_run(instance, env, sequences))
+                rows.append(killed_run(instance, env, sequences[-1], with_code_server=False))
+                rows.append(killed_run(instance, env, sequences[-2], with_code_server=True))
         finally:
             daemon.send_signal(signal.SIGINT)
             try:
@@ -212,12 +215,27 @@ def failing_check(instance: dg.DagsterInstance, cfg: SimConfig, sequences: list[
             f"after the shape, of {subject}: {after_shape or 'nothing'}")
 
 
-def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequences: list[str]) -> tuple[str, str]:
-    """A queued run of the sequences job, SIGKILLed once started: time to failed, and to its slot freed."""
+def who_failed(instance: dg.DagsterInstance, run_id: str) -> str:
+    """Who marked ``run_id`` failed, from its event log: the code server or run monitoring."""
+    messages = [r.dagster_event.message or "" for r in instance.all_logs(run_id)
+                if r.dagster_event is not None and r.dagster_event.event_type in
+                (dg.DagsterEventType.ENGINE_EVENT, dg.DagsterEventType.RUN_FAILURE)]
+    if any("Detected run worker status" in m for m in messages):
+        return "run monitoring (emdb_assets/run_launcher.py)"
+    if any(m.startswith("Run execution process for") for m in messages):
+        return "the code server, the worker's parent"
+    return "unknown"
+
+
+def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequence: str, with_code_server: bool
+               ) -> tuple[str, str]:
+    """A queued run of the sequences job, SIGKILLed once started (with its code server: as a crash
+    of the UI's process or the out-of-memory killer taking both would): the time until it is
+    marked failed (and by whom), until its slot is free, and until it is retried."""
     instance.event_log_storage.set_concurrency_slots(GPU_POOL, 1)
     run_id = str(uuid.uuid4())
     subprocess.run([BIN / "dagster", "job", "launch", "-j", "sequences", "-w", str(REPO / "workspace.yaml"),
-                    "--run-id", run_id, "--tags", json.dumps({"dagster/partition": sequences[-1]})],
+                    "--run-id", run_id, "--tags", json.dumps({"dagster/partition": sequence})],
                    cwd=REPO, env=env, check=True, capture_output=True)
     deadline = time.time() + 600
     while (said := worker_pid(instance, run_id)) is None:
@@ -226,7 +244,10 @@ def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequences: lis
         time.sleep(0.5)
     claimed = instance.event_log_storage.claim_concurrency_slot(GPU_POOL, run_id, "stage1_fit")
     assert claimed.is_claimed, claimed
-    os.kill(said[0], signal.SIGKILL)
+    worker = psutil.Process(said[0])
+    victims = [worker.parent(), worker] if with_code_server else [worker]  # the parent first: it reports its child
+    for process in victims:
+        process.send_signal(signal.SIGKILL)
     killed = time.time()
     failed_after = freed_after = None
     while freed_after is None and time.time() < killed + 600:
@@ -236,16 +257,18 @@ def killed_run(instance: dg.DagsterInstance, env: dict[str, str], sequences: lis
         if failed_after is not None and not instance.event_log_storage.get_concurrency_info(GPU_POOL).claimed_slots:
             freed_after = time.time() - killed
         time.sleep(0.5)
+    what = ("a started run SIGKILLed with its code server" if with_code_server
+            else "a started run's worker SIGKILLed") + " (holding the gpu slot)"
     if freed_after is None:
-        return "a started run SIGKILLed", f"slot not freed within 600 s (marked failed after {failed_after})"
+        return what, f"slot not freed within 600 s (marked failed after {failed_after})"
     retried = None
     while retried is None and time.time() < killed + 300:
         children = instance.get_runs(dg.RunsFilter(tags={"dagster/parent_run_id": run_id}))
         retried = time.time() - killed if children else None
         time.sleep(1)
-    return ("a started run SIGKILLed (its worker, holding the gpu slot)",
-            f"marked failed after {failed_after:.0f} s, slot free after {freed_after:.0f} s, "
-            + (f"retried after {retried:.0f} s" if retried is not None else "not retried within 300 s"))
+    return what, (f"marked failed after {failed_after:.0f} s by {who_failed(instance, run_id)}, slot free after "
+                  f"{freed_after:.0f} s, " + (f"retried after {retried:.0f} s" if retried is not None
+                                              else "not retried within 300 s"))
 
 
 if __name__ == "__main__":

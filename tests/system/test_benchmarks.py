@@ -45,10 +45,13 @@ SMOKE = {
 }
 # reads a pipeline run's outputs: run on the session's in test_public_tools.py
 NEEDS_PIPELINE = {"independent_evaluation.py"}
+# waits out cron ticks of a running daemon (minutes whatever its size); what it measures is tested
+# without the daemon in tests/unit/test_run_monitoring.py and tests/pipeline/test_dagster_defs.py
+ON_A_DAEMON = {"automation_daemon.py"}
 
 
 def test_every_benchmark_has_a_smoke_size():
-    assert {p.name for p in BENCHMARKS.glob("*.py")} == set(SMOKE) | NEEDS_PIPELINE
+    assert {p.name for p in BENCHMARKS.glob("*.py")} == set(SMOKE) | NEEDS_PIPELINE | ON_A_DAEMON
 
 
 def seed_work_folder(data: Path, sim, outputs: Path, folder: str) -> None:
