@@ -222,8 +222,8 @@ def who_failed(instance: dg.DagsterInstance, run_id: str) -> str:
                 (dg.DagsterEventType.ENGINE_EVENT, dg.DagsterEventType.RUN_FAILURE)]
     if any("Detected run worker status" in m for m in messages):
         return "run monitoring (emdb_assets/run_launcher.py)"
-    if any(m.startswith("Run execution process for") for m in messages):
-        return "the code server, the worker's parent"
+    if any(m.startswith("Run execution process for") or "terminated unexpectedly" in m for m in messages):
+        return "the code server, the worker's parent"  # after the run started, or while it started
     return "unknown"
 
 

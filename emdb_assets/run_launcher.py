@@ -1,17 +1,18 @@
 """The instance's run launcher: Dagster's default one, which also tells run monitoring whether a
 run's worker process is alive.
 
-Dagster's ``DefaultRunLauncher`` starts each run as a process of the code server and cannot say
-whether it still lives, so a run whose worker was killed (SIGKILL, the out-of-memory killer, a
-reboot) stays "Started" for ever: automation never requests its assets again, and its steps keep
-their pool slots (the one ``gpu`` slot). :class:`MonitoredRunLauncher` answers Dagster's run
-monitoring (``run_monitoring`` in ``dagster_home/dagster.yaml``) from the process table: the run's
-start event carries its worker's pid (whoever launched it: a code server, ``emdb-run``), and a
-run is dead when that pid is gone, or now belongs to a process started after the run (a reused
-pid). The daemon then marks the run failed, and frees its slots
-``free_slots_after_run_end_seconds`` later. This holds where the
-run worker shares the daemon's machine (the default launcher's code server; ``dagster dev``,
-``scripts/ui.sh``, ``emdb-run``); elsewhere a run is reported running, as Dagster's launcher does."""
+A code server fails a run whose worker process it started dies, but when the code server dies
+too (a crash of the UI's process, the out-of-memory killer taking both, a reboot), or for the runs
+``emdb-run`` executes, nobody does: Dagster's ``DefaultRunLauncher`` cannot say whether a run's
+worker still lives, so such a run stays "Started" for ever, automation never requests its assets
+again, and its steps keep their pool slots (the one ``gpu`` slot). :class:`MonitoredRunLauncher`
+answers Dagster's run monitoring (``run_monitoring`` in ``dagster_home/dagster.yaml``) from the
+process table: the run's start event carries its worker's pid (whoever launched it: a code
+server, ``emdb-run``), and a run is dead when that pid is gone, or now belongs to a process
+started after the run (a reused pid). The daemon then marks the run failed, and frees its slots
+``free_slots_after_run_end_seconds`` later. This holds where the run worker shares the daemon's
+machine (the default launcher's code server; ``dagster dev``, ``scripts/ui.sh``, ``emdb-run``);
+elsewhere a run is reported running, as Dagster's launcher does."""
 
 from __future__ import annotations
 
