@@ -33,8 +33,10 @@ One more is read here, which changes when, not what: ``EMDB_OBSERVATION_CRON`` (
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from emdb_assets.dagster_internals import is_valid_cron_string
 from emdb_core.fitting.stage1 import MODES
@@ -103,4 +105,18 @@ def read_settings(env: Mapping[str, str] = os.environ) -> Settings:
     )
 
 
-SETTINGS = read_settings()
+def _settings_or_exit() -> Settings:
+    """The environment's settings. In one of the project's commands (``emdb-run`` loads the
+    definitions) a bad one is a line on stderr and exit code 2, as any bad input; anywhere else
+    (the code server behind the UI, ``dg``) the ``ValueError``, which names the variable."""
+    try:
+        return read_settings()
+    except ValueError as exc:
+        command = Path(sys.argv[0]).name
+        if not command.startswith("emdb-"):
+            raise
+        print(f"{command}: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+SETTINGS = _settings_or_exit()

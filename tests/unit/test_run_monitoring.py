@@ -3,6 +3,7 @@ worker process is gone (``emdb_assets/run_launcher.py``)."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -27,7 +28,7 @@ def slow():
 
 def job():
     graph = dg.Definitions(assets=[slow]).resolve_asset_graph()
-    return dg.define_asset_job("slow_job", [slow]).resolve(asset_graph=graph)
+    return dg.define_asset_job("slow_job", [slow], executor_def=dg.in_process_executor).resolve(asset_graph=graph)
 
 if __name__ == "__main__":
     with dg.DagsterInstance.get() as instance:
@@ -39,7 +40,7 @@ def test_a_killed_run_worker_is_reported_dead_and_a_live_one_running(tmp_path):
     (tmp_path / "dagster.yaml").write_text((REPO / "dagster_home" / "dagster.yaml").read_text())
     (tmp_path / "slow_job.py").write_text(_SLOW_JOB)
     env = {**os.environ, "DAGSTER_HOME": str(tmp_path)}
-    worker = subprocess.Popen([sys.executable, "slow_job.py"], cwd=tmp_path, env=env)
+    worker = subprocess.Popen([sys.executable, "slow_job.py"], cwd=tmp_path, env=env, start_new_session=True)
     try:
         with dg.DagsterInstance.from_config(str(tmp_path)) as instance:
             launcher = instance.run_launcher
@@ -60,9 +61,9 @@ def test_a_killed_run_worker_is_reported_dead_and_a_live_one_running(tmp_path):
             assert run.status == dg.DagsterRunStatus.STARTED  # nobody told the instance
             health = launcher.check_run_worker_health(run)
             assert health.status == WorkerStatus.FAILED and f"pid {worker.pid}" in health.msg
-    finally:
-        if worker.poll() is None:
-            worker.kill()
+    finally:  # whatever the worker left behind
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(worker.pid, signal.SIGKILL)
 
 
 def test_a_reused_pid_is_not_the_run_worker():
