@@ -40,9 +40,10 @@ from pathlib import Path
 
 from emdb_assets.dagster_internals import is_valid_cron_string
 from emdb_core.fitting.stage1 import MODES
+from emdb_core.fitting.stage3.config import PRESETS
 
 REFINEMENTS = ("stage3", "temporal")
-STAGE3_PRESETS = ("cpu", "full")
+STAGE3_PRESETS = tuple(sorted(PRESETS))
 
 
 @dataclass(frozen=True)
