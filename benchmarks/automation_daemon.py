@@ -48,6 +48,7 @@ from support.runs import EMDB_RUN, fresh_run_env, scratch
 from emdb_assets.planning import PLAN_TAG
 from emdb_assets.resources import GPU_POOL
 from emdb_assets.run_launcher import worker_pid
+from emdb_assets.schedules import IN_FLIGHT
 from emdb_core.io.studio import read_mesh, write_mesh
 from emdb_core.synthetic.simulate import SMALL_CAPTURE, SimConfig, simulate
 
@@ -55,8 +56,6 @@ BIN = REPO / ".venv" / "bin"
 SCHEDULE_TAG, SENSOR_TAG = "dagster/schedule_name", "dagster/sensor_name"
 TICK_TAG = ".dagster/scheduled_execution_time"  # a scheduled run's tick
 SETTLED_S = 180  # no automation run for longer than an observation tick and two automation ticks: settled
-IN_FLIGHT = [dg.DagsterRunStatus.QUEUED, dg.DagsterRunStatus.NOT_STARTED, dg.DagsterRunStatus.STARTING,
-             dg.DagsterRunStatus.STARTED]
 
 
 def kind(run: dg.DagsterRun) -> str:
@@ -68,9 +67,8 @@ def kind(run: dg.DagsterRun) -> str:
     return run.tags.get(SENSOR_TAG, "other")
 
 
-def runs_since(instance: dg.DagsterInstance, t0: float) -> list[dg.DagsterRun]:
-    since = dg.RunsFilter(created_after=datetime.fromtimestamp(t0, UTC))
-    return [r.dagster_run for r in instance.get_run_records(since)]
+def runs_since(instance: dg.DagsterInstance, t0: float) -> list[dg.RunRecord]:
+    return list(instance.get_run_records(dg.RunsFilter(created_after=datetime.fromtimestamp(t0, UTC))))
 
 
 def materialised_since(instance: dg.DagsterInstance, t0: float) -> Counter:
@@ -85,9 +83,9 @@ def settle(instance: dg.DagsterInstance, t0: float, timeout_s: float) -> float:
     the time (s after ``t0``) the last one ended."""
     deadline = time.time() + timeout_s
     while time.time() < deadline:
-        runs = [r for r in runs_since(instance, t0) if kind(r) != "observation"]
-        busy = any(r.status in IN_FLIGHT for r in runs)
-        last = max([instance.get_run_record_by_id(r.run_id).end_time or time.time() for r in runs], default=t0)
+        records = [r for r in runs_since(instance, t0) if kind(r.dagster_run) != "observation"]
+        busy = any(r.dagster_run.status in IN_FLIGHT for r in records)
+        last = max([r.end_time or time.time() for r in records], default=t0)
         if not busy and time.time() - last > SETTLED_S:
             return last - t0
         time.sleep(5)
@@ -172,12 +170,12 @@ def quiet_ticks(instance: dg.DagsterInstance, ticks: int) -> list[tuple[str, str
     """Runs per observation tick while nothing changes."""
     t0 = time.time()
     while True:
-        runs = runs_since(instance, t0)
+        runs = [r.dagster_run for r in runs_since(instance, t0)]
         observed = {r.tags.get(TICK_TAG) for r in runs if kind(r) == "observation"}
         if len(observed) > ticks and not any(r.status in IN_FLIGHT for r in runs):
             break
         time.sleep(5)
-    runs = runs_since(instance, t0)
+    runs = [r.dagster_run for r in runs_since(instance, t0)]
     per_tick = Counter(r.tags.get(TICK_TAG) for r in runs if kind(r) == "observation")
     complete = sorted(per_tick)[:ticks]
     made = materialised_since(instance, t0)
